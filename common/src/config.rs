@@ -1,0 +1,793 @@
+//! The run configuration: one TOML file whose sections map to crates.
+//!
+//! Every section is `#[serde(default, deny_unknown_fields)]`, so a file names only what it
+//! changes, and a misspelt key is an error rather than a silently ignored knob. The defaults
+//! are the paper's (SPEC.md); they are compiled in ([`RunConfig::default`]) and shipped as
+//! `assets/configs/env1.toml`. [`RunConfig::from_toml_file`] parses and validates once, at the
+//! edge, and every error names the file, the field and the reason.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+/// Why a config was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("cannot read config {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// The file is not valid TOML, has an unknown key or a value of the wrong type.
+    #[error("config {path}: field `{field}`: {message}")]
+    Parse {
+        /// The file (or `<embedded>`).
+        path: PathBuf,
+        /// Dotted path of the offending field (`.` for the top level).
+        field: String,
+        /// What the parser said.
+        message: String,
+    },
+    /// A value is out of range or inconsistent with another.
+    #[error("config {path}: field `{field}`: {reason}")]
+    Invalid {
+        /// The file (or `<embedded>`).
+        path: PathBuf,
+        /// Dotted path of the offending field.
+        field: String,
+        /// Why the value cannot be used.
+        reason: String,
+    },
+    /// The resolved config could not be written as TOML.
+    #[error("cannot serialise config: {0}")]
+    Serialise(#[from] toml::ser::Error),
+}
+
+/// The whole configuration of one training run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunConfig {
+    /// The run as a whole: name, seed, size (`[run]`).
+    pub run: RunSection,
+    /// The environment, crate `actor::sim` (`[env]`).
+    pub env: TaskConfig,
+    /// The actor processes (`[actor]`).
+    pub actor: ActorConfig,
+    /// The replay server (`[replay]`).
+    pub replay: ReplayConfig,
+    /// The learner and its algorithm (`[learner]`).
+    pub learner: LearnerConfig,
+    /// The networks shared by actor and learner (`[nets]`).
+    pub nets: NetsConfig,
+    /// The iceoryx2 services (`[transport]`).
+    pub transport: TransportConfig,
+}
+
+/// `[run]`: identity and size of the run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunSection {
+    /// Run name: the folder under `root_dir`, and part of every service name. ASCII letters,
+    /// digits, `-` and `_`, at most 40 characters. Default: empty, meaning the launcher picks
+    /// `<algorithm>-<env>-<timestamp>`.
+    pub name: String,
+    /// Folder that holds run directories. Default `runs`.
+    pub root_dir: PathBuf,
+    /// Seed of every random number generator in the run (actors derive theirs from it and
+    /// their id). Default 0.
+    pub seed: u64,
+    /// Actor processes. Default 2.
+    pub actors: u32,
+    /// Stop after this many episodes in total over all environments. Default 10000 (the paper).
+    pub episodes: u64,
+}
+
+impl Default for RunSection {
+    fn default() -> Self {
+        Self {
+            name: String::new(),
+            root_dir: PathBuf::from("runs"),
+            seed: 0,
+            actors: 2,
+            episodes: 10_000,
+        }
+    }
+}
+
+/// Which of the paper's two tasks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Task {
+    /// Goal threshold 0.1 m.
+    Env1,
+    /// Goal threshold 0.05 m.
+    Env2,
+}
+
+impl Task {
+    /// The task's goal threshold delta, metres.
+    pub fn goal_threshold_m(self) -> f32 {
+        match self {
+            Task::Env1 => 0.1,
+            Task::Env2 => 0.05,
+        }
+    }
+}
+
+/// Which reward of the paper.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RewardVariant {
+    /// The paper's reward: distance, progress (`r_diff`), obstacle, goal and collision terms.
+    DenseDiff,
+    /// The paper's baseline "Euclidean + sparse": the same without `r_diff`.
+    EuclideanSparse,
+}
+
+/// `[env]`: every constant of the tracking task (SPEC §2). Distances in metres, speeds in m/s.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TaskConfig {
+    /// `env1` or `env2`. Default `env1`.
+    pub task: Task,
+    /// Goal threshold delta, m; 0 means the task's (0.1 for env1, 0.05 for env2). Default 0.
+    pub goal_threshold_m: f32,
+    /// `dense-diff` (the paper's) or `euclidean-sparse` (its baseline). Default `dense-diff`.
+    pub reward: RewardVariant,
+    /// URDF of the arm, relative to the working directory or absolute.
+    /// Default `assets/panda/panda.urdf`.
+    pub urdf: PathBuf,
+    /// Actions per episode before truncation. Default 100.
+    pub episode_steps: u32,
+    /// Physics time step, s. Default 1/240.
+    pub physics_dt_secs: f32,
+    /// Physics steps per action. Default 10.
+    pub substeps: u32,
+    /// End-effector displacement per unit action, m. Default 0.05.
+    pub action_scale_m: f32,
+    /// Lower corner of the end-effector target box, m. Default (0.20, -0.50, 0.05).
+    pub workspace_min_m: [f32; 3],
+    /// Upper corner of the end-effector target box, m. Default (0.80, 0.50, 0.80).
+    pub workspace_max_m: [f32; 3],
+    /// Joint angles at reset, rad. Default the ready pose (0, -pi/4, 0, -3pi/4, 0, pi/2, pi/4).
+    pub ready_pose_rad: [f32; 7],
+    /// Target sphere radius, m (it never collides). Default 0.05.
+    pub target_radius_m: f32,
+    /// Target speed along world Y, m/s. Default 0.25.
+    pub target_speed_m_per_s: f32,
+    /// Range of the target's fixed x, m. Default (0.35, 0.55).
+    pub target_x_range_m: [f32; 2],
+    /// Range of the target's fixed z, m. Default (0.15, 0.50).
+    pub target_z_range_m: [f32; 2],
+    /// The target reflects at y = +-this, m. Default 0.30.
+    pub target_y_limit_m: f32,
+    /// Obstacle sphere radii, m. Default (0.1, 0.2, 0.3).
+    pub obstacle_radii_m: [f32; 3],
+    /// Obstacle speed, m/s. Default 0.25.
+    pub obstacle_speed_m_per_s: f32,
+    /// Lower corner of the box obstacles bounce in, m. Default (0.30, -0.70, 0.00).
+    pub obstacle_box_min_m: [f32; 3],
+    /// Upper corner of the box obstacles bounce in, m. Default (1.10, 0.70, 1.10).
+    pub obstacle_box_max_m: [f32; 3],
+    /// Clearance demanded at reset between obstacles and arm, and target and obstacles, m.
+    /// Default 0.05.
+    pub reset_clearance_m: f32,
+    /// d_o below this counts as a collision, m. Default 0.01.
+    pub collision_distance_m: f32,
+    /// Reward when d_t < delta. Default +15.
+    pub reward_goal: f32,
+    /// Reward when in collision. Default -30.
+    pub reward_collision: f32,
+    /// w1, weight of the distance term `w1 * d_t`. Default -800.
+    pub reward_distance_weight: f32,
+    /// w2, weight of the obstacle term `w2 * (1 / (1 + d_o))^p`. Default -25.
+    pub reward_obstacle_weight: f32,
+    /// w3, weight of the progress term `w3 * (d_{t-1} - d_t)`. Default +1500.
+    pub reward_progress_weight: f32,
+    /// p, exponent of the obstacle term. Default 35.
+    pub reward_obstacle_exponent: f32,
+    /// End the episode (a true terminal) on collision. Default false (the paper counts them).
+    pub terminate_on_collision: bool,
+    /// Damping of the damped-least-squares IK. Default 0.01 (rapier's 1.0 does not converge).
+    pub ik_damping: f32,
+}
+
+impl Default for TaskConfig {
+    fn default() -> Self {
+        use std::f32::consts::FRAC_PI_4;
+        Self {
+            task: Task::Env1,
+            goal_threshold_m: 0.0,
+            reward: RewardVariant::DenseDiff,
+            urdf: PathBuf::from("assets/panda/panda.urdf"),
+            episode_steps: 100,
+            physics_dt_secs: 1.0 / 240.0,
+            substeps: 10,
+            action_scale_m: 0.05,
+            workspace_min_m: [0.20, -0.50, 0.05],
+            workspace_max_m: [0.80, 0.50, 0.80],
+            ready_pose_rad: [
+                0.0,
+                -FRAC_PI_4,
+                0.0,
+                -3.0 * FRAC_PI_4,
+                0.0,
+                2.0 * FRAC_PI_4,
+                FRAC_PI_4,
+            ],
+            target_radius_m: 0.05,
+            target_speed_m_per_s: 0.25,
+            target_x_range_m: [0.35, 0.55],
+            target_z_range_m: [0.15, 0.50],
+            target_y_limit_m: 0.30,
+            obstacle_radii_m: [0.1, 0.2, 0.3],
+            obstacle_speed_m_per_s: 0.25,
+            obstacle_box_min_m: [0.30, -0.70, 0.00],
+            obstacle_box_max_m: [1.10, 0.70, 1.10],
+            reset_clearance_m: 0.05,
+            collision_distance_m: 0.01,
+            reward_goal: 15.0,
+            reward_collision: -30.0,
+            reward_distance_weight: -800.0,
+            reward_obstacle_weight: -25.0,
+            reward_progress_weight: 1500.0,
+            reward_obstacle_exponent: 35.0,
+            terminate_on_collision: false,
+            ik_damping: 0.01,
+        }
+    }
+}
+
+impl TaskConfig {
+    /// The goal threshold delta in force, m.
+    pub fn delta_m(&self) -> f32 {
+        if self.goal_threshold_m > 0.0 {
+            self.goal_threshold_m
+        } else {
+            self.task.goal_threshold_m()
+        }
+    }
+}
+
+/// `[actor]`: the actor processes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ActorConfig {
+    /// Environments stepped by each actor (one policy call per step for all). Default 4.
+    pub envs_per_actor: u32,
+    /// Env steps per actor of uniform random actions before the policy acts. Default 2500.
+    pub warmup_steps: u64,
+    /// Transitions per published batch (a partial batch is flushed at each episode end).
+    /// Default 64.
+    pub publish_batch_transitions: u32,
+}
+
+impl Default for ActorConfig {
+    fn default() -> Self {
+        Self {
+            envs_per_actor: 4,
+            warmup_steps: 2_500,
+            publish_batch_transitions: 64,
+        }
+    }
+}
+
+/// How the replay server picks items.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SamplerKind {
+    /// Every stored item equally likely.
+    Uniform,
+    /// Proportional to priority^alpha, with importance weights (sum tree).
+    Prioritized,
+}
+
+/// `[replay]`: the replay server.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ReplayConfig {
+    /// Transitions held; the oldest is evicted first. Default 1_000_000 (the paper).
+    pub capacity: u64,
+    /// Transitions stored before any sample is served. Default 5000.
+    pub min_size: u64,
+    /// `uniform` or `prioritized`. Default `uniform`.
+    pub sampler: SamplerKind,
+    /// Priority exponent alpha (prioritized only). Default 0.6.
+    pub priority_exponent: f32,
+    /// Initial importance exponent beta, annealed linearly to 1 (prioritized only). Default 0.4.
+    pub importance_beta_start: f32,
+    /// Learner updates over which beta reaches 1. Default 100_000.
+    pub importance_beta_anneal_updates: u64,
+    /// Sampled transitions per inserted transition the rate limiter holds to; 0 turns it off.
+    /// Default 0 (off: SAC's usual asynchronous form).
+    pub samples_per_insert: f64,
+    /// How far (in sampled transitions) the ratio may drift before one side waits. Default
+    /// 25_600 (100 batches of 256).
+    pub samples_per_insert_error_buffer: f64,
+    /// Seconds between snapshots (also written on SIGTERM); 0 disables periodic ones. Default 300.
+    pub snapshot_interval_secs: u64,
+    /// Also append every received transition to a log, so a SIGKILL loses nothing. Default false.
+    pub append_log: bool,
+}
+
+impl Default for ReplayConfig {
+    fn default() -> Self {
+        Self {
+            capacity: 1_000_000,
+            min_size: 5_000,
+            sampler: SamplerKind::Uniform,
+            priority_exponent: 0.6,
+            importance_beta_start: 0.4,
+            importance_beta_anneal_updates: 100_000,
+            samples_per_insert: 0.0,
+            samples_per_insert_error_buffer: 25_600.0,
+            snapshot_interval_secs: 300,
+            append_log: false,
+        }
+    }
+}
+
+/// The learning algorithm.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum AlgorithmKind {
+    /// Soft Actor-Critic (with the encoder of `[nets]`: mlp = SAC, lstm = LSTM-SAC,
+    /// attn-lstm = AL-SAC).
+    Sac,
+    /// Twin Delayed DDPG.
+    Td3,
+}
+
+/// `[learner]`: the learner and its algorithm (SPEC §4, paper Table 1).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LearnerConfig {
+    /// `sac` or `td3`. Default `sac`.
+    pub algorithm: AlgorithmKind,
+    /// Actor learning rate. Default 5e-4.
+    pub actor_lr: f64,
+    /// Critic learning rate. Default 5e-4.
+    pub critic_lr: f64,
+    /// Entropy temperature learning rate (SAC). Default 5e-4.
+    pub alpha_lr: f64,
+    /// Initial entropy temperature alpha (SAC). Default 1.0.
+    pub initial_alpha: f64,
+    /// Target entropy; 0 means -|A| = -3. Default 0.
+    pub target_entropy: f64,
+    /// Discount gamma. Default 0.99.
+    pub gamma: f64,
+    /// Polyak coefficient tau of the target networks. Default 0.005.
+    pub tau: f64,
+    /// Transitions per update. Default 256.
+    pub batch_size: u32,
+    /// TD3: std of the target policy smoothing noise. Default 0.2.
+    pub td3_policy_noise: f64,
+    /// TD3: clip of the smoothing noise. Default 0.5.
+    pub td3_noise_clip: f64,
+    /// TD3: critic updates per actor update. Default 2.
+    pub td3_policy_delay: u32,
+    /// TD3: std of the actors' Gaussian exploration noise. Default 0.1.
+    pub td3_exploration_noise: f64,
+    /// Publish weights every this many updates. Default 100.
+    pub publish_every_updates: u64,
+    /// Checkpoint every this many updates. Default 10_000.
+    pub checkpoint_every_updates: u64,
+    /// Checkpoint at least every this many seconds. Default 600.
+    pub checkpoint_every_secs: u64,
+    /// Checkpoints kept. Default 3.
+    pub keep_checkpoints: u32,
+    /// Compute threads of the learner. Default 1 (it shares 2 cores with the actors).
+    pub threads: u32,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self {
+            algorithm: AlgorithmKind::Sac,
+            actor_lr: 5e-4,
+            critic_lr: 5e-4,
+            alpha_lr: 5e-4,
+            initial_alpha: 1.0,
+            target_entropy: 0.0,
+            gamma: 0.99,
+            tau: 0.005,
+            batch_size: 256,
+            td3_policy_noise: 0.2,
+            td3_noise_clip: 0.5,
+            td3_policy_delay: 2,
+            td3_exploration_noise: 0.1,
+            publish_every_updates: 100,
+            checkpoint_every_updates: 10_000,
+            checkpoint_every_secs: 600,
+            keep_checkpoints: 3,
+            threads: 1,
+        }
+    }
+}
+
+/// The state encoder in front of the actor and critic heads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum EncoderKind {
+    /// The current state only (plain SAC).
+    Mlp,
+    /// Linear embedding and an LSTM over the last K states (LSTM-SAC).
+    Lstm,
+    /// Entity attention, pooled, then an LSTM over the last K steps (AL-SAC).
+    AttnLstm,
+}
+
+/// `[nets]`: the networks actor and learner share (SPEC §3).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct NetsConfig {
+    /// `mlp`, `lstm` or `attn-lstm`. Default `attn-lstm` (AL-SAC).
+    pub encoder: EncoderKind,
+    /// History length K: states seen by the lstm encoders. Default 4.
+    pub history_len: u32,
+    /// Width of the token / state embedding and the attention. Default 256.
+    pub embed_dim: u32,
+    /// LSTM hidden size. Default 256.
+    pub lstm_hidden: u32,
+    /// Hidden layers of the actor and critic heads. Default [512, 256].
+    pub hidden: Vec<u32>,
+    /// Lower clamp of the policy's log-std. Default -20.
+    pub log_std_min: f32,
+    /// Upper clamp of the policy's log-std. Default 2.
+    pub log_std_max: f32,
+}
+
+impl Default for NetsConfig {
+    fn default() -> Self {
+        Self {
+            encoder: EncoderKind::AttnLstm,
+            history_len: 4,
+            embed_dim: 256,
+            lstm_hidden: 256,
+            hidden: vec![512, 256],
+            log_std_min: -20.0,
+            log_std_max: 2.0,
+        }
+    }
+}
+
+/// `[transport]`: sizes of the iceoryx2 services.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TransportConfig {
+    /// Publisher slots beyond the actors, for restarted actors whose dead predecessor is not
+    /// yet cleaned up. Default 4.
+    pub spare_publishers: u32,
+    /// Batches a transitions subscriber buffers before publishers wait. Default 256.
+    pub transitions_buffer: u32,
+    /// Episode summaries a subscriber buffers. Default 1024.
+    pub episodes_buffer: u32,
+    /// Initial size of a weights message, bytes; it grows as needed. Default 4 MiB.
+    pub weights_initial_bytes: u64,
+    /// Largest batch a sample request may ask for. Default 4096.
+    pub max_batch: u32,
+    /// How long a publisher waits for a subscriber to take a message before it fails, s.
+    /// Default 60.
+    pub send_timeout_secs: u64,
+    /// Seconds between dead-node cleanups in the long-lived processes. Default 1.
+    pub cleanup_interval_secs: u64,
+}
+
+impl Default for TransportConfig {
+    fn default() -> Self {
+        Self {
+            spare_publishers: 4,
+            transitions_buffer: 256,
+            episodes_buffer: 1024,
+            weights_initial_bytes: 4 << 20,
+            max_batch: 4096,
+            send_timeout_secs: 60,
+            cleanup_interval_secs: 1,
+        }
+    }
+}
+
+const EMBEDDED: &str = "<embedded>";
+
+impl RunConfig {
+    /// Reads, parses and validates a config file.
+    pub fn from_toml_file(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_toml_str(&text, path)
+    }
+
+    /// Parses and validates TOML text; `origin` names it in errors.
+    pub fn from_toml_str(text: &str, origin: &Path) -> Result<Self, ConfigError> {
+        let de = toml::Deserializer::new(text);
+        let config: RunConfig = serde_path_to_error::deserialize(de).map_err(|e| {
+            let field = e.path().to_string();
+            ConfigError::Parse {
+                path: origin.to_path_buf(),
+                field,
+                message: e.into_inner().message().trim().to_string(),
+            }
+        })?;
+        config.validate(origin)?;
+        Ok(config)
+    }
+
+    /// The compiled-in defaults, validated (they are the paper's).
+    pub fn embedded() -> Self {
+        Self::default()
+    }
+
+    /// The resolved config as TOML, for the run directory.
+    pub fn to_toml_string(&self) -> Result<String, ConfigError> {
+        Ok(toml::to_string_pretty(self)?)
+    }
+
+    /// Checks every range and cross-field rule; `origin` names the file in errors.
+    pub fn validate(&self, origin: &Path) -> Result<(), ConfigError> {
+        let invalid = |field: &str, reason: String| ConfigError::Invalid {
+            path: origin.to_path_buf(),
+            field: field.to_string(),
+            reason,
+        };
+        let positive = |field: &str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(invalid(
+                    field,
+                    format!("must be a positive number, got {v}"),
+                ))
+            }
+        };
+        let at_least = |field: &str, v: u64, min: u64| {
+            if v >= min {
+                Ok(())
+            } else {
+                Err(invalid(field, format!("must be at least {min}, got {v}")))
+            }
+        };
+
+        let r = &self.run;
+        if !r.name.is_empty() {
+            crate::RunId::new(&r.name).map_err(|e| invalid("run.name", e.to_string()))?;
+        }
+        at_least("run.actors", r.actors as u64, 1)?;
+        at_least("run.episodes", r.episodes, 1)?;
+
+        let e = &self.env;
+        positive("env.goal_threshold_m", e.delta_m() as f64)?;
+        if e.goal_threshold_m < 0.0 {
+            return Err(invalid(
+                "env.goal_threshold_m",
+                "must not be negative (0 = the task's)".into(),
+            ));
+        }
+        at_least("env.episode_steps", e.episode_steps as u64, 1)?;
+        positive("env.physics_dt_secs", e.physics_dt_secs as f64)?;
+        at_least("env.substeps", e.substeps as u64, 1)?;
+        positive("env.action_scale_m", e.action_scale_m as f64)?;
+        positive("env.target_radius_m", e.target_radius_m as f64)?;
+        if !(e.target_speed_m_per_s >= 0.0) {
+            return Err(invalid(
+                "env.target_speed_m_per_s",
+                "must not be negative".into(),
+            ));
+        }
+        if !(e.obstacle_speed_m_per_s >= 0.0) {
+            return Err(invalid(
+                "env.obstacle_speed_m_per_s",
+                "must not be negative".into(),
+            ));
+        }
+        for (i, radius) in e.obstacle_radii_m.iter().enumerate() {
+            positive(&format!("env.obstacle_radii_m[{i}]"), *radius as f64)?;
+        }
+        for axis in 0..3 {
+            if !(e.workspace_min_m[axis] < e.workspace_max_m[axis]) {
+                return Err(invalid(
+                    "env.workspace_max_m",
+                    format!("must exceed workspace_min_m on axis {axis}"),
+                ));
+            }
+            let margin = e.obstacle_radii_m.iter().cloned().fold(0.0, f32::max);
+            if !(e.obstacle_box_max_m[axis] - e.obstacle_box_min_m[axis] > 2.0 * margin) {
+                return Err(invalid(
+                    "env.obstacle_box_max_m",
+                    format!("the box must be wider than the largest obstacle on axis {axis}"),
+                ));
+            }
+        }
+        if !(e.target_x_range_m[0] <= e.target_x_range_m[1]) {
+            return Err(invalid(
+                "env.target_x_range_m",
+                "must be [low, high]".into(),
+            ));
+        }
+        if !(e.target_z_range_m[0] <= e.target_z_range_m[1]) {
+            return Err(invalid(
+                "env.target_z_range_m",
+                "must be [low, high]".into(),
+            ));
+        }
+        positive("env.target_y_limit_m", e.target_y_limit_m as f64)?;
+        if !(e.collision_distance_m >= 0.0) {
+            return Err(invalid(
+                "env.collision_distance_m",
+                "must not be negative".into(),
+            ));
+        }
+        positive("env.ik_damping", e.ik_damping as f64)?;
+        if e.urdf.as_os_str().is_empty() {
+            return Err(invalid("env.urdf", "must name a URDF file".into()));
+        }
+
+        let a = &self.actor;
+        at_least("actor.envs_per_actor", a.envs_per_actor as u64, 1)?;
+        at_least(
+            "actor.publish_batch_transitions",
+            a.publish_batch_transitions as u64,
+            1,
+        )?;
+
+        let rp = &self.replay;
+        at_least("replay.capacity", rp.capacity, 1)?;
+        if rp.min_size > rp.capacity {
+            return Err(invalid(
+                "replay.min_size",
+                format!("{} exceeds replay.capacity {}", rp.min_size, rp.capacity),
+            ));
+        }
+        if !(rp.priority_exponent >= 0.0) {
+            return Err(invalid(
+                "replay.priority_exponent",
+                "must not be negative".into(),
+            ));
+        }
+        if !(0.0..=1.0).contains(&rp.importance_beta_start) {
+            return Err(invalid(
+                "replay.importance_beta_start",
+                "must lie in [0, 1]".into(),
+            ));
+        }
+        if !(rp.samples_per_insert >= 0.0 && rp.samples_per_insert.is_finite()) {
+            return Err(invalid(
+                "replay.samples_per_insert",
+                format!("must be 0 (off) or positive, got {}", rp.samples_per_insert),
+            ));
+        }
+        if rp.samples_per_insert > 0.0 {
+            positive(
+                "replay.samples_per_insert_error_buffer",
+                rp.samples_per_insert_error_buffer,
+            )?;
+        }
+
+        let l = &self.learner;
+        positive("learner.actor_lr", l.actor_lr)?;
+        positive("learner.critic_lr", l.critic_lr)?;
+        positive("learner.alpha_lr", l.alpha_lr)?;
+        positive("learner.initial_alpha", l.initial_alpha)?;
+        if !(l.gamma > 0.0 && l.gamma <= 1.0) {
+            return Err(invalid(
+                "learner.gamma",
+                format!("must lie in (0, 1], got {}", l.gamma),
+            ));
+        }
+        if !(l.tau > 0.0 && l.tau <= 1.0) {
+            return Err(invalid(
+                "learner.tau",
+                format!("must lie in (0, 1], got {}", l.tau),
+            ));
+        }
+        at_least("learner.batch_size", l.batch_size as u64, 1)?;
+        if l.batch_size > self.transport.max_batch {
+            return Err(invalid(
+                "learner.batch_size",
+                format!(
+                    "{} exceeds transport.max_batch {}",
+                    l.batch_size, self.transport.max_batch
+                ),
+            ));
+        }
+        if l.batch_size as u64 > rp.capacity {
+            return Err(invalid(
+                "learner.batch_size",
+                "exceeds replay.capacity".into(),
+            ));
+        }
+        at_least("learner.td3_policy_delay", l.td3_policy_delay as u64, 1)?;
+        at_least("learner.publish_every_updates", l.publish_every_updates, 1)?;
+        at_least(
+            "learner.checkpoint_every_updates",
+            l.checkpoint_every_updates,
+            1,
+        )?;
+        at_least("learner.keep_checkpoints", l.keep_checkpoints as u64, 1)?;
+        at_least("learner.threads", l.threads as u64, 1)?;
+
+        let n = &self.nets;
+        at_least("nets.history_len", n.history_len as u64, 1)?;
+        at_least("nets.embed_dim", n.embed_dim as u64, 1)?;
+        at_least("nets.lstm_hidden", n.lstm_hidden as u64, 1)?;
+        if n.hidden.is_empty() || n.hidden.contains(&0) {
+            return Err(invalid(
+                "nets.hidden",
+                "must list at least one non-zero layer width".into(),
+            ));
+        }
+        if !(n.log_std_min < n.log_std_max) {
+            return Err(invalid(
+                "nets.log_std_max",
+                "must exceed nets.log_std_min".into(),
+            ));
+        }
+
+        let t = &self.transport;
+        at_least(
+            "transport.transitions_buffer",
+            t.transitions_buffer as u64,
+            1,
+        )?;
+        at_least("transport.episodes_buffer", t.episodes_buffer as u64, 1)?;
+        at_least("transport.max_batch", t.max_batch as u64, 1)?;
+        at_least(
+            "transport.weights_initial_bytes",
+            t.weights_initial_bytes,
+            1,
+        )?;
+        at_least("transport.send_timeout_secs", t.send_timeout_secs, 1)?;
+        at_least(
+            "transport.cleanup_interval_secs",
+            t.cleanup_interval_secs,
+            1,
+        )?;
+        Ok(())
+    }
+}
+
+/// The origin name used for the compiled-in config in errors.
+pub fn embedded_origin() -> &'static Path {
+    Path::new(EMBEDDED)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid_and_the_papers() {
+        let c = RunConfig::default();
+        c.validate(embedded_origin()).expect("defaults validate");
+        assert_eq!(c.learner.actor_lr, 5e-4);
+        assert_eq!(c.learner.batch_size, 256);
+        assert_eq!(c.replay.capacity, 1_000_000);
+        assert_eq!(c.env.delta_m(), 0.1);
+    }
+
+    #[test]
+    fn round_trips_through_toml() {
+        let mut c = RunConfig::default();
+        c.run.seed = 42;
+        c.env.task = Task::Env2;
+        let text = c.to_toml_string().expect("serialises");
+        let back = RunConfig::from_toml_str(&text, Path::new("x.toml")).expect("parses");
+        assert_eq!(back, c);
+    }
+
+    #[test]
+    fn nested_wrong_type_names_the_field() {
+        let err =
+            RunConfig::from_toml_str("[learner]\nbatch_size = \"big\"\n", Path::new("a.toml"))
+                .expect_err("must fail");
+        let msg = err.to_string();
+        assert!(
+            msg.contains("a.toml") && msg.contains("learner.batch_size"),
+            "{msg}"
+        );
+    }
+}

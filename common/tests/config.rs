@@ -1,0 +1,84 @@
+//! The run config as a user meets it: the shipped files, and the errors for bad ones.
+
+use std::path::{Path, PathBuf};
+
+use alsac_common::config::{ConfigError, EncoderKind, RunConfig, Task};
+
+fn shipped(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../assets/configs")
+        .join(name)
+}
+
+fn parse(text: &str) -> Result<RunConfig, ConfigError> {
+    RunConfig::from_toml_str(text, Path::new("bad.toml"))
+}
+
+#[test]
+fn env1_toml_is_the_embedded_default() {
+    let c = RunConfig::from_toml_file(&shipped("env1.toml")).expect("env1.toml loads");
+    assert_eq!(c, RunConfig::embedded());
+}
+
+#[test]
+fn env2_toml_is_the_default_with_the_env2_task() {
+    let c = RunConfig::from_toml_file(&shipped("env2.toml")).expect("env2.toml loads");
+    let mut expected = RunConfig::embedded();
+    expected.env.task = Task::Env2;
+    assert_eq!(c, expected);
+    assert_eq!(c.env.delta_m(), 0.05);
+}
+
+#[test]
+fn smoke_toml_loads_and_is_small() {
+    let c = RunConfig::from_toml_file(&shipped("smoke.toml")).expect("smoke.toml loads");
+    assert_eq!(c.nets.encoder, EncoderKind::AttnLstm);
+    assert!(c.nets.embed_dim <= 32 && c.learner.batch_size <= 64);
+}
+
+#[test]
+fn unknown_key_names_the_file_and_field() {
+    let err = parse("[learner]\nlearning_rate = 0.1\n").expect_err("unknown key must fail");
+    let msg = err.to_string();
+    assert!(matches!(err, ConfigError::Parse { .. }), "{msg}");
+    assert!(msg.contains("bad.toml"), "{msg}");
+    assert!(msg.contains("learning_rate"), "{msg}");
+    assert!(msg.contains("learner"), "{msg}");
+}
+
+#[test]
+fn unknown_section_is_refused() {
+    let err = parse("[optimiser]\nlr = 0.1\n").expect_err("unknown section must fail");
+    assert!(err.to_string().contains("optimiser"), "{err}");
+}
+
+#[test]
+fn wrong_type_names_the_field() {
+    let err = parse("[replay]\ncapacity = \"lots\"\n").expect_err("wrong type must fail");
+    let msg = err.to_string();
+    assert!(msg.contains("replay.capacity"), "{msg}");
+}
+
+#[test]
+fn out_of_range_values_name_the_field_and_reason() {
+    for (text, field) in [
+        ("[learner]\nactor_lr = -0.001\n", "learner.actor_lr"),
+        ("[learner]\nbatch_size = 0\n", "learner.batch_size"),
+        ("[learner]\ngamma = 1.5\n", "learner.gamma"),
+        ("[replay]\ncapacity = 100\nmin_size = 1000\n", "replay.min_size"),
+        ("[nets]\nhidden = []\n", "nets.hidden"),
+        ("[run]\nname = \"a/b\"\n", "run.name"),
+        ("[env]\nworkspace_min_m = [0.9, -0.5, 0.05]\n", "env.workspace_max_m"),
+    ] {
+        let err = parse(text).expect_err(text);
+        assert!(matches!(err, ConfigError::Invalid { .. }), "{text}: {err}");
+        let msg = err.to_string();
+        assert!(msg.contains(field) && msg.contains("bad.toml"), "{text}: {msg}");
+    }
+}
+
+#[test]
+fn missing_file_names_the_path() {
+    let err = RunConfig::from_toml_file(Path::new("/nonexistent/alsac.toml")).expect_err("missing");
+    assert!(err.to_string().contains("/nonexistent/alsac.toml"), "{err}");
+}
