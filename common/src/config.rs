@@ -528,6 +528,8 @@ impl RunConfig {
     }
 
     /// Checks every range and cross-field rule; `origin` names the file in errors.
+    // The negated comparisons are deliberate: `!(x >= 0.0)` also refuses NaN.
+    #[allow(clippy::neg_cmp_op_on_partial_ord)]
     pub fn validate(&self, origin: &Path) -> Result<(), ConfigError> {
         let invalid = |field: &str, reason: String| ConfigError::Invalid {
             path: origin.to_path_buf(),

@@ -65,15 +65,24 @@ fn out_of_range_values_name_the_field_and_reason() {
         ("[learner]\nactor_lr = -0.001\n", "learner.actor_lr"),
         ("[learner]\nbatch_size = 0\n", "learner.batch_size"),
         ("[learner]\ngamma = 1.5\n", "learner.gamma"),
-        ("[replay]\ncapacity = 100\nmin_size = 1000\n", "replay.min_size"),
+        (
+            "[replay]\ncapacity = 100\nmin_size = 1000\n",
+            "replay.min_size",
+        ),
         ("[nets]\nhidden = []\n", "nets.hidden"),
         ("[run]\nname = \"a/b\"\n", "run.name"),
-        ("[env]\nworkspace_min_m = [0.9, -0.5, 0.05]\n", "env.workspace_max_m"),
+        (
+            "[env]\nworkspace_min_m = [0.9, -0.5, 0.05]\n",
+            "env.workspace_max_m",
+        ),
     ] {
         let err = parse(text).expect_err(text);
         assert!(matches!(err, ConfigError::Invalid { .. }), "{text}: {err}");
         let msg = err.to_string();
-        assert!(msg.contains(field) && msg.contains("bad.toml"), "{text}: {msg}");
+        assert!(
+            msg.contains(field) && msg.contains("bad.toml"),
+            "{text}: {msg}"
+        );
     }
 }
 

@@ -1,1 +1,22 @@
-//! placeholder
+//! The alsac launcher: the `alsac` command users run, and the measurements it offers.
+#![warn(missing_docs)]
+
+pub mod bench;
+pub mod probe;
+
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use alsac_common::RunId;
+
+/// A run id no other run or test on this machine uses: `<stem>-<pid>-<nanos>-<n>`, cut to fit.
+pub fn unique_run_id(stem: &str) -> RunId {
+    static COUNTER: AtomicU64 = AtomicU64::new(0);
+    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.subsec_nanos())
+        .unwrap_or(0);
+    let mut id = format!("{stem}-{}-{nanos:x}-{n}", std::process::id());
+    id.truncate(40);
+    RunId::new(&id).unwrap_or_else(|_| RunId::new("alsac").expect("literal id is valid"))
+}

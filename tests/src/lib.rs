@@ -1,1 +1,143 @@
-//! placeholder
+//! Helpers for the end-to-end tests: the real binaries, child processes that never outlive a
+//! test, and unique run ids.
+
+use std::io::{BufRead, BufReader};
+use std::path::PathBuf;
+use std::process::{Child, ChildStdout, Command, Stdio};
+use std::sync::mpsc::{self, Receiver};
+use std::sync::OnceLock;
+use std::time::Duration;
+
+use anyhow::{anyhow, bail, Context, Result};
+
+/// The path of a workspace binary, built first if it is not there yet.
+pub fn binary(package: &str, name: &str) -> Result<PathBuf> {
+    static BUILT: OnceLock<std::sync::Mutex<Vec<String>>> = OnceLock::new();
+    let exe = std::env::current_exe()?;
+    // target/<profile>/deps/<test binary>
+    let profile_dir = exe
+        .parent()
+        .and_then(|p| p.parent())
+        .context("locating the target directory")?
+        .to_path_buf();
+    let path = profile_dir.join(name);
+    let built = BUILT.get_or_init(Default::default);
+    let mut built = built.lock().map_err(|_| anyhow!("poisoned"))?;
+    if !built.iter().any(|b| b == name) {
+        let manifest = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../Cargo.toml");
+        let mut cargo = Command::new(option_env!("CARGO").unwrap_or("cargo"));
+        cargo
+            .args([
+                "build",
+                "--quiet",
+                "-p",
+                package,
+                "--bin",
+                name,
+                "--manifest-path",
+            ])
+            .arg(&manifest);
+        if profile_dir.ends_with("release") {
+            cargo.arg("--release");
+        }
+        let status = cargo.status().context("running cargo build")?;
+        if !status.success() {
+            bail!("cargo build of {name} failed");
+        }
+        built.push(name.to_string());
+    }
+    Ok(path)
+}
+
+/// The `alsac` binary.
+pub fn alsac() -> Result<PathBuf> {
+    binary("alsac-launch", "alsac")
+}
+
+/// A run id of its own for one test.
+pub fn run_id(stem: &str) -> alsac_common::RunId {
+    alsac_launch::unique_run_id(stem)
+}
+
+/// A child process that is killed (SIGKILL) and reaped when dropped, with its stdout read
+/// line by line on a thread so a test can wait for a line with a timeout.
+pub struct Proc {
+    child: Child,
+    lines: Receiver<String>,
+}
+
+impl Proc {
+    /// Starts `cmd` with stdout captured.
+    pub fn spawn(mut cmd: Command) -> Result<Self> {
+        let mut child = cmd
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .context("spawning a child")?;
+        let stdout: ChildStdout = child.stdout.take().context("child stdout")?;
+        let (tx, lines) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines() {
+                let Ok(line) = line else { break };
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        Ok(Self { child, lines })
+    }
+
+    /// The next stdout line, or an error after `timeout`.
+    pub fn line(&self, timeout: Duration) -> Result<String> {
+        self.lines
+            .recv_timeout(timeout)
+            .map_err(|e| anyhow!("no line from the child within {timeout:?}: {e}"))
+    }
+
+    /// The next stdout line parsed as JSON.
+    pub fn json(&self, timeout: Duration) -> Result<serde_json::Value> {
+        let line = self.line(timeout)?;
+        serde_json::from_str(&line).with_context(|| format!("child printed {line:?}"))
+    }
+
+    /// Waits for the child to exit (up to `timeout`) and returns its exit code.
+    pub fn wait(&mut self, timeout: Duration) -> Result<Option<i32>> {
+        let start = std::time::Instant::now();
+        loop {
+            if let Some(status) = self.child.try_wait()? {
+                return Ok(status.code());
+            }
+            if start.elapsed() > timeout {
+                bail!("child did not exit within {timeout:?}");
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    /// SIGKILLs the child and reaps it (liveness in iceoryx2 is decided by file locks, which a
+    /// zombie still holds until reaped).
+    pub fn kill(&mut self) -> Result<()> {
+        self.child.kill().ok();
+        self.child.wait()?;
+        Ok(())
+    }
+
+    /// The child's pid.
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// `alsac transport-probe <args>` as a command.
+pub fn probe(args: &[&str]) -> Result<Command> {
+    let mut cmd = Command::new(alsac()?);
+    cmd.arg("transport-probe").args(args);
+    Ok(cmd)
+}

@@ -1054,18 +1054,21 @@ impl SampleClient {
                 std::thread::sleep(Duration::from_millis(1));
                 continue;
             }
+            let mut spins = 0u32;
             loop {
                 if let Some(response) = pending.try_receive()? {
                     return Ok(response);
                 }
-                if !pending.inner.is_connected() {
-                    break; // the server went away; ask again
-                }
-                if start.elapsed() > timeout {
-                    return Err(timed_out(&self.service));
+                spins = spins.wrapping_add(1);
+                if spins.is_multiple_of(1024) {
+                    if self.servers() == 0 {
+                        break; // the server went away; ask its successor
+                    }
+                    if start.elapsed() > timeout {
+                        return Err(timed_out(&self.service));
+                    }
                 }
                 std::hint::spin_loop();
-                std::thread::yield_now();
             }
         }
     }

@@ -1,0 +1,107 @@
+//! `alsac`: the one command users run.
+
+use std::path::PathBuf;
+
+use alsac_common::config::{embedded_origin, RunConfig};
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "alsac",
+    version,
+    about = "Distributed AL-SAC training of a Panda arm"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Train with the embedded default config, or the one given.
+    Train {
+        /// Config file (TOML); default: the embedded paper defaults.
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+    /// Inspect configs.
+    Config {
+        #[command(subcommand)]
+        command: ConfigCommand,
+    },
+    /// Measure parts of the system on this machine.
+    Bench {
+        #[command(subcommand)]
+        command: BenchCommand,
+    },
+    /// A transport peer role (used by the tests and `alsac bench transport`).
+    #[command(hide = true)]
+    TransportProbe {
+        #[command(subcommand)]
+        role: alsac_launch::probe::ProbeRole,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum ConfigCommand {
+    /// Validate a config and print it fully resolved.
+    Show {
+        /// Config file (TOML); default: the embedded paper defaults.
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum BenchCommand {
+    /// Transport throughput and sample round trip between two processes.
+    Transport {
+        /// Repeats per measurement (the median is reported).
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+        /// Also write the results as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+}
+
+fn load(config: Option<&PathBuf>) -> Result<RunConfig> {
+    match config {
+        Some(path) => Ok(RunConfig::from_toml_file(path)?),
+        None => {
+            let c = RunConfig::embedded();
+            c.validate(embedded_origin())?;
+            Ok(c)
+        }
+    }
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Train { config } => {
+            let config = load(config.as_ref())?;
+            bail!(
+                "config valid ({} actors, encoder {:?}), but the actor, replay and learner \
+                 processes are not part of this build yet: `alsac train` cannot start a run",
+                config.run.actors,
+                config.nets.encoder
+            )
+        }
+        Command::Config {
+            command: ConfigCommand::Show { config },
+        } => {
+            print!("{}", load(config.as_ref())?.to_toml_string()?);
+            Ok(())
+        }
+        Command::Bench {
+            command: BenchCommand::Transport { repeats, json },
+        } => {
+            let exe = std::env::current_exe().context("locating the alsac binary")?;
+            let result = alsac_launch::bench::transport(&exe, repeats.max(1))?;
+            alsac_launch::bench::report_transport(&result, json.as_ref())
+        }
+        Command::TransportProbe { role } => alsac_launch::probe::run(role),
+    }
+}

@@ -1,0 +1,3 @@
+//! End-to-end scenarios against the real binaries, one module per area.
+
+mod transport;
