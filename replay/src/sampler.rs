@@ -1,0 +1,241 @@
+//! How items are picked: uniformly, or in proportion to priority^alpha (a sum tree), with
+//! the importance weights of prioritized replay (Schaul et al. 2016, eq. 1 and section 3.4).
+
+/// A small, fast, seedable generator (xoshiro256++); its state is part of the snapshot.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Rng {
+    s: [u64; 4],
+}
+
+impl Rng {
+    /// Seeds the state with SplitMix64, as the xoshiro authors recommend.
+    pub fn new(seed: u64) -> Self {
+        let mut x = seed;
+        let mut next = || {
+            x = x.wrapping_add(0x9e37_79b9_7f4a_7c15);
+            let mut z = x;
+            z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+            z ^ (z >> 31)
+        };
+        Self {
+            s: [next(), next(), next(), next()],
+        }
+    }
+
+    /// The raw state, for snapshots.
+    pub fn state(&self) -> [u64; 4] {
+        self.s
+    }
+
+    /// A generator with exactly this state.
+    pub fn from_state(s: [u64; 4]) -> Self {
+        Self { s }
+    }
+
+    /// The next 64 random bits.
+    pub fn next_u64(&mut self) -> u64 {
+        let s = &mut self.s;
+        let result = s[0].wrapping_add(s[3]).rotate_left(23).wrapping_add(s[0]);
+        let t = s[1] << 17;
+        s[2] ^= s[0];
+        s[3] ^= s[1];
+        s[1] ^= s[2];
+        s[0] ^= s[3];
+        s[2] ^= t;
+        s[3] = s[3].rotate_left(45);
+        result
+    }
+
+    /// Uniform in [0, 1).
+    pub fn next_f64(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+    }
+
+    /// Uniform in `0..n` (n > 0), without modulo bias worth measuring (Lemire's method).
+    pub fn below(&mut self, n: u64) -> u64 {
+        ((self.next_u64() as u128 * n as u128) >> 64) as u64
+    }
+}
+
+/// Priorities of every slot in a sum tree and a min tree over `capacity` leaves.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PriorityTree {
+    leaves: usize,
+    alpha: f64,
+    /// Largest raw priority seen; new items get it.
+    max_priority: f64,
+    sum: Vec<f64>,
+    min: Vec<f64>,
+}
+
+/// Priorities below this are raised to it, so every item keeps a chance.
+pub const MIN_PRIORITY: f64 = 1e-6;
+
+impl PriorityTree {
+    /// A tree for `capacity` slots with exponent `alpha`.
+    pub fn new(capacity: usize, alpha: f64) -> Self {
+        let leaves = capacity.next_power_of_two().max(1);
+        Self {
+            leaves,
+            alpha,
+            max_priority: 1.0,
+            sum: vec![0.0; 2 * leaves],
+            min: vec![f64::INFINITY; 2 * leaves],
+        }
+    }
+
+    /// Sum of priority^alpha over all slots.
+    pub fn total(&self) -> f64 {
+        self.sum[1]
+    }
+
+    /// Smallest priority^alpha over the filled slots.
+    pub fn min(&self) -> f64 {
+        self.min[1]
+    }
+
+    /// priority^alpha of a slot.
+    pub fn get(&self, slot: usize) -> f64 {
+        self.sum[self.leaves + slot]
+    }
+
+    /// The largest raw priority seen.
+    pub fn max_priority(&self) -> f64 {
+        self.max_priority
+    }
+
+    /// The exponent alpha.
+    pub fn alpha(&self) -> f64 {
+        self.alpha
+    }
+
+    fn set_scaled(&mut self, slot: usize, value: f64) {
+        let mut i = self.leaves + slot;
+        self.sum[i] = value;
+        self.min[i] = value;
+        while i > 1 {
+            i /= 2;
+            self.sum[i] = self.sum[2 * i] + self.sum[2 * i + 1];
+            self.min[i] = self.min[2 * i].min(self.min[2 * i + 1]);
+        }
+    }
+
+    /// Gives a newly written slot the largest priority seen, so it is sampled soon.
+    pub fn on_insert(&mut self, slot: usize) {
+        self.set_scaled(slot, self.max_priority.powf(self.alpha));
+    }
+
+    /// Sets a slot's raw priority (non-finite or tiny values are raised to [`MIN_PRIORITY`]).
+    pub fn update(&mut self, slot: usize, priority: f64) {
+        let p = if priority.is_finite() {
+            priority.max(MIN_PRIORITY)
+        } else {
+            MIN_PRIORITY
+        };
+        self.max_priority = self.max_priority.max(p);
+        self.set_scaled(slot, p.powf(self.alpha));
+    }
+
+    /// The slot whose cumulative interval holds `mass` (0 <= mass < total).
+    pub fn find(&self, mut mass: f64) -> usize {
+        let mut i = 1;
+        while i < self.leaves {
+            let left = self.sum[2 * i];
+            if mass < left {
+                i *= 2;
+            } else {
+                mass -= left;
+                i = 2 * i + 1;
+            }
+        }
+        i - self.leaves
+    }
+
+    /// Draws `slots.len()` slots, one from each of as many equal strata of the total mass, and
+    /// writes their importance weights `(N P(i))^-beta / max_j (N P(j))^-beta`.
+    pub fn sample(
+        &self,
+        rng: &mut Rng,
+        n_items: usize,
+        beta: f64,
+        slots: &mut [usize],
+        weights: &mut [f32],
+    ) {
+        let total = self.total();
+        let b = slots.len();
+        let segment = total / b as f64;
+        let n = n_items as f64;
+        let max_weight = (n * self.min() / total).powf(-beta);
+        for i in 0..b {
+            let mass = ((i as f64 + rng.next_f64()) * segment).min(total * (1.0 - 1e-12));
+            let mut slot = self.find(mass);
+            // Float rounding can land on an empty leaf at the far end; step back to a filled one.
+            while self.get(slot) == 0.0 && slot > 0 {
+                slot -= 1;
+            }
+            slots[i] = slot;
+            let p = self.get(slot) / total;
+            weights[i] = ((n * p).powf(-beta) / max_weight) as f32;
+        }
+    }
+
+    /// The scaled leaves and max priority, for snapshots.
+    pub(crate) fn leaves_scaled(&self, len: usize) -> (&[f64], f64) {
+        (&self.sum[self.leaves..self.leaves + len], self.max_priority)
+    }
+
+    /// Rebuilds a tree from snapshot leaves.
+    pub(crate) fn from_leaves(
+        capacity: usize,
+        alpha: f64,
+        max_priority: f64,
+        scaled: &[f64],
+    ) -> Self {
+        let mut t = Self::new(capacity, alpha);
+        t.max_priority = max_priority;
+        for (slot, v) in scaled.iter().enumerate() {
+            t.sum[t.leaves + slot] = *v;
+            t.min[t.leaves + slot] = if *v > 0.0 { *v } else { f64::INFINITY };
+        }
+        for i in (1..t.leaves).rev() {
+            t.sum[i] = t.sum[2 * i] + t.sum[2 * i + 1];
+            t.min[i] = t.min[2 * i].min(t.min[2 * i + 1]);
+        }
+        t
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rng_is_deterministic_and_roughly_uniform() {
+        let mut a = Rng::new(7);
+        let mut b = Rng::new(7);
+        assert_eq!(a.next_u64(), b.next_u64());
+        let mut counts = [0u32; 10];
+        for _ in 0..100_000 {
+            counts[a.below(10) as usize] += 1;
+        }
+        for c in counts {
+            assert!((9_500..10_500).contains(&c), "{counts:?}");
+        }
+    }
+
+    #[test]
+    fn tree_sums_and_finds() {
+        let mut t = PriorityTree::new(5, 1.0);
+        for (slot, p) in [1.0, 2.0, 3.0, 4.0, 0.5].iter().enumerate() {
+            t.update(slot, *p);
+        }
+        assert_eq!(t.total(), 10.5);
+        assert_eq!(t.min(), 0.5);
+        assert_eq!(t.find(0.0), 0);
+        assert_eq!(t.find(0.99), 0);
+        assert_eq!(t.find(1.0), 1);
+        assert_eq!(t.find(5.99), 2);
+        assert_eq!(t.find(10.2), 4);
+    }
+}
