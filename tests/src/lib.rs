@@ -11,6 +11,8 @@ use std::time::Duration;
 use anyhow::{anyhow, bail, Context, Result};
 
 /// The path of a workspace binary, built first if it is not there yet.
+///
+/// Run the tests with `cargo test --workspace` so that the binaries are rebuilt first.
 pub fn binary(package: &str, name: &str) -> Result<PathBuf> {
     static BUILT: OnceLock<std::sync::Mutex<Vec<String>>> = OnceLock::new();
     let exe = std::env::current_exe()?;
@@ -21,6 +23,13 @@ pub fn binary(package: &str, name: &str) -> Result<PathBuf> {
         .context("locating the target directory")?
         .to_path_buf();
     let path = profile_dir.join(name);
+    // `cargo test --workspace` (the README's test command) builds every binary of the
+    // workspace before any test runs, so the binary is normally there and fresh. Build it only
+    // when it is missing (a filtered run such as `cargo test -p alsac-tests` on a clean tree):
+    // a nested build resolves features for one package and would rebuild the dependencies.
+    if path.exists() {
+        return Ok(path);
+    }
     let built = BUILT.get_or_init(Default::default);
     let mut built = built.lock().map_err(|_| anyhow!("poisoned"))?;
     if !built.iter().any(|b| b == name) {
