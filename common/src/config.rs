@@ -663,10 +663,17 @@ impl RunConfig {
             ));
         }
         if rp.samples_per_insert > 0.0 {
-            positive(
-                "replay.samples_per_insert_error_buffer",
-                rp.samples_per_insert_error_buffer,
-            )?;
+            let needed = rp.samples_per_insert.max(self.learner.batch_size as f64);
+            if !(rp.samples_per_insert_error_buffer >= needed) {
+                return Err(invalid(
+                    "replay.samples_per_insert_error_buffer",
+                    format!(
+                        "must be at least max(samples_per_insert, learner.batch_size) = {needed}, \
+                         got {}: a smaller buffer deadlocks the rate limiter",
+                        rp.samples_per_insert_error_buffer
+                    ),
+                ));
+            }
         }
 
         let l = &self.learner;

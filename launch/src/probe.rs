@@ -173,6 +173,7 @@ fn publish(run: &str, sender: u32, count: u64, batch: usize) -> Result<()> {
         i += n;
     }
     let seconds = start.elapsed().as_secs_f64();
+    publisher.close(Duration::from_millis(300))?;
     println!(
         "{}",
         serde_json::json!({"sent": count, "seconds": seconds, "batch": batch})

@@ -82,8 +82,9 @@ pub struct ReplayTable {
 }
 
 impl ReplayTable {
-    /// An empty table as the config says; `max_batch` bounds sample requests.
-    pub fn new(config: &ReplayConfig, max_batch: usize, seed: u64) -> Result<Self, ReplayError> {
+    /// An empty table as the config says; `batch_size` is the learner's batch, which the rate
+    /// limiter's error buffer must be able to hold.
+    pub fn new(config: &ReplayConfig, batch_size: usize, seed: u64) -> Result<Self, ReplayError> {
         let capacity = config.capacity as usize;
         Ok(Self {
             table: Table::new(capacity),
@@ -97,7 +98,7 @@ impl ReplayTable {
                 config.samples_per_insert,
                 config.min_size,
                 config.samples_per_insert_error_buffer,
-                max_batch,
+                batch_size,
             )?,
             rng: Rng::new(seed ^ 0x5245_504c_4159),
             rejected_non_finite: 0,

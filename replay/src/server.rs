@@ -56,7 +56,11 @@ pub fn run(settings: ReplaySettings, shutdown: Shutdown) -> Result<ReplayReport,
     let config = &settings.config;
     let max_batch = config.transport.max_batch as usize;
     let history = config.nets.history_len as usize;
-    let template = ReplayTable::new(&config.replay, max_batch, config.run.seed)?;
+    let template = ReplayTable::new(
+        &config.replay,
+        config.learner.batch_size as usize,
+        config.run.seed,
+    )?;
     eprintln!(
         "replay: capacity {} transitions, {:.1} MiB of columns",
         template.table.capacity(),

@@ -89,6 +89,14 @@ pub fn write(dir: &Path, replay: &ReplayTable) -> Result<PathBuf, ReplayError> {
     File::open(dir)
         .and_then(|d| d.sync_all())
         .map_err(io(dir))?;
+    // A writer killed mid-write leaves its temporary file behind; it was never a snapshot.
+    if let Ok(entries) = std::fs::read_dir(dir) {
+        for stale in entries.filter_map(|e| e.ok().map(|e| e.path())) {
+            if stale.extension().is_some_and(|e| e == "tmp") && stale != tmp_path {
+                let _ = std::fs::remove_file(&stale);
+            }
+        }
+    }
     for old in list(dir).into_iter().skip(KEEP) {
         std::fs::remove_file(&old).map_err(io(&old))?;
     }

@@ -10,11 +10,14 @@ use std::time::Duration;
 
 use anyhow::{anyhow, bail, Context, Result};
 
-/// The path of a workspace binary, built first if it is not there yet.
+/// The path of a workspace binary, with every workspace binary rebuilt first if stale.
 ///
-/// Run the tests with `cargo test --workspace` so that the binaries are rebuilt first.
-pub fn binary(package: &str, name: &str) -> Result<PathBuf> {
-    static BUILT: OnceLock<std::sync::Mutex<Vec<String>>> = OnceLock::new();
+/// One `cargo build --workspace --bins --tests` per test process: with `--tests` it resolves
+/// features exactly as `cargo test --workspace` does, so after that command it only checks
+/// freshness (a fraction of a second), and a filtered run (`cargo test -p alsac-tests`) never
+/// uses a stale binary of another package.
+pub fn binary(_package: &str, name: &str) -> Result<PathBuf> {
+    static BUILT: OnceLock<std::result::Result<(), String>> = OnceLock::new();
     let exe = std::env::current_exe()?;
     // target/<profile>/deps/<test binary>
     let profile_dir = exe
@@ -22,38 +25,35 @@ pub fn binary(package: &str, name: &str) -> Result<PathBuf> {
         .and_then(|p| p.parent())
         .context("locating the target directory")?
         .to_path_buf();
+    let release = profile_dir.ends_with("release");
+    BUILT
+        .get_or_init(|| {
+            let manifest = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../Cargo.toml");
+            let mut cargo = Command::new(option_env!("CARGO").unwrap_or("cargo"));
+            cargo
+                .args([
+                    "build",
+                    "--quiet",
+                    "--workspace",
+                    "--bins",
+                    "--tests",
+                    "--manifest-path",
+                ])
+                .arg(&manifest);
+            if release {
+                cargo.arg("--release");
+            }
+            match cargo.status() {
+                Ok(s) if s.success() => Ok(()),
+                Ok(s) => Err(format!("cargo build of the workspace binaries failed: {s}")),
+                Err(e) => Err(format!("running cargo build: {e}")),
+            }
+        })
+        .clone()
+        .map_err(|e| anyhow!(e))?;
     let path = profile_dir.join(name);
-    // `cargo test --workspace` (the README's test command) builds every binary of the
-    // workspace before any test runs, so the binary is normally there and fresh. Build it only
-    // when it is missing (a filtered run such as `cargo test -p alsac-tests` on a clean tree):
-    // a nested build resolves features for one package and would rebuild the dependencies.
-    if path.exists() {
-        return Ok(path);
-    }
-    let built = BUILT.get_or_init(Default::default);
-    let mut built = built.lock().map_err(|_| anyhow!("poisoned"))?;
-    if !built.iter().any(|b| b == name) {
-        let manifest = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../Cargo.toml");
-        let mut cargo = Command::new(option_env!("CARGO").unwrap_or("cargo"));
-        cargo
-            .args([
-                "build",
-                "--quiet",
-                "-p",
-                package,
-                "--bin",
-                name,
-                "--manifest-path",
-            ])
-            .arg(&manifest);
-        if profile_dir.ends_with("release") {
-            cargo.arg("--release");
-        }
-        let status = cargo.status().context("running cargo build")?;
-        if !status.success() {
-            bail!("cargo build of {name} failed");
-        }
-        built.push(name.to_string());
+    if !path.exists() {
+        bail!("{} is missing after the build", path.display());
     }
     Ok(path)
 }

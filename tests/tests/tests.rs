@@ -1,3 +1,4 @@
 //! End-to-end scenarios against the real binaries, one module per area.
 
+mod replay;
 mod transport;

@@ -581,6 +581,24 @@ impl<P: Debug + IceoryxSend + ?Sized + 'static, H: WireHeader> Outlet<P, H> {
             .map_err(|e| service_err(&self.service, "updating connections", e))
     }
 
+    /// Closes the publisher after keeping it open for `linger`, so that a subscriber that has
+    /// not yet connected to it can still do so and take what was sent.
+    ///
+    /// iceoryx2 0.10 keeps a departed publisher's undelivered samples only for subscribers that
+    /// had connected to it; it offers the publisher no way to see whether they have (the
+    /// zero-copy connection's `is_connected` is internal). Subscribers here connect within one
+    /// poll (well under a millisecond), so a linger of a few hundred milliseconds covers a
+    /// process that exits right after a burst. A SIGKILLed publisher loses what no subscriber
+    /// had connected for.
+    pub fn close(self, linger: Duration) -> Result<(), TransportError> {
+        let start = Instant::now();
+        while start.elapsed() < linger {
+            self.update_connections()?;
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        Ok(())
+    }
+
     /// The next header for this sender.
     fn stamp(&mut self, policy: PolicyVersion) -> Header {
         let h = Header::new(self.kind, self.sender, self.seq, policy);
@@ -661,6 +679,13 @@ impl<T: Debug + ZeroCopySend + Copy + 'static, H: WireHeader> SlicePublisher<T, 
                 .send()
                 .map_err(|e| service_err(&service, "sending", e))
         })
+    }
+}
+
+impl<T: Debug + ZeroCopySend + Copy + 'static, H: WireHeader> SlicePublisher<T, H> {
+    /// See [`Outlet::close`].
+    pub fn close(self, linger: Duration) -> Result<(), TransportError> {
+        self.0.close(linger)
     }
 }
 
