@@ -17,6 +17,8 @@
 //! | [`ReplayStats`] | `replay_stats` | one value, latest wins |
 //! | [`LearnerStats`] | `learner_stats` | one value, latest wins |
 
+use bytemuck::{Pod, Zeroable};
+
 use crate::transport::ZeroCopySend;
 
 /// "ALSA" in ASCII: the first four bytes of every alsac header.
@@ -88,25 +90,33 @@ pub enum WireError {
 
 /// Identifies a running actor process (0-based, stable across restarts).
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Default, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Default, ZeroCopySend, Pod, Zeroable,
+)]
 #[type_name("alsac::ActorId")]
 pub struct ActorId(pub u32);
 
 /// Identifies one environment inside an actor's vector of environments.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Default, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Default, ZeroCopySend, Pod, Zeroable,
+)]
 #[type_name("alsac::EnvId")]
 pub struct EnvId(pub u32);
 
 /// Counts the episodes of one environment of one actor, from 0.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Default, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Default, ZeroCopySend, Pod, Zeroable,
+)]
 #[type_name("alsac::EpisodeId")]
 pub struct EpisodeId(pub u64);
 
 /// The learner's update count at which a set of weights was produced; 0 = untrained/random.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Default, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Default, ZeroCopySend, Pod, Zeroable,
+)]
 #[type_name("alsac::PolicyVersion")]
 pub struct PolicyVersion(pub u64);
 
@@ -243,7 +253,7 @@ impl WireHeader for Header {
 
 /// One environment step `(s, a, r, s')`, as an actor saw it.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("alsac::Transition")]
 pub struct Transition {
     /// Observation before the action.

@@ -13,6 +13,9 @@ use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
 use crate::probe::{self, SubscribeReport};
+use alsac_common::config::{ReplayConfig, SamplerKind};
+use alsac_common::wire::{BatchLayout, EnvId, EpisodeId, SampledBatchMut, ACTION_DIM, OBS_DIM};
+use alsac_replay::ReplayTable;
 
 /// Throughput of one message shape.
 #[derive(Debug, Clone, Serialize)]
@@ -207,6 +210,111 @@ pub fn report_transport(result: &TransportBench, json: Option<&PathBuf>) -> Resu
     println!(
         "sample request, batch {} K={} ({} bytes): median {:.1} us, p99 {:.1} us",
         r.batch, r.history, r.response_bytes, r.median_us, r.p99_us
+    );
+    if let Some(path) = json {
+        std::fs::write(path, serde_json::to_string_pretty(result)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// Sampled transitions per second by sampler.
+#[derive(Debug, Clone, Serialize)]
+pub struct SampledRates {
+    /// Uniform sampling.
+    pub uniform: f64,
+    /// Prioritized sampling (sum tree).
+    pub prioritized: f64,
+}
+
+/// What `alsac bench replay` measures.
+#[derive(Debug, Clone, Serialize)]
+pub struct ReplayBench {
+    /// Transitions inserted per second into a table of the default capacity (10^6).
+    pub inserted_transitions_per_sec: f64,
+    /// Transitions per second sampled in batches of 256 with K = 4, from a full table.
+    pub sampled_transitions_per_sec: SampledRates,
+}
+
+fn bench_transition(i: u64) -> Transition {
+    let mut t = Transition {
+        actor: ActorId((i % 4) as u32),
+        env: EnvId(0),
+        episode: EpisodeId(i / 400),
+        step: ((i / 4) % 100) as u32,
+        ..Transition::default()
+    };
+    t.obs[0] = i as f32;
+    t.next_obs[0] = i as f32 + 1.0;
+    t
+}
+
+/// Inserts the default capacity, then samples for `seconds` with each sampler (one core).
+pub fn replay(seconds: f64) -> Result<ReplayBench> {
+    let capacity = ReplayConfig::default().capacity;
+    let mut inserted = 0.0;
+    let mut rates = [0.0; 2];
+    for (i, sampler) in [SamplerKind::Uniform, SamplerKind::Prioritized]
+        .into_iter()
+        .enumerate()
+    {
+        let config = ReplayConfig {
+            sampler,
+            min_size: 1,
+            ..ReplayConfig::default()
+        };
+        let mut replay = ReplayTable::new(&config, 256, 1)?;
+        let batch: Vec<Transition> = (0..capacity).map(bench_transition).collect();
+        let start = Instant::now();
+        for t in &batch {
+            replay.insert(t);
+        }
+        if sampler == SamplerKind::Uniform {
+            inserted = capacity as f64 / start.elapsed().as_secs_f64();
+        }
+        drop(batch);
+        let layout = BatchLayout {
+            batch_size: 256,
+            history_len: 4,
+            obs_dim: OBS_DIM,
+            action_dim: ACTION_DIM,
+        };
+        let mut storage = vec![0u64; layout.byte_len().div_ceil(8)];
+        let start = Instant::now();
+        let mut sampled = 0u64;
+        while start.elapsed().as_secs_f64() < seconds {
+            for _ in 0..16 {
+                let bytes = &mut bytemuck::cast_slice_mut(&mut storage)[..layout.byte_len()];
+                let cols = SampledBatchMut::parse(layout, bytes)?;
+                replay.sample_into(cols, 0.4);
+                sampled += 256;
+            }
+        }
+        rates[i] = sampled as f64 / start.elapsed().as_secs_f64();
+    }
+    Ok(ReplayBench {
+        inserted_transitions_per_sec: inserted,
+        sampled_transitions_per_sec: SampledRates {
+            uniform: rates[0],
+            prioritized: rates[1],
+        },
+    })
+}
+
+/// Prints the replay benchmark, and writes JSON to `json` if given.
+pub fn report_replay(result: &ReplayBench, json: Option<&PathBuf>) -> Result<()> {
+    println!("replay table, one core, capacity 10^6, batches of 256 with K = 4");
+    println!(
+        "inserted transitions/s:            {:>12.0}",
+        result.inserted_transitions_per_sec
+    );
+    println!(
+        "sampled transitions/s, uniform:     {:>12.0}",
+        result.sampled_transitions_per_sec.uniform
+    );
+    println!(
+        "sampled transitions/s, prioritized: {:>12.0}",
+        result.sampled_transitions_per_sec.prioritized
     );
     if let Some(path) = json {
         std::fs::write(path, serde_json::to_string_pretty(result)?)

@@ -55,6 +55,15 @@ enum ConfigCommand {
 
 #[derive(Debug, Subcommand)]
 enum BenchCommand {
+    /// Replay table insert and sample rates (one core).
+    Replay {
+        /// Seconds of sampling per sampler.
+        #[arg(long, default_value_t = 2.0)]
+        seconds: f64,
+        /// Also write the results as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Transport throughput and sample round trip between two processes.
     Transport {
         /// Repeats per measurement (the median is reported).
@@ -101,6 +110,12 @@ fn main() -> Result<()> {
             let exe = std::env::current_exe().context("locating the alsac binary")?;
             let result = alsac_launch::bench::transport(&exe, repeats.max(1))?;
             alsac_launch::bench::report_transport(&result, json.as_ref())
+        }
+        Command::Bench {
+            command: BenchCommand::Replay { seconds, json },
+        } => {
+            let result = alsac_launch::bench::replay(seconds)?;
+            alsac_launch::bench::report_replay(&result, json.as_ref())
         }
         Command::TransportProbe { role } => alsac_launch::probe::run(role),
     }

@@ -65,6 +65,8 @@ pub struct PriorityTree {
     alpha: f64,
     /// Largest raw priority seen; new items get it.
     max_priority: f64,
+    /// `max_priority^alpha`, kept so an insert costs no `powf`.
+    max_scaled: f64,
     sum: Vec<f64>,
     min: Vec<f64>,
 }
@@ -80,6 +82,7 @@ impl PriorityTree {
             leaves,
             alpha,
             max_priority: 1.0,
+            max_scaled: 1.0,
             sum: vec![0.0; 2 * leaves],
             min: vec![f64::INFINITY; 2 * leaves],
         }
@@ -123,7 +126,7 @@ impl PriorityTree {
 
     /// Gives a newly written slot the largest priority seen, so it is sampled soon.
     pub fn on_insert(&mut self, slot: usize) {
-        self.set_scaled(slot, self.max_priority.powf(self.alpha));
+        self.set_scaled(slot, self.max_scaled);
     }
 
     /// Sets a slot's raw priority (non-finite or tiny values are raised to [`MIN_PRIORITY`]).
@@ -133,8 +136,12 @@ impl PriorityTree {
         } else {
             MIN_PRIORITY
         };
-        self.max_priority = self.max_priority.max(p);
-        self.set_scaled(slot, p.powf(self.alpha));
+        let scaled = p.powf(self.alpha);
+        if p > self.max_priority {
+            self.max_priority = p;
+            self.max_scaled = scaled;
+        }
+        self.set_scaled(slot, scaled);
     }
 
     /// The slot whose cumulative interval holds `mass` (0 <= mass < total).
@@ -154,6 +161,10 @@ impl PriorityTree {
 
     /// Draws `slots.len()` slots, one from each of as many equal strata of the total mass, and
     /// writes their importance weights `(N P(i))^-beta / max_j (N P(j))^-beta`.
+    ///
+    /// All items descend the tree together, one level at a time: the loads of different items
+    /// are independent, so their cache misses overlap instead of queueing one item after another
+    /// (a 2^20-leaf tree does not fit in cache).
     pub fn sample(
         &self,
         rng: &mut Rng,
@@ -162,21 +173,41 @@ impl PriorityTree {
         slots: &mut [usize],
         weights: &mut [f32],
     ) {
+        const CHUNK: usize = 64;
         let total = self.total();
         let b = slots.len();
         let segment = total / b as f64;
         let n = n_items as f64;
         let max_weight = (n * self.min() / total).powf(-beta);
-        for i in 0..b {
-            let mass = ((i as f64 + rng.next_f64()) * segment).min(total * (1.0 - 1e-12));
-            let mut slot = self.find(mass);
-            // Float rounding can land on an empty leaf at the far end; step back to a filled one.
-            while self.get(slot) == 0.0 && slot > 0 {
-                slot -= 1;
+        let mut mass = [0.0f64; CHUNK];
+        let mut node = [1usize; CHUNK];
+        for start in (0..b).step_by(CHUNK) {
+            let m = (b - start).min(CHUNK);
+            for j in 0..m {
+                let i = start + j;
+                mass[j] = ((i as f64 + rng.next_f64()) * segment).min(total * (1.0 - 1e-12));
+                node[j] = 1;
             }
-            slots[i] = slot;
-            let p = self.get(slot) / total;
-            weights[i] = ((n * p).powf(-beta) / max_weight) as f32;
+            let mut width = self.leaves;
+            while width > 1 {
+                for j in 0..m {
+                    let left = self.sum[2 * node[j]];
+                    let go_right = mass[j] >= left;
+                    mass[j] -= if go_right { left } else { 0.0 };
+                    node[j] = 2 * node[j] + usize::from(go_right);
+                }
+                width /= 2;
+            }
+            for j in 0..m {
+                let mut slot = node[j] - self.leaves;
+                // Float rounding can land on an empty leaf at the far end; step back.
+                while self.get(slot) == 0.0 && slot > 0 {
+                    slot -= 1;
+                }
+                slots[start + j] = slot;
+                let p = self.get(slot) / total;
+                weights[start + j] = ((n * p).powf(-beta) / max_weight) as f32;
+            }
         }
     }
 
@@ -194,6 +225,7 @@ impl PriorityTree {
     ) -> Self {
         let mut t = Self::new(capacity, alpha);
         t.max_priority = max_priority;
+        t.max_scaled = max_priority.powf(alpha);
         for (slot, v) in scaled.iter().enumerate() {
             t.sum[t.leaves + slot] = *v;
             t.min[t.leaves + slot] = if *v > 0.0 { *v } else { f64::INFINITY };

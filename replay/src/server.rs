@@ -13,7 +13,7 @@ use alsac_common::wire::{
 };
 use alsac_common::{RunId, Shutdown};
 
-use crate::snapshot;
+use crate::{log, snapshot};
 use crate::{ReplayError, ReplayTable};
 
 /// What the server needs to run.
@@ -79,6 +79,21 @@ pub fn run(settings: ReplaySettings, shutdown: Shutdown) -> Result<ReplayReport,
     }
     let restored_from = restored.from.clone();
     let mut replay = restored.replay;
+    let mut log = if config.replay.append_log {
+        let (replayed, warnings) = log::replay_logs(&settings.snapshot_dir, &mut replay);
+        for w in &warnings {
+            eprintln!("replay: warning: log {w}");
+        }
+        if replayed > 0 {
+            eprintln!("replay: replayed {replayed} transitions from the append log");
+        }
+        Some(log::TransitionLog::start(
+            &settings.snapshot_dir,
+            replay.table.inserted(),
+        )?)
+    } else {
+        None
+    };
 
     let transport = Transport::connect(
         &settings.run,
@@ -158,15 +173,28 @@ pub fn run(settings: ReplaySettings, shutdown: Shutdown) -> Result<ReplayReport,
         // queues and the actors block (backpressure, nothing dropped).
         let mut batches = 0;
         while batches < 64 && replay.limiter.can_insert() {
+            let mut log_error = None;
             let got = transitions.drain(1, |_, batch| {
                 for t in batch {
-                    replay.insert(t);
+                    if replay.insert(t).is_some() {
+                        if let Some(log) = log.as_mut() {
+                            if let Err(e) = log.append(t) {
+                                log_error.get_or_insert(e);
+                            }
+                        }
+                    }
                 }
             })?;
+            if let Some(e) = log_error {
+                return Err(e);
+            }
             if got == 0 {
                 break;
             }
             batches += got;
+        }
+        if let Some(log) = log.as_mut() {
+            log.flush()?;
         }
         busy |= batches > 0;
 
@@ -201,6 +229,7 @@ pub fn run(settings: ReplaySettings, shutdown: Shutdown) -> Result<ReplayReport,
         }
         if config.replay.snapshot_interval_secs > 0 && now - last_snapshot >= snapshot_every {
             snapshot::write(&settings.snapshot_dir, &replay)?;
+            rotate(&mut log, &settings.snapshot_dir, &replay)?;
             last_snapshot = Instant::now();
         }
         if !busy {
@@ -209,6 +238,7 @@ pub fn run(settings: ReplaySettings, shutdown: Shutdown) -> Result<ReplayReport,
     }
 
     let final_snapshot = Some(snapshot::write(&settings.snapshot_dir, &replay)?);
+    rotate(&mut log, &settings.snapshot_dir, &replay)?;
     Ok(ReplayReport {
         size: replay.len() as u64,
         inserted: replay.table.inserted(),
@@ -218,4 +248,17 @@ pub fn run(settings: ReplaySettings, shutdown: Shutdown) -> Result<ReplayReport,
         restored_from,
         final_snapshot,
     })
+}
+
+/// After a snapshot: a new log from the snapshot's key; logs older than every kept snapshot go.
+fn rotate(
+    log: &mut Option<log::TransitionLog>,
+    dir: &std::path::Path,
+    replay: &ReplayTable,
+) -> Result<(), ReplayError> {
+    if let Some(log) = log.as_mut() {
+        let oldest = snapshot::keys(dir).last().copied().unwrap_or(0);
+        log.rotate(replay.table.inserted(), oldest)?;
+    }
+    Ok(())
 }

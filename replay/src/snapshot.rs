@@ -59,6 +59,20 @@ pub fn list(dir: &Path) -> Vec<PathBuf> {
     found
 }
 
+/// The inserted counts (keys) of the snapshots in `dir`, newest first.
+pub fn keys(dir: &Path) -> Vec<u64> {
+    list(dir)
+        .iter()
+        .filter_map(|p| {
+            let name = p.file_name()?.to_str()?;
+            name.strip_prefix("snapshot-")?
+                .strip_suffix(".bin")?
+                .parse()
+                .ok()
+        })
+        .collect()
+}
+
 /// Writes `replay` into `dir` atomically and keeps the newest two; returns the file.
 pub fn write(dir: &Path, replay: &ReplayTable) -> Result<PathBuf, ReplayError> {
     let io = |path: &Path| {
