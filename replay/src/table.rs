@@ -44,6 +44,17 @@ pub struct Table {
     streams: BTreeMap<(ActorId, EnvId), StreamTail>,
 }
 
+/// Writes one element per page: zeroed allocations are mapped lazily by the kernel, and a
+/// plain write of zeros may be elided because the compiler knows the memory is zero.
+fn resident<T: Copy + Default>(mut v: Vec<T>) -> Vec<T> {
+    let per_page = (4096 / std::mem::size_of::<T>().max(1)).max(1);
+    for i in (0..v.len()).step_by(per_page) {
+        // SAFETY: `i < v.len()`, so the pointer is in bounds and aligned.
+        unsafe { std::ptr::write_volatile(v.as_mut_ptr().add(i), T::default()) };
+    }
+    v
+}
+
 /// One window copied out of the table.
 #[derive(Debug)]
 pub struct WindowOut<'a> {
@@ -56,17 +67,19 @@ pub struct WindowOut<'a> {
 }
 
 impl Table {
-    /// An empty table of `capacity` transitions; all memory is allocated (and touched) here.
+    /// An empty table of `capacity` transitions; all memory is allocated and made resident
+    /// here, so the process's memory use is `capacity x BYTES_PER_ITEM` from the start and
+    /// inserts never page-fault.
     pub fn new(capacity: usize) -> Self {
         Self {
             capacity,
             next_key: 0,
-            obs: vec![0.0; capacity * OBS_DIM],
-            next_obs: vec![0.0; capacity * OBS_DIM],
-            actions: vec![0.0; capacity * ACTION_DIM],
-            rewards: vec![0.0; capacity],
-            terminals: vec![0; capacity],
-            truncations: vec![0; capacity],
+            obs: resident(vec![0.0; capacity * OBS_DIM]),
+            next_obs: resident(vec![0.0; capacity * OBS_DIM]),
+            actions: resident(vec![0.0; capacity * ACTION_DIM]),
+            rewards: resident(vec![0.0; capacity]),
+            terminals: resident(vec![0; capacity]),
+            truncations: resident(vec![0; capacity]),
             prev: vec![NO_KEY; capacity],
             streams: BTreeMap::new(),
         }
