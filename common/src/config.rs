@@ -490,6 +490,17 @@ impl Default for TransportConfig {
     }
 }
 
+impl ReplayConfig {
+    /// The importance exponent beta after `updates` learner updates: linear from
+    /// `importance_beta_start` to 1 over `importance_beta_anneal_updates` (Schaul et al. 2016).
+    pub fn importance_beta(&self, updates: u64) -> f32 {
+        let span = self.importance_beta_anneal_updates.max(1) as f64;
+        let progress = (updates as f64 / span).min(1.0);
+        let start = self.importance_beta_start as f64;
+        (start + (1.0 - start) * progress) as f32
+    }
+}
+
 const EMBEDDED: &str = "<embedded>";
 
 impl RunConfig {
@@ -776,6 +787,19 @@ mod tests {
         assert_eq!(c.learner.batch_size, 256);
         assert_eq!(c.replay.capacity, 1_000_000);
         assert_eq!(c.env.delta_m(), 0.1);
+    }
+
+    #[test]
+    fn beta_anneals_linearly_to_one() {
+        let r = ReplayConfig {
+            importance_beta_start: 0.4,
+            importance_beta_anneal_updates: 1000,
+            ..ReplayConfig::default()
+        };
+        assert!((r.importance_beta(0) - 0.4).abs() < 1e-6);
+        assert!((r.importance_beta(500) - 0.7).abs() < 1e-6);
+        assert_eq!(r.importance_beta(1000), 1.0);
+        assert_eq!(r.importance_beta(5000), 1.0);
     }
 
     #[test]

@@ -131,7 +131,8 @@ pub fn run(settings: ReplaySettings, shutdown: Shutdown) -> Result<ReplayReport,
             let size = replay.len() as u64;
             let status = if b == 0 || b > max_batch || b > replay.table.capacity() {
                 Some(SampleStatus::BadRequest)
-            } else if size < min_size.max(1) {
+            } else if size < min_size.max(1).max(b as u64) {
+                // Too few items yet, or fewer than the batch: come back later.
                 Some(SampleStatus::NotReady)
             } else if replay.limiter.can_sample(size, b) {
                 None

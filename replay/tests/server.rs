@@ -153,8 +153,16 @@ fn serves_counts_rejects_and_restores() {
     assert_eq!(
         r.status(),
         SampleStatus::BadRequest,
-        "larger than the table"
+        "larger than the capacity"
     );
+    drop(r);
+    let r = ask(&mut client, 2_000);
+    assert_eq!(
+        r.status(),
+        SampleStatus::NotReady,
+        "larger than what the table holds"
+    );
+    assert_eq!(r.header().table_size, 1000);
     drop(r);
 
     let report = server.stop();
