@@ -1,4 +1,5 @@
-//! The actor process: steps a vector of Panda environments with the latest policy and
-//! publishes transitions and episode summaries. (Built by the environment and actor issues;
-//! this crate holds no code yet.)
+//! The actor: the Panda tracking environment ([`sim`]) and, later, the actor process that steps
+//! it with the latest policy and publishes transitions.
 #![warn(missing_docs)]
+
+pub mod sim;

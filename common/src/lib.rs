@@ -3,6 +3,7 @@
 #![warn(missing_docs)]
 
 pub mod config;
+pub mod rng;
 pub mod transport;
 pub mod wire;
 

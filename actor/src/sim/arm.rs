@@ -1,0 +1,405 @@
+//! The arm in rapier: a multibody with a fixed base, one body per actuated link (fixed children
+//! such as the flange, hand and fingers are merged into their link), position motors with
+//! effort limits on every joint, joint limits, self-contacts off and no colliders in the
+//! physics pipeline: the obstacles never push the arm, and contact is measured with parry
+//! distance queries against each link's shapes.
+
+use rapier3d::glamx::{DQuat, DVec3};
+use rapier3d::math::{Pose, Vector};
+use rapier3d::na::DVector;
+use rapier3d::prelude::*;
+
+use super::model::{Frame, JointKind, RobotModel};
+use super::SimError;
+
+/// Joint motor gains: acceleration-based, critically damped at `OMEGA` rad/s.
+const OMEGA: f32 = 200.0;
+const STIFFNESS: f32 = OMEGA * OMEGA;
+const DAMPING: f32 = 2.0 * OMEGA;
+
+/// One collision shape attached to an arm body.
+#[derive(Clone)]
+pub struct ArmShape {
+    /// Index of the arm body (0 = base, 1.. = actuated links).
+    pub body: usize,
+    /// Pose of the shape in the body frame.
+    pub local: Pose,
+    /// The shape.
+    pub shape: SharedShape,
+}
+
+/// The simulated arm.
+pub struct Arm {
+    world: PhysicsWorld,
+    /// Base body then one body per actuated joint.
+    bodies: Vec<RigidBodyHandle>,
+    joints: Vec<MultibodyJointHandle>,
+    lower: Vec<f32>,
+    upper: Vec<f32>,
+    /// The tool centre point in the last body's frame.
+    tcp_local: Pose,
+    shapes: Vec<ArmShape>,
+    /// World poses of the shapes, refreshed by [`Arm::refresh_shapes`].
+    shape_poses: Vec<Pose>,
+    ik_options: InverseKinematicsOption,
+    displacements: DVector<f32>,
+    targets: Vec<f32>,
+}
+
+impl Arm {
+    /// Builds the arm of `model` (a serial chain of `dofs` revolute joints from the root) with
+    /// the tool centre point `tcp_offset` along the z axis of `tcp_link`.
+    pub fn new(model: &RobotModel, tcp_link: &str, tcp_offset_m: f64, dt: f32, ik_damping: f32) -> Result<Self, SimError> {
+        let robot_err = |reason: String| SimError::Robot {
+            path: model.source.clone(),
+            reason,
+        };
+        let actuated = model.actuated_joints();
+        if actuated.is_empty() {
+            return Err(robot_err("no revolute joint to drive".into()));
+        }
+        // Each link belongs to the body of its nearest actuated ancestor joint (or the base),
+        // at a fixed offset.
+        let n_links = model.links.len();
+        let mut body_of = vec![usize::MAX; n_links];
+        let mut in_body = vec![Frame::IDENTITY; n_links];
+        body_of[model.root] = 0;
+        for j in &model.joints {
+            let body = if let Some(k) = actuated.iter().position(|a| std::ptr::eq(&model.joints[*a], j)) {
+                in_body[j.child] = Frame::IDENTITY;
+                k + 1
+            } else {
+                if j.kind == JointKind::Prismatic {
+                    // Fingers: fixed at their lower limit.
+                    in_body[j.child] = in_body[j.parent].then(&j.origin).then(&Frame {
+                        translation: j.axis * j.lower,
+                        rotation: DQuat::IDENTITY,
+                    });
+                } else {
+                    in_body[j.child] = in_body[j.parent].then(&j.origin);
+                }
+                body_of[j.parent]
+            };
+            body_of[j.child] = body;
+        }
+        // A serial chain: every actuated joint's parent is the previous body.
+        for (k, a) in actuated.iter().enumerate() {
+            let j = &model.joints[*a];
+            if body_of[j.parent] != k {
+                return Err(robot_err(format!(
+                    "joint {:?} does not continue the chain (not a serial arm)",
+                    j.name
+                )));
+            }
+        }
+        let tcp_link_id = model
+            .link(tcp_link)
+            .ok_or_else(|| robot_err(format!("no link named {tcp_link:?} for the tool centre point")))?;
+        if body_of[tcp_link_id] != actuated.len() {
+            return Err(robot_err(format!("{tcp_link:?} is not carried by the last joint")));
+        }
+        let tcp_local = in_body[tcp_link_id]
+            .then(&Frame {
+                translation: DVec3::new(0.0, 0.0, tcp_offset_m),
+                rotation: DQuat::IDENTITY,
+            })
+            .to_pose();
+
+        let mut world = PhysicsWorld::new();
+        world.gravity = Vector::new(0.0, 0.0, -9.81);
+        world.integration_parameters.dt = dt;
+
+        // Mass properties per body, from the inertials of its links.
+        let n_bodies = actuated.len() + 1;
+        let mut mass = vec![MassProperties::default(); n_bodies];
+        for (l, link) in model.links.iter().enumerate() {
+            if let Some(i) = link.inertial {
+                let inertia = Matrix::from_cols(
+                    Vector::new(i.inertia[0] as f32, i.inertia[1] as f32, i.inertia[2] as f32),
+                    Vector::new(i.inertia[1] as f32, i.inertia[3] as f32, i.inertia[4] as f32),
+                    Vector::new(i.inertia[2] as f32, i.inertia[4] as f32, i.inertia[5] as f32),
+                );
+                let local = MassProperties::with_inertia_matrix(Vector::ZERO, i.mass as f32, inertia);
+                let frame = in_body[l].then(&Frame {
+                    translation: i.com,
+                    rotation: i.frame,
+                });
+                mass[body_of[l]] += local.transform_by(&frame.to_pose());
+            }
+        }
+
+        // Bodies at the zero configuration.
+        let zero = model.forward_kinematics(&vec![0.0; actuated.len()])?;
+        let mut bodies = Vec::with_capacity(n_bodies);
+        for b in 0..n_bodies {
+            let link = if b == 0 { model.root } else { model.joints[actuated[b - 1]].child };
+            let builder = if b == 0 {
+                RigidBodyBuilder::fixed()
+            } else {
+                if mass[b].mass() <= 0.0 {
+                    return Err(robot_err(format!(
+                        "link {:?} has no mass: a dynamic link needs an <inertial>",
+                        model.links[link].name
+                    )));
+                }
+                RigidBodyBuilder::dynamic()
+                    .additional_mass_properties(mass[b])
+                    .can_sleep(false)
+            };
+            bodies.push(world.insert_body(builder.pose(zero[link].to_pose())));
+        }
+
+        let mut joints = Vec::with_capacity(actuated.len());
+        let mut lower = Vec::with_capacity(actuated.len());
+        let mut upper = Vec::with_capacity(actuated.len());
+        for (k, a) in actuated.iter().enumerate() {
+            let j = &model.joints[*a];
+            // rapier's revolute axis is the joint frame's x: align it with the URDF axis.
+            let align = DQuat::from_rotation_arc(DVec3::X, j.axis);
+            let frame1 = in_body[j.parent].then(&j.origin).then(&Frame {
+                translation: DVec3::ZERO,
+                rotation: align,
+            });
+            let frame2 = Frame {
+                translation: DVec3::ZERO,
+                rotation: align,
+            };
+            let (lo, hi) = if j.kind == JointKind::Continuous {
+                (f32::MIN, f32::MAX)
+            } else {
+                (j.lower as f32, j.upper as f32)
+            };
+            let mut builder = GenericJointBuilder::new(JointAxesMask::LOCKED_REVOLUTE_AXES)
+                .local_frame1(frame1.to_pose())
+                .local_frame2(frame2.to_pose())
+                .motor_position(JointAxis::AngX, 0.0, STIFFNESS, DAMPING);
+            if j.kind == JointKind::Revolute {
+                builder = builder.limits(JointAxis::AngX, [lo, hi]);
+            }
+            if j.effort > 0.0 {
+                // rapier does not read URDF effort limits; the motor force is capped here.
+                builder = builder.motor_max_force(JointAxis::AngX, j.effort as f32);
+            }
+            let handle = world
+                .insert_multibody_joint(bodies[k], bodies[k + 1], builder.build())
+                .ok_or_else(|| robot_err(format!("rapier refused joint {:?}", j.name)))?;
+            joints.push(handle);
+            lower.push(lo);
+            upper.push(hi);
+        }
+        if let Some((mb, _)) = joints.first().and_then(|h| world.multibody_joints.get_mut(*h)) {
+            mb.set_self_contacts_enabled(false);
+        }
+
+        let mut shapes = Vec::new();
+        for (l, link) in model.links.iter().enumerate() {
+            for s in &link.shapes {
+                shapes.push(ArmShape {
+                    body: body_of[l],
+                    local: in_body[l].then(&s.origin).to_pose(),
+                    shape: s.shape.clone(),
+                });
+            }
+        }
+        let dofs = actuated.len();
+        let mut arm = Self {
+            world,
+            bodies,
+            joints,
+            lower,
+            upper,
+            tcp_local,
+            shape_poses: vec![Pose::IDENTITY; shapes.len()],
+            shapes,
+            ik_options: InverseKinematicsOption {
+                damping: ik_damping,
+                max_iters: 10,
+                constrained_axes: JointAxesMask::all(),
+                epsilon_linear: 1.0e-4,
+                epsilon_angular: 1.0e-3,
+            },
+            displacements: DVector::zeros(dofs),
+            targets: vec![0.0; dofs],
+        };
+        arm.refresh_shapes();
+        Ok(arm)
+    }
+
+    /// Degrees of freedom.
+    pub fn dofs(&self) -> usize {
+        self.joints.len()
+    }
+
+    /// Joint limits (lower, upper), rad.
+    pub fn limits(&self) -> (&[f32], &[f32]) {
+        (&self.lower, &self.upper)
+    }
+
+    fn multibody(&self) -> Option<&Multibody> {
+        self.world.multibody_joints.get(self.joints[0]).map(|(mb, _)| mb)
+    }
+
+    /// Joint angles now, rad.
+    pub fn joint_positions(&self, out: &mut [f32]) {
+        if let Some(mb) = self.multibody() {
+            for (k, h) in self.joints.iter().enumerate() {
+                if let Some((_, link)) = self.world.multibody_joints.get(*h) {
+                    if let Some(l) = mb.link(link) {
+                        out[k] = l.joint().coords()[3];
+                    }
+                }
+            }
+        }
+    }
+
+    /// Puts the arm at `q` at rest, with its motors holding `q`.
+    pub fn set_configuration(&mut self, q: &[f32]) {
+        let mut current = vec![0.0; self.dofs()];
+        self.joint_positions(&mut current);
+        let links: Vec<usize> = self
+            .joints
+            .iter()
+            .filter_map(|h| self.world.multibody_joints.get(*h).map(|(_, l)| l))
+            .collect();
+        let Some((mb, _)) = self.world.multibody_joints.get_mut(self.joints[0]) else {
+            return;
+        };
+        let mut disp = vec![0.0; mb.ndofs()];
+        for (k, link) in links.iter().enumerate() {
+            if let Some(l) = mb.link(*link) {
+                let at = l.assembly_id();
+                if at < disp.len() {
+                    disp[at] = q[k] - current[k];
+                }
+            }
+        }
+        mb.apply_displacements(&disp);
+        mb.generalized_velocity_mut().fill(0.0);
+        mb.forward_kinematics(&self.world.bodies, true);
+        mb.update_rigid_bodies(&mut self.world.bodies, false);
+        for b in &self.bodies {
+            if let Some(body) = self.world.bodies.get_mut(*b) {
+                body.set_linvel(Vector::ZERO, false);
+                body.set_angvel(Vector::ZERO, false);
+            }
+        }
+        self.set_targets(q);
+        self.refresh_shapes();
+    }
+
+    /// Sets the motor targets, clamped to the joint limits.
+    pub fn set_targets(&mut self, q: &[f32]) {
+        for k in 0..self.dofs() {
+            self.targets[k] = q[k].clamp(self.lower[k], self.upper[k]);
+        }
+        for (k, h) in self.joints.clone().iter().enumerate() {
+            if let Some((mb, link)) = self.world.multibody_joints.get_mut(*h) {
+                if let Some(l) = mb.link_mut(link) {
+                    l.joint.data.set_motor_position(JointAxis::AngX, self.targets[k], STIFFNESS, DAMPING);
+                }
+            }
+        }
+    }
+
+    /// The motor targets in force.
+    pub fn targets(&self) -> &[f32] {
+        &self.targets
+    }
+
+    /// Advances the physics by one step.
+    pub fn step(&mut self) {
+        self.world.step();
+    }
+
+    /// World pose of the tool centre point.
+    pub fn tcp_pose(&self) -> Pose {
+        self.body_pose(self.bodies.len() - 1) * self.tcp_local
+    }
+
+    /// Linear velocity of the tool centre point, m/s.
+    pub fn tcp_velocity(&self) -> Vector {
+        let tcp = self.tcp_pose().translation;
+        self.world
+            .bodies
+            .get(self.bodies[self.bodies.len() - 1])
+            .map_or(Vector::ZERO, |b| b.velocity_at_point(tcp))
+    }
+
+    /// World pose of arm body `b`.
+    pub fn body_pose(&self, b: usize) -> Pose {
+        self.world.bodies.get(self.bodies[b]).map_or(Pose::IDENTITY, |body| *body.position())
+    }
+
+    /// True while every body pose and velocity is finite.
+    pub fn is_finite(&self) -> bool {
+        self.bodies.iter().all(|h| {
+            self.world.bodies.get(*h).is_some_and(|b| {
+                b.position().is_finite() && b.linvel().is_finite() && b.angvel().is_finite()
+            })
+        })
+    }
+
+    /// Joint targets that bring the tool centre point to `target` (damped least squares on
+    /// the multibody Jacobian, from the current configuration), clamped to the limits.
+    pub fn inverse_kinematics(&mut self, target: &Pose, out: &mut [f32]) {
+        let last = self.bodies.len() - 1;
+        // The IK moves the last body; ask for the body pose that puts the TCP on target.
+        let body_target = *target * self.tcp_local.inverse();
+        let mut current = vec![0.0; self.dofs()];
+        self.joint_positions(&mut current);
+        let link_id = self
+            .world
+            .multibody_joints
+            .get(self.joints[last - 1])
+            .map(|(_, l)| l);
+        let multibody = self.world.multibody_joints.get(self.joints[0]).map(|(mb, _)| mb);
+        if let (Some(mb), Some(link_id)) = (multibody, link_id) {
+            let displacements = &mut self.displacements;
+            displacements.fill(0.0);
+            mb.inverse_kinematics(
+                &self.world.bodies,
+                link_id,
+                &self.ik_options,
+                &body_target,
+                |_| true,
+                displacements,
+            );
+            for k in 0..self.joints.len() {
+                let link = self.world.multibody_joints.get(self.joints[k]).map(|(_, l)| l);
+                let d = link
+                    .and_then(|l| mb.link(l))
+                    .map_or(0.0, |l| displacements[l.assembly_id()]);
+                out[k] = (current[k] + d).clamp(self.lower[k], self.upper[k]);
+            }
+        } else {
+            out.copy_from_slice(&current);
+        }
+    }
+
+    /// Recomputes the world poses of the collision shapes.
+    pub fn refresh_shapes(&mut self) {
+        for (i, s) in self.shapes.iter().enumerate() {
+            self.shape_poses[i] = self.body_pose(s.body) * s.local;
+        }
+    }
+
+    /// Shortest distance from any arm shape to a sphere, 0 when they overlap (parry queries).
+    pub fn distance_to_sphere(&self, center: Vector, radius: f32) -> f32 {
+        let ball = Ball::new(radius);
+        let ball_pose = Pose::from_translation(center);
+        let mut best = f32::INFINITY;
+        for (s, pose) in self.shapes.iter().zip(&self.shape_poses) {
+            // An unsupported shape pair is impossible here (primitives and convex hulls against
+            // a ball); treat it as touching rather than as far away.
+            let d = parry3d::query::distance(pose, s.shape.as_ref(), &ball_pose, &ball)
+                .map_or(0.0, |d| d.distance);
+            best = best.min(d.max(0.0));
+        }
+        best
+    }
+
+    /// The arm's collision shapes.
+    pub fn shapes(&self) -> &[ArmShape] {
+        &self.shapes
+    }
+}
