@@ -47,7 +47,15 @@ fn dh_frames(q: &[f64; 7]) -> Vec<DMat4> {
 
 /// IK calls (10 damped-least-squares iterations each) per target, applied kinematically.
 const ROUNDS: usize = 10;
-const READY: [f64; 7] = [0.0, -FRAC_PI_4, 0.0, -3.0 * FRAC_PI_4, 0.0, FRAC_PI_2, FRAC_PI_4];
+const READY: [f64; 7] = [
+    0.0,
+    -FRAC_PI_4,
+    0.0,
+    -3.0 * FRAC_PI_4,
+    0.0,
+    FRAC_PI_2,
+    FRAC_PI_4,
+];
 
 #[test]
 fn forward_kinematics_matches_frankas_dh_model_within_a_millimetre() {
@@ -62,16 +70,36 @@ fn forward_kinematics_matches_frankas_dh_model_within_a_millimetre() {
     for q in configs {
         let frames = model.forward_kinematics(&q).expect("7 values");
         let dh = dh_frames(&q);
-        for (i, name) in ["panda_link1", "panda_link2", "panda_link3", "panda_link4", "panda_link5", "panda_link6", "panda_link7", "panda_link8"]
-            .iter()
-            .enumerate()
+        for (i, name) in [
+            "panda_link1",
+            "panda_link2",
+            "panda_link3",
+            "panda_link4",
+            "panda_link5",
+            "panda_link6",
+            "panda_link7",
+            "panda_link8",
+        ]
+        .iter()
+        .enumerate()
         {
             let f = frames[model.link(name).expect("link exists")];
             let p = dh[i].w_axis.truncate();
-            assert!((f.translation - p).length() < 1e-3, "{name} at {q:?}: {:?} vs {p:?}", f.translation);
+            assert!(
+                (f.translation - p).length() < 1e-3,
+                "{name} at {q:?}: {:?} vs {p:?}",
+                f.translation
+            );
             // Orientation too: every axis within 1e-6.
-            for (axis, col) in [(DVec3::X, dh[i].x_axis), (DVec3::Y, dh[i].y_axis), (DVec3::Z, dh[i].z_axis)] {
-                assert!((f.rotation * axis - col.truncate()).length() < 1e-6, "{name} axes at {q:?}");
+            for (axis, col) in [
+                (DVec3::X, dh[i].x_axis),
+                (DVec3::Y, dh[i].y_axis),
+                (DVec3::Z, dh[i].z_axis),
+            ] {
+                assert!(
+                    (f.rotation * axis - col.truncate()).length() < 1e-6,
+                    "{name} axes at {q:?}"
+                );
             }
         }
     }
@@ -83,7 +111,10 @@ fn the_ready_pose_puts_the_tool_centre_point_where_franka_says() {
     let frames = model.forward_kinematics(&READY).expect("7 values");
     let hand = frames[model.link("panda_hand").expect("hand")];
     let tcp = hand.point(DVec3::new(0.0, 0.0, TCP_OFFSET_M));
-    assert!((tcp - DVec3::new(0.3069, 0.0, 0.4869)).length() < 2e-3, "{tcp:?}");
+    assert!(
+        (tcp - DVec3::new(0.3069, 0.0, 0.4869)).length() < 2e-3,
+        "{tcp:?}"
+    );
     // Pointing down.
     assert!((hand.rotation * DVec3::Z - DVec3::NEG_Z).length() < 1e-6);
     let tcp_frame = frames[model.link("panda_hand_tcp").expect("tcp frame")];
@@ -111,17 +142,31 @@ fn motors_hold_and_track_within_a_few_milliradians() {
     }
     arm.joint_positions(&mut q);
     for k in 0..7 {
-        assert!((q[k] - ready[k]).abs() < 5e-3, "joint {k} sagged to {} from {}", q[k], ready[k]);
+        assert!(
+            (q[k] - ready[k]).abs() < 5e-3,
+            "joint {k} sagged to {} from {}",
+            q[k],
+            ready[k]
+        );
     }
     // A new target 0.2 rad away on every joint: reached and held after half a second.
-    let target: Vec<f32> = ready.iter().enumerate().map(|(k, v)| v + if k % 2 == 0 { 0.2 } else { -0.2 }).collect();
+    let target: Vec<f32> = ready
+        .iter()
+        .enumerate()
+        .map(|(k, v)| v + if k % 2 == 0 { 0.2 } else { -0.2 })
+        .collect();
     arm.set_targets(&target);
     for _ in 0..120 {
         arm.step();
     }
     arm.joint_positions(&mut q);
     for k in 0..7 {
-        assert!((q[k] - target[k]).abs() < 5e-3, "joint {k} at {} for {}", q[k], target[k]);
+        assert!(
+            (q[k] - target[k]).abs() < 5e-3,
+            "joint {k} at {} for {}",
+            q[k],
+            target[k]
+        );
     }
 }
 
@@ -133,7 +178,10 @@ fn joint_limits_are_enforced() {
     let mut beyond = ready.clone();
     beyond[3] = 1.0; // joint 4's upper limit is -0.0698
     arm.set_targets(&beyond);
-    assert!((arm.targets()[3] - (-0.0698)).abs() < 1e-6, "targets are clamped");
+    assert!(
+        (arm.targets()[3] - (-0.0698)).abs() < 1e-6,
+        "targets are clamped"
+    );
     for _ in 0..480 {
         arm.step();
     }
@@ -169,7 +217,10 @@ fn ik_reaches_targets_across_the_workspace_within_a_millimetre() {
                 worst = worst.max(err);
                 assert!(err < 1e-3, "({x}, {y}, {z}): {err} m off");
                 for k in 0..7 {
-                    assert!(q[k] >= lower[k] - 1e-6 && q[k] <= upper[k] + 1e-6, "joint {k} outside limits");
+                    assert!(
+                        q[k] >= lower[k] - 1e-6 && q[k] <= upper[k] + 1e-6,
+                        "joint {k} outside limits"
+                    );
                 }
             }
         }

@@ -58,7 +58,6 @@ impl Rng {
     }
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -76,5 +75,4 @@ mod tests {
             assert!((9_500..10_500).contains(&c), "{counts:?}");
         }
     }
-
 }

@@ -1,6 +1,7 @@
 //! The arm in rapier: a multibody with a fixed base, one body per actuated link (fixed children
 //! such as the flange, hand and fingers are merged into their link), position motors with
-//! effort limits on every joint, joint limits, self-contacts off and no colliders in the
+//! effort limits on every joint, gravity compensated as Franka's controller does, joint
+//! limits, self-contacts off and no colliders in the
 //! physics pipeline: the obstacles never push the arm, and contact is measured with parry
 //! distance queries against each link's shapes.
 
@@ -34,6 +35,8 @@ pub struct Arm {
     /// Base body then one body per actuated joint.
     bodies: Vec<RigidBodyHandle>,
     joints: Vec<MultibodyJointHandle>,
+    /// The multibody link index of each joint's child body.
+    links: Vec<usize>,
     lower: Vec<f32>,
     upper: Vec<f32>,
     /// The tool centre point in the last body's frame.
@@ -49,7 +52,13 @@ pub struct Arm {
 impl Arm {
     /// Builds the arm of `model` (a serial chain of `dofs` revolute joints from the root) with
     /// the tool centre point `tcp_offset` along the z axis of `tcp_link`.
-    pub fn new(model: &RobotModel, tcp_link: &str, tcp_offset_m: f64, dt: f32, ik_damping: f32) -> Result<Self, SimError> {
+    pub fn new(
+        model: &RobotModel,
+        tcp_link: &str,
+        tcp_offset_m: f64,
+        dt: f32,
+        ik_damping: f32,
+    ) -> Result<Self, SimError> {
         let robot_err = |reason: String| SimError::Robot {
             path: model.source.clone(),
             reason,
@@ -65,7 +74,10 @@ impl Arm {
         let mut in_body = vec![Frame::IDENTITY; n_links];
         body_of[model.root] = 0;
         for j in &model.joints {
-            let body = if let Some(k) = actuated.iter().position(|a| std::ptr::eq(&model.joints[*a], j)) {
+            let body = if let Some(k) = actuated
+                .iter()
+                .position(|a| std::ptr::eq(&model.joints[*a], j))
+            {
                 in_body[j.child] = Frame::IDENTITY;
                 k + 1
             } else {
@@ -92,11 +104,15 @@ impl Arm {
                 )));
             }
         }
-        let tcp_link_id = model
-            .link(tcp_link)
-            .ok_or_else(|| robot_err(format!("no link named {tcp_link:?} for the tool centre point")))?;
+        let tcp_link_id = model.link(tcp_link).ok_or_else(|| {
+            robot_err(format!(
+                "no link named {tcp_link:?} for the tool centre point"
+            ))
+        })?;
         if body_of[tcp_link_id] != actuated.len() {
-            return Err(robot_err(format!("{tcp_link:?} is not carried by the last joint")));
+            return Err(robot_err(format!(
+                "{tcp_link:?} is not carried by the last joint"
+            )));
         }
         let tcp_local = in_body[tcp_link_id]
             .then(&Frame {
@@ -115,11 +131,24 @@ impl Arm {
         for (l, link) in model.links.iter().enumerate() {
             if let Some(i) = link.inertial {
                 let inertia = Matrix::from_cols(
-                    Vector::new(i.inertia[0] as f32, i.inertia[1] as f32, i.inertia[2] as f32),
-                    Vector::new(i.inertia[1] as f32, i.inertia[3] as f32, i.inertia[4] as f32),
-                    Vector::new(i.inertia[2] as f32, i.inertia[4] as f32, i.inertia[5] as f32),
+                    Vector::new(
+                        i.inertia[0] as f32,
+                        i.inertia[1] as f32,
+                        i.inertia[2] as f32,
+                    ),
+                    Vector::new(
+                        i.inertia[1] as f32,
+                        i.inertia[3] as f32,
+                        i.inertia[4] as f32,
+                    ),
+                    Vector::new(
+                        i.inertia[2] as f32,
+                        i.inertia[4] as f32,
+                        i.inertia[5] as f32,
+                    ),
                 );
-                let local = MassProperties::with_inertia_matrix(Vector::ZERO, i.mass as f32, inertia);
+                let local =
+                    MassProperties::with_inertia_matrix(Vector::ZERO, i.mass as f32, inertia);
                 let frame = in_body[l].then(&Frame {
                     translation: i.com,
                     rotation: i.frame,
@@ -132,7 +161,11 @@ impl Arm {
         let zero = model.forward_kinematics(&vec![0.0; actuated.len()])?;
         let mut bodies = Vec::with_capacity(n_bodies);
         for b in 0..n_bodies {
-            let link = if b == 0 { model.root } else { model.joints[actuated[b - 1]].child };
+            let link = if b == 0 {
+                model.root
+            } else {
+                model.joints[actuated[b - 1]].child
+            };
             let builder = if b == 0 {
                 RigidBodyBuilder::fixed()
             } else {
@@ -142,8 +175,13 @@ impl Arm {
                         model.links[link].name
                     )));
                 }
+                // Franka's controller adds the gravity torques itself (libfranka compensates
+                // gravity); a gravity scale of 0 on the links is that compensation, exactly.
+                // Without it the position motors sag a little, and "move from where the hand
+                // is" would drift downwards under a zero action.
                 RigidBodyBuilder::dynamic()
                     .additional_mass_properties(mass[b])
+                    .gravity_scale(0.0)
                     .can_sleep(false)
             };
             bodies.push(world.insert_body(builder.pose(zero[link].to_pose())));
@@ -187,7 +225,10 @@ impl Arm {
             lower.push(lo);
             upper.push(hi);
         }
-        if let Some((mb, _)) = joints.first().and_then(|h| world.multibody_joints.get_mut(*h)) {
+        if let Some((mb, _)) = joints
+            .first()
+            .and_then(|h| world.multibody_joints.get_mut(*h))
+        {
             mb.set_self_contacts_enabled(false);
         }
 
@@ -202,10 +243,16 @@ impl Arm {
             }
         }
         let dofs = actuated.len();
+        let links = joints
+            .iter()
+            .map(|h| world.multibody_joints.get(*h).map(|(_, l)| l))
+            .collect::<Option<Vec<usize>>>()
+            .ok_or_else(|| robot_err("rapier lost a joint of the arm".into()))?;
         let mut arm = Self {
             world,
             bodies,
             joints,
+            links,
             lower,
             upper,
             tcp_local,
@@ -236,17 +283,18 @@ impl Arm {
     }
 
     fn multibody(&self) -> Option<&Multibody> {
-        self.world.multibody_joints.get(self.joints[0]).map(|(mb, _)| mb)
+        self.world
+            .multibody_joints
+            .get(self.joints[0])
+            .map(|(mb, _)| mb)
     }
 
     /// Joint angles now, rad.
     pub fn joint_positions(&self, out: &mut [f32]) {
         if let Some(mb) = self.multibody() {
-            for (k, h) in self.joints.iter().enumerate() {
-                if let Some((_, link)) = self.world.multibody_joints.get(*h) {
-                    if let Some(l) = mb.link(link) {
-                        out[k] = l.joint().coords()[3];
-                    }
+            for (o, l) in out.iter_mut().zip(&self.links) {
+                if let Some(link) = mb.link(*l) {
+                    *o = link.joint().coords()[3];
                 }
             }
         }
@@ -256,21 +304,13 @@ impl Arm {
     pub fn set_configuration(&mut self, q: &[f32]) {
         let mut current = vec![0.0; self.dofs()];
         self.joint_positions(&mut current);
-        let links: Vec<usize> = self
-            .joints
-            .iter()
-            .filter_map(|h| self.world.multibody_joints.get(*h).map(|(_, l)| l))
-            .collect();
         let Some((mb, _)) = self.world.multibody_joints.get_mut(self.joints[0]) else {
             return;
         };
         let mut disp = vec![0.0; mb.ndofs()];
-        for (k, link) in links.iter().enumerate() {
-            if let Some(l) = mb.link(*link) {
-                let at = l.assembly_id();
-                if at < disp.len() {
-                    disp[at] = q[k] - current[k];
-                }
+        for (k, l) in self.links.iter().enumerate() {
+            if let Some(link) = mb.link(*l) {
+                disp[link.assembly_id()] = q[k] - current[k];
             }
         }
         mb.apply_displacements(&disp);
@@ -289,13 +329,15 @@ impl Arm {
 
     /// Sets the motor targets, clamped to the joint limits.
     pub fn set_targets(&mut self, q: &[f32]) {
-        for k in 0..self.dofs() {
-            self.targets[k] = q[k].clamp(self.lower[k], self.upper[k]);
+        for (k, t) in self.targets.iter_mut().enumerate() {
+            *t = q[k].clamp(self.lower[k], self.upper[k]);
         }
-        for (k, h) in self.joints.clone().iter().enumerate() {
-            if let Some((mb, link)) = self.world.multibody_joints.get_mut(*h) {
-                if let Some(l) = mb.link_mut(link) {
-                    l.joint.data.set_motor_position(JointAxis::AngX, self.targets[k], STIFFNESS, DAMPING);
+        if let Some((mb, _)) = self.world.multibody_joints.get_mut(self.joints[0]) {
+            for (l, t) in self.links.iter().zip(&self.targets) {
+                if let Some(link) = mb.link_mut(*l) {
+                    link.joint
+                        .data
+                        .set_motor_position(JointAxis::AngX, *t, STIFFNESS, DAMPING);
                 }
             }
         }
@@ -327,7 +369,10 @@ impl Arm {
 
     /// World pose of arm body `b`.
     pub fn body_pose(&self, b: usize) -> Pose {
-        self.world.bodies.get(self.bodies[b]).map_or(Pose::IDENTITY, |body| *body.position())
+        self.world
+            .bodies
+            .get(self.bodies[b])
+            .map_or(Pose::IDENTITY, |body| *body.position())
     }
 
     /// True while every body pose and velocity is finite.
@@ -340,39 +385,42 @@ impl Arm {
     }
 
     /// Joint targets that bring the tool centre point to `target` (damped least squares on
-    /// the multibody Jacobian, from the current configuration), clamped to the limits.
+    /// the multibody Jacobian, starting from the current motor targets), clamped to the limits.
     pub fn inverse_kinematics(&mut self, target: &Pose, out: &mut [f32]) {
-        let last = self.bodies.len() - 1;
         // The IK moves the last body; ask for the body pose that puts the TCP on target.
         let body_target = *target * self.tcp_local.inverse();
         let mut current = vec![0.0; self.dofs()];
         self.joint_positions(&mut current);
-        let link_id = self
+        let Some(mb) = self
             .world
             .multibody_joints
-            .get(self.joints[last - 1])
-            .map(|(_, l)| l);
-        let multibody = self.world.multibody_joints.get(self.joints[0]).map(|(mb, _)| mb);
-        if let (Some(mb), Some(link_id)) = (multibody, link_id) {
-            let displacements = &mut self.displacements;
-            displacements.fill(0.0);
-            mb.inverse_kinematics(
-                &self.world.bodies,
-                link_id,
-                &self.ik_options,
-                &body_target,
-                |_| true,
-                displacements,
-            );
-            for k in 0..self.joints.len() {
-                let link = self.world.multibody_joints.get(self.joints[k]).map(|(_, l)| l);
-                let d = link
-                    .and_then(|l| mb.link(l))
-                    .map_or(0.0, |l| displacements[l.assembly_id()]);
-                out[k] = (current[k] + d).clamp(self.lower[k], self.upper[k]);
-            }
-        } else {
+            .get(self.joints[0])
+            .map(|(mb, _)| mb)
+        else {
             out.copy_from_slice(&current);
+            return;
+        };
+        let last = self.links[self.links.len() - 1];
+        // Start from the commanded configuration: consecutive solves stay continuous.
+        self.displacements.fill(0.0);
+        for (k, l) in self.links.iter().enumerate() {
+            if let Some(link) = mb.link(*l) {
+                self.displacements[link.assembly_id()] = self.targets[k] - current[k];
+            }
+        }
+        mb.inverse_kinematics(
+            &self.world.bodies,
+            last,
+            &self.ik_options,
+            &body_target,
+            |_| true,
+            &mut self.displacements,
+        );
+        for (k, l) in self.links.iter().enumerate() {
+            let d = mb
+                .link(*l)
+                .map_or(0.0, |link| self.displacements[link.assembly_id()]);
+            out[k] = (current[k] + d).clamp(self.lower[k], self.upper[k]);
         }
     }
 

@@ -63,7 +63,8 @@ pub fn reward(cfg: &TaskConfig, d_t: f32, d_prev: f32, d_o: f32) -> f32 {
             RewardVariant::DenseDiff => cfg.reward_progress_weight * (d_prev - d_t),
             RewardVariant::EuclideanSparse => 0.0,
         };
-        let r_o = cfg.reward_obstacle_weight * (1.0 / (1.0 + d_o)).powf(cfg.reward_obstacle_exponent);
+        let r_o =
+            cfg.reward_obstacle_weight * (1.0 / (1.0 + d_o)).powf(cfg.reward_obstacle_exponent);
         r_t + r_diff + r_o
     }
 }
@@ -94,8 +95,20 @@ pub struct PandaEnv {
 impl PandaEnv {
     /// An environment for `cfg` with the arm of `model`, seeded with `seed`. Call
     /// [`PandaEnv::reset`] before the first step.
-    pub fn new(cfg: &TaskConfig, model: &RobotModel, seed: u64, actor: ActorId, id: EnvId) -> Result<Self, SimError> {
-        let mut arm = Arm::new(model, TCP_LINK, TCP_OFFSET_M, cfg.physics_dt_secs, cfg.ik_damping)?;
+    pub fn new(
+        cfg: &TaskConfig,
+        model: &RobotModel,
+        seed: u64,
+        actor: ActorId,
+        id: EnvId,
+    ) -> Result<Self, SimError> {
+        let mut arm = Arm::new(
+            model,
+            TCP_LINK,
+            TCP_OFFSET_M,
+            cfg.physics_dt_secs,
+            cfg.ik_damping,
+        )?;
         if arm.dofs() != cfg.ready_pose_rad.len() {
             return Err(SimError::Robot {
                 path: model.source.clone(),
@@ -146,7 +159,11 @@ impl PandaEnv {
         let x = self.uniform(c.target_x_range_m[0], c.target_x_range_m[1]);
         let z = self.uniform(c.target_z_range_m[0], c.target_z_range_m[1]);
         let y = self.uniform(-c.target_y_limit_m, c.target_y_limit_m);
-        let dir = if self.rng.next_u64() & 1 == 0 { 1.0 } else { -1.0 };
+        let dir = if self.rng.next_u64() & 1 == 0 {
+            1.0
+        } else {
+            -1.0
+        };
         self.target = Vec3::new(x, y, z);
         self.target_velocity = Vec3::new(0.0, dir * c.target_speed_m_per_s, 0.0);
         for i in 0..3 {
@@ -167,7 +184,7 @@ impl PandaEnv {
             }
             // Uniform on the unit sphere: normalised Gaussian by Box-Muller pairs.
             let mut v = Vec3::ZERO;
-            while !(v.length() > 1e-6) {
+            while v.length() <= 1e-6 || !v.is_finite() {
                 v = Vec3::new(self.gauss(), self.gauss(), self.gauss());
             }
             self.obstacles[i] = Obstacle {
@@ -209,23 +226,24 @@ impl PandaEnv {
         let lim = self.cfg.target_y_limit_m;
         self.target += self.target_velocity * dt;
         if self.target.y > lim {
-            self.target.y = 2.0 * lim - self.target.y;
-            self.target_velocity.y = -self.target_velocity.y;
+            self.target.y = (2.0 * lim - self.target.y).max(-lim);
+            self.target_velocity.y = -self.target_velocity.y.abs();
         } else if self.target.y < -lim {
-            self.target.y = -2.0 * lim - self.target.y;
-            self.target_velocity.y = -self.target_velocity.y;
+            self.target.y = (-2.0 * lim - self.target.y).min(lim);
+            self.target_velocity.y = self.target_velocity.y.abs();
         }
         let (lo, hi) = (self.cfg.obstacle_box_min_m, self.cfg.obstacle_box_max_m);
         for o in &mut self.obstacles {
             o.position += o.velocity * dt;
             for a in 0..3 {
                 let (l, h) = (lo[a] + o.radius, hi[a] - o.radius);
+                // Mirror what crossed a wall this step; never leave the box.
                 if o.position[a] > h {
-                    o.position[a] = 2.0 * h - o.position[a];
-                    o.velocity[a] = -o.velocity[a];
+                    o.position[a] = (2.0 * h - o.position[a]).max(l);
+                    o.velocity[a] = -o.velocity[a].abs();
                 } else if o.position[a] < l {
-                    o.position[a] = 2.0 * l - o.position[a];
-                    o.velocity[a] = -o.velocity[a];
+                    o.position[a] = (2.0 * l - o.position[a]).min(h);
+                    o.velocity[a] = o.velocity[a].abs();
                 }
             }
         }
@@ -240,7 +258,11 @@ impl PandaEnv {
     }
 
     /// Applies `action`, advances `substeps` physics steps, writes the next observation.
-    pub fn step(&mut self, action: [f32; ACTION_DIM], obs: &mut [f32; OBS_DIM]) -> Result<StepOutcome, SimError> {
+    pub fn step(
+        &mut self,
+        action: [f32; ACTION_DIM],
+        obs: &mut [f32; OBS_DIM],
+    ) -> Result<StepOutcome, SimError> {
         if action.iter().any(|a| !a.is_finite()) {
             return Err(SimError::NonFiniteAction {
                 actor: self.actor.0,
@@ -258,7 +280,8 @@ impl PandaEnv {
             goal[k] = goal[k].clamp(cfg.workspace_min_m[k], cfg.workspace_max_m[k]);
         }
         let target_pose = Pose::from_parts(goal, self.down);
-        self.arm.inverse_kinematics(&target_pose, &mut self.q_target);
+        self.arm
+            .inverse_kinematics(&target_pose, &mut self.q_target);
         let q_target = std::mem::take(&mut self.q_target);
         self.arm.set_targets(&q_target);
         self.q_target = q_target;
@@ -380,7 +403,13 @@ pub struct VecEnv {
 
 impl VecEnv {
     /// `n` environments; env `i` is seeded with `seed` mixed with `i`.
-    pub fn new(cfg: &TaskConfig, model: &RobotModel, n: usize, seed: u64, actor: ActorId) -> Result<Self, SimError> {
+    pub fn new(
+        cfg: &TaskConfig,
+        model: &RobotModel,
+        n: usize,
+        seed: u64,
+        actor: ActorId,
+    ) -> Result<Self, SimError> {
         let mut envs = Vec::with_capacity(n);
         for i in 0..n {
             let env_seed = seed ^ (0x9e37_79b9_7f4a_7c15u64.wrapping_mul(i as u64 + 1));

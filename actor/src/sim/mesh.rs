@@ -49,8 +49,9 @@ fn stl_points(bytes: &[u8]) -> Result<Vec<[f32; 3]>, String> {
             return Ok(points);
         }
     }
-    let text = std::str::from_utf8(bytes)
-        .map_err(|_| "neither a binary STL (size does not match its triangle count) nor ASCII".to_string())?;
+    let text = std::str::from_utf8(bytes).map_err(|_| {
+        "neither a binary STL (size does not match its triangle count) nor ASCII".to_string()
+    })?;
     if !text.trim_start().starts_with("solid") {
         return Err("not an STL file: no 'solid' header and not binary".into());
     }
@@ -58,7 +59,8 @@ fn stl_points(bytes: &[u8]) -> Result<Vec<[f32; 3]>, String> {
     for (n, line) in text.lines().enumerate() {
         let mut it = line.split_whitespace();
         if it.next() == Some("vertex") {
-            points.push(three_floats(&mut it).ok_or_else(|| format!("line {}: bad vertex", n + 1))?);
+            points
+                .push(three_floats(&mut it).ok_or_else(|| format!("line {}: bad vertex", n + 1))?);
         }
     }
     Ok(points)
@@ -70,14 +72,19 @@ fn obj_points(bytes: &[u8]) -> Result<Vec<[f32; 3]>, String> {
     for (n, line) in text.lines().enumerate() {
         let mut it = line.split_whitespace();
         if it.next() == Some("v") {
-            points.push(three_floats(&mut it).ok_or_else(|| format!("line {}: bad vertex", n + 1))?);
+            points
+                .push(three_floats(&mut it).ok_or_else(|| format!("line {}: bad vertex", n + 1))?);
         }
     }
     Ok(points)
 }
 
 fn three_floats<'a>(it: &mut impl Iterator<Item = &'a str>) -> Option<[f32; 3]> {
-    Some([it.next()?.parse().ok()?, it.next()?.parse().ok()?, it.next()?.parse().ok()?])
+    Some([
+        it.next()?.parse().ok()?,
+        it.next()?.parse().ok()?,
+        it.next()?.parse().ok()?,
+    ])
 }
 
 #[cfg(test)]
@@ -109,7 +116,10 @@ mod tests {
     fn reads_binary_and_ascii_stl_and_obj() {
         assert_eq!(stl_points(&cube_binary_stl()).expect("binary").len(), 12);
         let ascii = "solid t\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex 1 0 0\nvertex 0 1 0\nendloop\nendfacet\nendsolid t\n";
-        assert_eq!(stl_points(ascii.as_bytes()).expect("ascii"), vec![[0., 0., 0.], [1., 0., 0.], [0., 1., 0.]]);
+        assert_eq!(
+            stl_points(ascii.as_bytes()).expect("ascii"),
+            vec![[0., 0., 0.], [1., 0., 0.], [0., 1., 0.]]
+        );
         let obj = "# tetra\nv 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\n";
         assert_eq!(obj_points(obj.as_bytes()).expect("obj").len(), 4);
         assert!(stl_points(b"garbage that is neither").is_err());

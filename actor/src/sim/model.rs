@@ -227,7 +227,7 @@ impl RobotModel {
                 }
             };
             let axis = DVec3::from_array(j.axis.xyz.0);
-            if kind != JointKind::Fixed && !(axis.length() > 1e-9) {
+            if kind != JointKind::Fixed && (axis.length() <= 1e-9 || !axis.is_finite()) {
                 return Err(err(format!("joint {:?} has a zero axis", j.name)));
             }
             joints.push(JointModel {
@@ -235,7 +235,11 @@ impl RobotModel {
                 parent: index(&j.parent.link)?,
                 child: index(&j.child.link)?,
                 origin: Frame::from_xyz_rpy(j.origin.xyz.0, j.origin.rpy.0),
-                axis: if kind == JointKind::Fixed { DVec3::Z } else { axis.normalize() },
+                axis: if kind == JointKind::Fixed {
+                    DVec3::Z
+                } else {
+                    axis.normalize()
+                },
                 kind,
                 lower: j.limit.lower,
                 upper: j.limit.upper,
@@ -247,10 +251,15 @@ impl RobotModel {
         let mut parent_of = vec![None; links.len()];
         for (ji, j) in joints.iter().enumerate() {
             if parent_of[j.child].replace(ji).is_some() {
-                return Err(err(format!("link {:?} has two parent joints", links[j.child].name)));
+                return Err(err(format!(
+                    "link {:?} has two parent joints",
+                    links[j.child].name
+                )));
             }
         }
-        let roots: Vec<usize> = (0..links.len()).filter(|l| parent_of[*l].is_none()).collect();
+        let roots: Vec<usize> = (0..links.len())
+            .filter(|l| parent_of[*l].is_none())
+            .collect();
         let [root] = roots[..] else {
             return Err(err(format!(
                 "expected one root link, found {}: {:?}",
@@ -262,7 +271,9 @@ impl RobotModel {
         let mut ordered = Vec::with_capacity(joints.len());
         let mut stack = vec![root];
         while let Some(link) = stack.pop() {
-            let mut children: Vec<usize> = (0..joints.len()).filter(|j| joints[*j].parent == link).collect();
+            let mut children: Vec<usize> = (0..joints.len())
+                .filter(|j| joints[*j].parent == link)
+                .collect();
             children.reverse();
             for j in children {
                 ordered.push(j);
@@ -270,7 +281,9 @@ impl RobotModel {
             }
         }
         if ordered.len() != joints.len() {
-            return Err(err("the joints do not form a tree (a cycle or a detached part)".into()));
+            return Err(err(
+                "the joints do not form a tree (a cycle or a detached part)".into(),
+            ));
         }
         let joints = ordered.into_iter().map(|j| joints[j].clone()).collect();
         Ok(Self {
@@ -291,7 +304,12 @@ impl RobotModel {
     /// and continuous ones, in tree order. Prismatic joints (fingers) stay at their lower limit.
     pub fn actuated_joints(&self) -> Vec<usize> {
         (0..self.joints.len())
-            .filter(|j| matches!(self.joints[*j].kind, JointKind::Revolute | JointKind::Continuous))
+            .filter(|j| {
+                matches!(
+                    self.joints[*j].kind,
+                    JointKind::Revolute | JointKind::Continuous
+                )
+            })
             .collect()
     }
 
@@ -346,7 +364,9 @@ fn geometry_shape(
         }
     };
     Ok(match geometry {
-        urdf_rs::Geometry::Sphere { radius } => SharedShape::ball(positive("sphere radius", *radius)?),
+        urdf_rs::Geometry::Sphere { radius } => {
+            SharedShape::ball(positive("sphere radius", *radius)?)
+        }
         urdf_rs::Geometry::Capsule { radius, length } => {
             // URDF capsules lie along z; `length` is the distance between the sphere centres.
             let r = positive("capsule radius", *radius)?;
@@ -373,13 +393,22 @@ fn geometry_shape(
             })?;
             let scaled: Vec<Vec3> = points
                 .iter()
-                .map(|p| Vec3::new(p[0] * scale[0] as f32, p[1] * scale[1] as f32, p[2] * scale[2] as f32))
+                .map(|p| {
+                    Vec3::new(
+                        p[0] * scale[0] as f32,
+                        p[1] * scale[1] as f32,
+                        p[2] * scale[2] as f32,
+                    )
+                })
                 .collect();
             SharedShape::convex_hull(&scaled).ok_or_else(|| SimError::Mesh {
                 urdf: urdf.to_path_buf(),
                 link: link.to_string(),
                 file: file.clone(),
-                reason: format!("no convex hull of its {} vertices (degenerate mesh)", scaled.len()),
+                reason: format!(
+                    "no convex hull of its {} vertices (degenerate mesh)",
+                    scaled.len()
+                ),
             })?
         }
     })
@@ -388,7 +417,12 @@ fn geometry_shape(
 /// Finds a mesh: `package://pkg/rest` is looked for as `<dir>/pkg/rest` for the URDF's folder
 /// and each ancestor and each `ROS_PACKAGE_PATH` entry (and as `<dir>/rest` when the URDF lies
 /// inside the package itself); `file://` and plain paths are taken relative to the URDF.
-pub fn resolve_mesh(uri: &str, base_dir: &Path, urdf: &Path, link: &str) -> Result<PathBuf, SimError> {
+pub fn resolve_mesh(
+    uri: &str,
+    base_dir: &Path,
+    urdf: &Path,
+    link: &str,
+) -> Result<PathBuf, SimError> {
     let not_found = |tried: Vec<PathBuf>| SimError::MeshNotFound {
         urdf: urdf.to_path_buf(),
         link: link.to_string(),
@@ -406,7 +440,11 @@ pub fn resolve_mesh(uri: &str, base_dir: &Path, urdf: &Path, link: &str) -> Resu
             let candidates = [
                 root.join(package).join(relative),
                 // The URDF lives inside the package: <package>/urdf/robot.urdf.
-                (root.file_name().is_some_and(|n| n == package)).then(|| root.join(relative)).unwrap_or_default(),
+                if root.file_name().is_some_and(|n| n == package) {
+                    root.join(relative)
+                } else {
+                    PathBuf::new()
+                },
             ];
             for c in candidates {
                 if c.as_os_str().is_empty() {
@@ -422,7 +460,11 @@ pub fn resolve_mesh(uri: &str, base_dir: &Path, urdf: &Path, link: &str) -> Resu
     }
     let path = uri.strip_prefix("file://").unwrap_or(uri);
     let path = Path::new(path);
-    let full = if path.is_absolute() { path.to_path_buf() } else { base_dir.join(path) };
+    let full = if path.is_absolute() {
+        path.to_path_buf()
+    } else {
+        base_dir.join(path)
+    };
     if full.is_file() {
         Ok(full)
     } else {

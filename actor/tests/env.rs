@@ -1,0 +1,290 @@
+//! The tracking task: collisions and rewards by hand, scene motion, determinism, and that the
+//! task is neither trivial nor impossible.
+
+use std::path::Path;
+
+use alsac_actor::sim::env::{reward, Obstacle};
+use alsac_actor::sim::{PandaEnv, RobotModel};
+use alsac_common::config::{RewardVariant, Task, TaskConfig};
+use alsac_common::rng::Rng;
+use alsac_common::wire::{ActorId, EnvId, OBS_DIM};
+use rapier3d::glamx::Vec3;
+
+fn panda() -> RobotModel {
+    RobotModel::from_file(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/panda/panda.urdf"))
+        .expect("the shipped Panda loads")
+}
+
+fn env_with(cfg: &TaskConfig, seed: u64) -> PandaEnv {
+    let mut env = PandaEnv::new(cfg, &panda(), seed, ActorId(0), EnvId(0)).expect("env builds");
+    let mut obs = [0.0; OBS_DIM];
+    env.reset(&mut obs);
+    env
+}
+
+fn far_obstacles() -> [Obstacle; 3] {
+    [0.1f32, 0.2, 0.3].map(|r| Obstacle {
+        position: Vec3::new(1.1 - r, 0.7 - r, 1.1 - r),
+        velocity: Vec3::ZERO,
+        radius: r,
+    })
+}
+
+#[test]
+fn reward_branches_match_hand_computed_values() {
+    let mut cfg = TaskConfig::default();
+    // Goal: +15 whatever else.
+    assert_eq!(reward(&cfg, 0.05, 0.2, 0.0), 15.0);
+    // Collision: -30.
+    assert_eq!(reward(&cfg, 0.3, 0.3, 0.005), -30.0);
+    // Shaped: w1 d_t + w3 (d_prev - d_t) + w2 (1 / (1 + d_o))^p.
+    let expected = -800.0 * 0.3 + 1500.0 * (0.32 - 0.3) - 25.0 * (1.0f64 / 1.2).powf(35.0);
+    assert!(
+        (reward(&cfg, 0.3, 0.32, 0.2) as f64 - expected).abs() < 1e-3,
+        "{expected}"
+    );
+    // The baseline variant drops r_diff.
+    cfg.reward = RewardVariant::EuclideanSparse;
+    let expected = -800.0 * 0.3 - 25.0 * (1.0f64 / 1.2).powf(35.0);
+    assert!((reward(&cfg, 0.3, 0.32, 0.2) as f64 - expected).abs() < 1e-3);
+    // Env2's tighter goal.
+    cfg.task = Task::Env2;
+    assert_ne!(reward(&cfg, 0.07, 0.07, 1.0), 15.0);
+    assert_eq!(reward(&cfg, 0.04, 0.07, 1.0), 15.0);
+}
+
+#[test]
+fn an_obstacle_touching_a_link_gives_zero_distance_and_the_collision_reward() {
+    let cfg = TaskConfig::default();
+    let mut env = env_with(&cfg, 1);
+    // A sphere inside the obstacle box, overlapping the hand (the tool centre point is at
+    // x = 0.307, the box starts at 0.30 and a 0.1 m sphere's centre at 0.40).
+    let tcp = env.arm().tcp_pose().translation;
+    let mut obstacles = far_obstacles();
+    obstacles[0] = Obstacle {
+        position: Vec3::new(0.40, tcp.y, tcp.z),
+        velocity: Vec3::ZERO,
+        radius: 0.1,
+    };
+    // Target far from the hand, so the goal branch cannot apply.
+    env.set_scene(Vec3::new(0.5, 0.3, 0.15), Vec3::ZERO, obstacles);
+    assert_eq!(env.obstacle_distance(), 0.0);
+    let mut obs = [0.0; OBS_DIM];
+    let out = env.step([0.0; 3], &mut obs).expect("steps");
+    assert_eq!(out.distance_to_obstacles_m, 0.0);
+    assert_eq!(out.reward, -30.0);
+    assert_eq!(env.summary().collision_steps, 1);
+    assert!(env.summary().safety_rate < 1.0);
+
+    // Clear of the arm: a positive distance that grows one for one as the sphere moves away.
+    let mut env = env_with(&cfg, 1);
+    let tcp = env.arm().tcp_pose().translation;
+    let place = |env: &mut PandaEnv, x: f32| {
+        let mut obstacles = far_obstacles();
+        obstacles[0] = Obstacle {
+            position: Vec3::new(x, tcp.y, tcp.z - 0.1),
+            velocity: Vec3::ZERO,
+            radius: 0.1,
+        };
+        env.set_scene(Vec3::new(0.5, 0.3, 0.15), Vec3::ZERO, obstacles);
+        env.obstacle_distance()
+    };
+    let near = place(&mut env, 0.55);
+    let farther = place(&mut env, 0.56);
+    assert!(near > 0.0 && near < 0.2, "{near}");
+    assert!((farther - near - 0.01).abs() < 2e-3, "{near} -> {farther}");
+}
+
+#[test]
+fn a_step_rewards_with_its_own_distances() {
+    let cfg = TaskConfig::default();
+    let mut env = env_with(&cfg, 3);
+    let mut obs = [0.0; OBS_DIM];
+    let mut prev = {
+        let tcp = Vec3::from_slice(&obs[0..3]);
+        let _ = tcp;
+        env.summary().final_distance_m
+    };
+    let mut rng = Rng::new(5);
+    for _ in 0..50 {
+        let a = [0, 1, 2].map(|_| rng.next_f64() as f32 * 2.0 - 1.0);
+        let out = env.step(a, &mut obs).expect("steps");
+        let ee = Vec3::from_slice(&obs[0..3]);
+        let target = Vec3::from_slice(&obs[6..9]);
+        let d_t = (ee - target).length();
+        assert!((d_t - out.distance_to_target_m).abs() < 1e-5);
+        let expected = reward(&cfg, d_t, prev, out.distance_to_obstacles_m);
+        assert!(
+            (out.reward - expected).abs() < 1e-3,
+            "{} vs {expected}",
+            out.reward
+        );
+        prev = d_t;
+    }
+}
+
+#[test]
+fn target_and_obstacles_move_at_their_speed_and_stay_in_their_box() {
+    let cfg = TaskConfig::default();
+    let mut env = env_with(&cfg, 11);
+    let mut obs = [0.0; OBS_DIM];
+    let mut rng = Rng::new(2);
+    let mut bounced = [false; 4];
+    let mut last = [0.0f32; OBS_DIM];
+    for episode in 0..3 {
+        env.reset(&mut obs);
+        last.copy_from_slice(&obs);
+        for _ in 0..100 {
+            let a = [0, 1, 2].map(|_| rng.next_f64() as f32 * 2.0 - 1.0);
+            env.step(a, &mut obs).expect("steps");
+            let tv = Vec3::from_slice(&obs[9..12]);
+            assert!((tv.length() - 0.25).abs() < 1e-5 && tv.x == 0.0 && tv.z == 0.0);
+            assert!(obs[7].abs() <= 0.30 + 1e-5, "target y {}", obs[7]);
+            bounced[0] |= tv.y != last[10];
+            for i in 0..3 {
+                let base = 12 + 6 * i;
+                let p = Vec3::from_slice(&obs[base..base + 3]);
+                let v = Vec3::from_slice(&obs[base + 3..base + 6]);
+                let r = cfg.obstacle_radii_m[i];
+                assert!(
+                    (v.length() - 0.25).abs() < 1e-4,
+                    "obstacle {i} speed {}",
+                    v.length()
+                );
+                for a in 0..3 {
+                    assert!(
+                        p[a] >= cfg.obstacle_box_min_m[a] + r - 1e-5
+                            && p[a] <= cfg.obstacle_box_max_m[a] - r + 1e-5,
+                        "episode {episode} obstacle {i} axis {a} at {}",
+                        p[a]
+                    );
+                }
+                bounced[i + 1] |= v != Vec3::from_slice(&last[base + 3..base + 6]);
+            }
+            last.copy_from_slice(&obs);
+        }
+    }
+    assert!(
+        bounced.iter().all(|b| *b),
+        "every mover bounced at least once: {bounced:?}"
+    );
+}
+
+fn rollout(seed: u64, steps: usize) -> Vec<[f32; OBS_DIM]> {
+    let cfg = TaskConfig::default();
+    let mut env = env_with(&cfg, seed);
+    let mut rng = Rng::new(seed + 1);
+    let mut obs = [0.0; OBS_DIM];
+    let mut out = Vec::new();
+    for _ in 0..steps {
+        let a = [0, 1, 2].map(|_| rng.next_f64() as f32 * 2.0 - 1.0);
+        let o = env.step(a, &mut obs).expect("steps");
+        out.push(obs);
+        if o.done() {
+            env.reset(&mut obs);
+            out.push(obs);
+        }
+    }
+    out
+}
+
+#[test]
+fn the_same_seed_gives_the_same_trajectory_bit_for_bit() {
+    let a = rollout(42, 150);
+    let b = rollout(42, 150);
+    assert!(a
+        .iter()
+        .zip(&b)
+        .all(|(x, y)| x.iter().zip(y).all(|(u, v)| u.to_bits() == v.to_bits())));
+    let c = rollout(43, 150);
+    assert_ne!(a[0][6..], c[0][6..], "another seed, another scene");
+}
+
+#[test]
+fn a_non_finite_action_is_an_error_naming_the_env_and_step() {
+    let cfg = TaskConfig::default();
+    let mut env = PandaEnv::new(&cfg, &panda(), 0, ActorId(3), EnvId(2)).expect("env");
+    let mut obs = [0.0; OBS_DIM];
+    env.reset(&mut obs);
+    env.step([0.0; 3], &mut obs).expect("a normal step");
+    let before = obs;
+    let err = env
+        .step([0.0, f32::NAN, 0.0], &mut obs)
+        .expect_err("NaN refused");
+    let msg = err.to_string();
+    assert!(
+        msg.contains("actor 3") && msg.contains("env 2") && msg.contains("step 1"),
+        "{msg}"
+    );
+    assert_eq!(obs, before, "the simulation was not touched");
+    assert!(
+        env.step([0.1, 0.0, 0.0], &mut obs).is_ok(),
+        "and it goes on"
+    );
+}
+
+/// Mean success and safety rate over `episodes` episodes of a policy.
+fn evaluate(
+    cfg: &TaskConfig,
+    episodes: usize,
+    mut policy: impl FnMut(&[f32; OBS_DIM]) -> [f32; 3],
+) -> (f32, f32) {
+    let mut env = env_with(cfg, 7);
+    let mut obs = [0.0; OBS_DIM];
+    let (mut success, mut safety) = (0.0, 0.0);
+    for _ in 0..episodes {
+        env.reset(&mut obs);
+        loop {
+            let a = policy(&obs);
+            if env.step(a, &mut obs).expect("steps").done() {
+                break;
+            }
+        }
+        let s = env.summary();
+        success += s.success_rate;
+        safety += s.safety_rate;
+    }
+    (success / episodes as f32, safety / episodes as f32)
+}
+
+#[test]
+fn random_actions_rarely_succeed_and_sometimes_collide_while_steering_at_the_target_succeeds() {
+    let cfg = TaskConfig::default();
+    let mut rng = Rng::new(9);
+    let (random_success, random_safety) = evaluate(&cfg, 100, |_| {
+        [0, 1, 2].map(|_| rng.next_f64() as f32 * 2.0 - 1.0)
+    });
+    eprintln!("random: success {random_success}, safety {random_safety}");
+    assert!(random_success < 0.3, "random success {random_success}");
+    assert!(
+        random_safety < 1.0,
+        "random policy never collided: the obstacles never reach the arm"
+    );
+
+    // Steer straight at where the target will be after this control period.
+    let scripted = |obs: &[f32; OBS_DIM]| {
+        let ee = Vec3::from_slice(&obs[0..3]);
+        let target = Vec3::from_slice(&obs[6..9]) + Vec3::from_slice(&obs[9..12]) * (10.0 / 240.0);
+        let a = (target - ee) / 0.05;
+        [a.x, a.y, a.z].map(|v| v.clamp(-1.0, 1.0))
+    };
+    let (success, _) = evaluate(&cfg, 20, scripted);
+    eprintln!("scripted: success {success}");
+    assert!(success > 0.6, "scripted success {success}");
+}
+
+#[test]
+fn a_zero_action_holds_the_hand_still() {
+    let cfg = TaskConfig::default();
+    let mut env = env_with(&cfg, 4);
+    let start = env.arm().tcp_pose().translation;
+    let mut obs = [0.0; OBS_DIM];
+    for _ in 0..99 {
+        env.step([0.0; 3], &mut obs).expect("steps");
+    }
+    let drift = (env.arm().tcp_pose().translation - start).length();
+    assert!(
+        drift < 1e-3,
+        "the hand drifted {drift} m in 99 steps of doing nothing"
+    );
+}
