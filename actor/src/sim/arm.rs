@@ -17,6 +17,8 @@ use super::SimError;
 const OMEGA: f32 = 200.0;
 const STIFFNESS: f32 = OMEGA * OMEGA;
 const DAMPING: f32 = 2.0 * OMEGA;
+/// Solver substeps per physics step.
+const SOLVER_ITERATIONS: usize = 1;
 
 /// One collision shape attached to an arm body.
 #[derive(Clone)]
@@ -124,6 +126,11 @@ impl Arm {
         let mut world = PhysicsWorld::new();
         world.gravity = Vector::new(0.0, 0.0, -9.81);
         world.integration_parameters.dt = dt;
+        // One solver substep per physics step: each substep rebuilds the multibody's mass
+        // matrix and its LU factorisation (63% of a step's time with rapier's default of 4),
+        // and an arm without contacts, whose only constraints are its implicit motors and
+        // limits, tracks as well with one (the motor and limit tests hold).
+        world.integration_parameters.num_solver_iterations = SOLVER_ITERATIONS;
 
         // Mass properties per body, from the inertials of its links.
         let n_bodies = actuated.len() + 1;
