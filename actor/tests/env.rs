@@ -288,3 +288,56 @@ fn a_zero_action_holds_the_hand_still() {
         "the hand drifted {drift} m in 99 steps of doing nothing"
     );
 }
+
+#[test]
+fn a_diverged_simulation_is_detected_reported_and_counted() {
+    let cfg = TaskConfig::default();
+    let mut env = env_with(&cfg, 8);
+    let mut obs = [0.0; OBS_DIM];
+    env.step([0.1, 0.0, 0.0], &mut obs).expect("steps");
+    let before = obs;
+    // Corrupt the state as a blown-up solver would.
+    env.arm_mut().set_configuration(&[f32::NAN; 7]);
+    let out = env
+        .step([0.0; 3], &mut obs)
+        .expect("a diverged step is reported, not an error");
+    assert!(out.diverged && out.truncated && !out.terminal);
+    assert_eq!(obs, before, "the last finite observation is handed back");
+    assert_eq!(env.summary().diverged_resets, 1);
+    env.reset(&mut obs);
+    assert!(obs.iter().all(|v| v.is_finite()), "reset recovers");
+    assert!(env
+        .step([0.0; 3], &mut obs)
+        .expect("steps")
+        .distance_to_target_m
+        .is_finite());
+}
+
+#[test]
+fn vec_env_steps_all_envs_into_one_buffer_and_resets_finished_ones() {
+    use alsac_actor::sim::VecEnv;
+    let cfg = TaskConfig {
+        episode_steps: 5,
+        ..TaskConfig::default()
+    };
+    let mut venv = VecEnv::new(&cfg, &panda(), 3, 1, ActorId(2)).expect("vec env");
+    assert_eq!(venv.obs.len(), 3 * OBS_DIM);
+    // Different seeds per env: different targets.
+    assert_ne!(venv.obs[6..9], venv.obs[OBS_DIM + 6..OBS_DIM + 9]);
+    let actions = vec![0.0f32; 9];
+    for step in 1..=5 {
+        venv.step(&actions).expect("steps");
+        assert_eq!(venv.outcomes.len(), 3);
+        let done = step == 5;
+        for i in 0..3 {
+            assert_eq!(venv.outcomes[i].truncated, done);
+            assert_eq!(venv.finished[i].is_some(), done);
+        }
+    }
+    let s = venv.finished[1].expect("summary");
+    assert_eq!((s.actor, s.env.0, s.length_steps), (ActorId(2), 1, 5));
+    // After the automatic reset, obs is the new episode's first observation and next_obs the
+    // last one of the old episode.
+    assert_ne!(venv.obs[..OBS_DIM], venv.next_obs[..OBS_DIM]);
+    assert_eq!(venv.envs()[0].position().1, 0);
+}

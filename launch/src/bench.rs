@@ -322,3 +322,39 @@ pub fn report_replay(result: &ReplayBench, json: Option<&PathBuf>) -> Result<()>
     }
     Ok(())
 }
+
+/// What `alsac bench env` measures.
+#[derive(Debug, Clone, Serialize)]
+pub struct EnvBench {
+    /// Environment steps per second with a random policy, all environments together.
+    pub env_steps_per_sec: f64,
+    /// Environments stepped together (one `VecEnv`).
+    pub envs: usize,
+}
+
+/// Steps a `VecEnv` of `envs` with random actions for `seconds` (one core).
+pub fn env(
+    config: &alsac_common::config::RunConfig,
+    envs: usize,
+    seconds: f64,
+) -> Result<EnvBench> {
+    use alsac_actor::sim::{RobotModel, VecEnv};
+    let urdf = crate::tools::resolve_asset(&config.env.urdf).context("env.urdf")?;
+    let model = RobotModel::from_file(&urdf)?;
+    let mut venv = VecEnv::new(&config.env, &model, envs, config.run.seed, ActorId(0))?;
+    let mut rng = alsac_common::rng::Rng::new(1);
+    let mut actions = vec![0.0f32; envs * 3];
+    let mut steps = 0u64;
+    let start = Instant::now();
+    while start.elapsed().as_secs_f64() < seconds {
+        for a in actions.iter_mut() {
+            *a = rng.next_f64() as f32 * 2.0 - 1.0;
+        }
+        venv.step(&actions)?;
+        steps += envs as u64;
+    }
+    Ok(EnvBench {
+        env_steps_per_sec: steps as f64 / start.elapsed().as_secs_f64(),
+        envs,
+    })
+}

@@ -3,6 +3,7 @@
 
 pub mod bench;
 pub mod probe;
+pub mod tools;
 
 use std::sync::atomic::{AtomicU64, Ordering};
 

@@ -35,11 +35,56 @@ enum Command {
         #[command(subcommand)]
         command: BenchCommand,
     },
+    /// Robot description tools.
+    Robot {
+        #[command(subcommand)]
+        command: RobotCommand,
+    },
+    /// Environment tools.
+    Env {
+        #[command(subcommand)]
+        command: EnvCommand,
+    },
     /// A transport peer role (used by the tests and `alsac bench transport`).
     #[command(hide = true)]
     TransportProbe {
         #[command(subcommand)]
         role: alsac_launch::probe::ProbeRole,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum RobotCommand {
+    /// Print the world pose of every link frame as JSON, the base fixed at the origin.
+    Fk {
+        /// A serial-arm URDF.
+        #[arg(long)]
+        urdf: PathBuf,
+        /// Joint values, rad (or m), comma separated, one per revolute joint in tree order.
+        #[arg(long, allow_hyphen_values = true)]
+        q: String,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum EnvCommand {
+    /// Run episodes, write one CSV row per step, print the episode metrics.
+    Rollout {
+        /// Config file (TOML); default: the embedded paper defaults.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Seed of the scene and the policy.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Episodes.
+        #[arg(long, default_value_t = 1)]
+        episodes: u64,
+        /// The policy: only `random` for now (trained policies come with the learner).
+        #[arg(long, default_value = "random")]
+        policy: String,
+        /// The CSV file to write.
+        #[arg(long)]
+        out: PathBuf,
     },
 }
 
@@ -55,6 +100,21 @@ enum ConfigCommand {
 
 #[derive(Debug, Subcommand)]
 enum BenchCommand {
+    /// Environment steps per second with a random policy (one core).
+    Env {
+        /// Environments in the VecEnv.
+        #[arg(long, default_value_t = 1)]
+        envs: usize,
+        /// Seconds to run.
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f64,
+        /// Also write `{"env_steps_per_sec": N, "envs": E}` here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Config file (TOML); default: the embedded paper defaults.
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
     /// Replay table insert and sample rates (one core).
     Replay {
         /// Seconds of sampling per sampler.
@@ -116,6 +176,54 @@ fn main() -> Result<()> {
         } => {
             let result = alsac_launch::bench::replay(seconds)?;
             alsac_launch::bench::report_replay(&result, json.as_ref())
+        }
+        Command::Bench {
+            command:
+                BenchCommand::Env {
+                    envs,
+                    seconds,
+                    json,
+                    config,
+                },
+        } => {
+            let config = load(config.as_ref())?;
+            let result = alsac_launch::bench::env(&config, envs.max(1), seconds)?;
+            println!(
+                "{:.0} env steps/s ({} envs, one core)",
+                result.env_steps_per_sec, result.envs
+            );
+            if let Some(path) = json {
+                std::fs::write(&path, serde_json::to_string_pretty(&result)?)
+                    .with_context(|| format!("writing {}", path.display()))?;
+            }
+            Ok(())
+        }
+        Command::Robot {
+            command: RobotCommand::Fk { urdf, q },
+        } => {
+            let q = alsac_launch::tools::parse_q(&q)?;
+            let report = alsac_launch::tools::forward_kinematics(&urdf, &q)?;
+            println!("{}", serde_json::to_string_pretty(&report)?);
+            Ok(())
+        }
+        Command::Env {
+            command:
+                EnvCommand::Rollout {
+                    config,
+                    seed,
+                    episodes,
+                    policy,
+                    out,
+                },
+        } => {
+            if policy != "random" {
+                bail!("--policy {policy:?}: only `random` is available until the learner exists");
+            }
+            let config = load(config.as_ref())?;
+            let summaries = alsac_launch::tools::rollout(&config, seed, episodes.max(1), &out)?;
+            alsac_launch::tools::print_summaries(&summaries);
+            println!("wrote {}", out.display());
+            Ok(())
         }
         Command::TransportProbe { role } => alsac_launch::probe::run(role),
     }

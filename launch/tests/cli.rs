@@ -43,3 +43,81 @@ fn train_says_plainly_that_it_cannot_run_yet() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("not part of this build"), "{err}");
 }
+
+#[test]
+fn robot_fk_prints_every_link_as_json() {
+    let urdf = concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/panda/panda.urdf");
+    let out = alsac(&[
+        "robot",
+        "fk",
+        "--urdf",
+        urdf,
+        "--q",
+        "0,-0.785398,0,-2.356194,0,1.570796,0.785398",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    let links = json["links"].as_array().expect("links");
+    let tcp = links
+        .iter()
+        .find(|l| l["name"] == "panda_hand_tcp")
+        .expect("tcp frame");
+    let p: Vec<f64> = tcp["position"]
+        .as_array()
+        .expect("position")
+        .iter()
+        .map(|v| v.as_f64().expect("number"))
+        .collect();
+    assert!(
+        (p[0] - 0.3069).abs() < 2e-3 && p[1].abs() < 1e-6 && (p[2] - 0.4869).abs() < 2e-3,
+        "{p:?}"
+    );
+    assert_eq!(
+        tcp["quaternion_xyzw"].as_array().expect("quaternion").len(),
+        4
+    );
+    let bad = alsac(&["robot", "fk", "--urdf", urdf, "--q", "0,1,2"]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("7 actuated joints"));
+}
+
+#[test]
+fn env_rollout_is_deterministic_and_seeds_differ() {
+    let dir = std::env::temp_dir().join(format!("alsac-rollout-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let run = |seed: &str, name: &str| {
+        let path = dir.join(name);
+        let out = alsac(&[
+            "env",
+            "rollout",
+            "--seed",
+            seed,
+            "--episodes",
+            "2",
+            "--out",
+            path.to_str().expect("utf-8"),
+        ]);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(String::from_utf8_lossy(&out.stdout).contains("mean"));
+        std::fs::read(&path).expect("csv")
+    };
+    let a = run("5", "a.csv");
+    let b = run("5", "b.csv");
+    let c = run("6", "c.csv");
+    assert_eq!(a, b, "same seed, same CSV byte for byte");
+    assert_ne!(a, c);
+    assert_eq!(
+        String::from_utf8_lossy(&a).lines().count(),
+        1 + 200,
+        "a header and 2 x 100 steps"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

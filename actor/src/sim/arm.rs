@@ -49,6 +49,17 @@ pub struct Arm {
     ik_options: InverseKinematicsOption,
     displacements: DVector<f32>,
     targets: Vec<f32>,
+    /// What the arm was built from, to rebuild it after the state went non-finite.
+    recipe: Recipe,
+}
+
+#[derive(Clone)]
+struct Recipe {
+    model: RobotModel,
+    tcp_link: String,
+    tcp_offset_m: f64,
+    dt: f32,
+    ik_damping: f32,
 }
 
 impl Arm {
@@ -274,6 +285,13 @@ impl Arm {
             },
             displacements: DVector::zeros(dofs),
             targets: vec![0.0; dofs],
+            recipe: Recipe {
+                model: model.clone(),
+                tcp_link: tcp_link.to_string(),
+                tcp_offset_m,
+                dt,
+                ik_damping,
+            },
         };
         arm.refresh_shapes();
         Ok(arm)
@@ -307,10 +325,18 @@ impl Arm {
         }
     }
 
-    /// Puts the arm at `q` at rest, with its motors holding `q`.
+    /// Puts the arm at `q` at rest, with its motors holding `q`. An arm whose state went
+    /// non-finite is rebuilt first (a NaN cannot be displaced away).
     pub fn set_configuration(&mut self, q: &[f32]) {
         let mut current = vec![0.0; self.dofs()];
         self.joint_positions(&mut current);
+        if !self.is_finite() || current.iter().any(|v| !v.is_finite()) {
+            let r = self.recipe.clone();
+            if let Ok(fresh) = Arm::new(&r.model, &r.tcp_link, r.tcp_offset_m, r.dt, r.ik_damping) {
+                *self = fresh;
+            }
+            self.joint_positions(&mut current);
+        }
         let Some((mb, _)) = self.world.multibody_joints.get_mut(self.joints[0]) else {
             return;
         };

@@ -272,6 +272,9 @@ impl PandaEnv {
                 action,
             });
         }
+        if !self.arm.is_finite() {
+            return Ok(self.abandon(obs));
+        }
         let cfg = &self.cfg;
         let a = action.map(|v| v.clamp(-1.0, 1.0));
         let tcp = self.arm.tcp_pose().translation;
@@ -292,18 +295,7 @@ impl PandaEnv {
         }
         self.step += 1;
         if !self.arm.is_finite() {
-            // Abandon the episode: report it, hand back the last finite observation, and let
-            // the caller reset.
-            self.diverged += 1;
-            *obs = self.last_obs;
-            return Ok(StepOutcome {
-                reward: 0.0,
-                terminal: false,
-                truncated: true,
-                distance_to_target_m: self.prev_distance,
-                distance_to_obstacles_m: 0.0,
-                diverged: true,
-            });
+            return Ok(self.abandon(obs));
         }
         self.arm.refresh_shapes();
         let d_t = (self.arm.tcp_pose().translation - self.target).length();
@@ -325,6 +317,21 @@ impl PandaEnv {
             distance_to_obstacles_m: d_o,
             diverged: false,
         })
+    }
+
+    /// Ends an episode whose simulation diverged: counted, reported, the last finite
+    /// observation handed back, and the caller resets.
+    fn abandon(&mut self, obs: &mut [f32; OBS_DIM]) -> StepOutcome {
+        self.diverged += 1;
+        *obs = self.last_obs;
+        StepOutcome {
+            reward: 0.0,
+            terminal: false,
+            truncated: true,
+            distance_to_target_m: self.prev_distance,
+            distance_to_obstacles_m: 0.0,
+            diverged: true,
+        }
     }
 
     /// The metrics of the episode so far (eq. 18-19; rates over the step limit).
