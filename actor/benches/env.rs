@@ -54,7 +54,9 @@ fn env_step(c: &mut Criterion) {
             }
         })
     });
-    let target = env.arm().tcp_pose();
+    // A typical step's IK: the goal 5 cm along each axis from where the hand is.
+    let mut target = env.arm().tcp_pose();
+    target.translation += rapier3d::glamx::Vec3::new(0.05, 0.05, -0.05);
     let mut q = vec![0.0f32; 7];
     group.bench_function("inverse_kinematics", |b| {
         b.iter(|| env.arm_mut().inverse_kinematics(&target, &mut q))

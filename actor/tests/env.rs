@@ -341,3 +341,28 @@ fn vec_env_steps_all_envs_into_one_buffer_and_resets_finished_ones() {
     assert_ne!(venv.obs[..OBS_DIM], venv.next_obs[..OBS_DIM]);
     assert_eq!(venv.envs()[0].position().1, 0);
 }
+
+#[test]
+fn terminate_on_collision_ends_the_episode_as_a_true_terminal() {
+    let cfg = TaskConfig {
+        terminate_on_collision: true,
+        ..TaskConfig::default()
+    };
+    let mut env = env_with(&cfg, 1);
+    let tcp = env.arm().tcp_pose().translation;
+    let mut obstacles = far_obstacles();
+    obstacles[0] = Obstacle {
+        position: Vec3::new(0.40, tcp.y, tcp.z),
+        velocity: Vec3::ZERO,
+        radius: 0.1,
+    };
+    env.set_scene(Vec3::new(0.5, 0.3, 0.15), Vec3::ZERO, obstacles);
+    let mut obs = [0.0; OBS_DIM];
+    let out = env.step([0.0; 3], &mut obs).expect("steps");
+    assert!(out.terminal && !out.truncated && out.done());
+    // By default a collision is counted and the episode goes on.
+    let mut env = env_with(&TaskConfig::default(), 1);
+    env.set_scene(Vec3::new(0.5, 0.3, 0.15), Vec3::ZERO, obstacles);
+    let out = env.step([0.0; 3], &mut obs).expect("steps");
+    assert!(out.reward == -30.0 && !out.done());
+}

@@ -227,3 +227,38 @@ fn ik_reaches_targets_across_the_workspace_within_a_millimetre() {
     }
     eprintln!("worst IK error {worst} m");
 }
+
+/// Joint 7 swung 1 rad for a quarter second, with the URDF's effort limit replaced by `effort`.
+fn joint7_travel(effort: &str) -> f32 {
+    let text = std::fs::read_to_string(panda_path()).expect("urdf");
+    let marker = "<limit lower=\"-2.8973\" upper=\"2.8973\" effort=\"12\"";
+    let last = text.rfind(marker).expect("joint 7's limit");
+    let mut edited = text.clone();
+    edited.replace_range(
+        last..last + marker.len(),
+        &format!("<limit lower=\"-2.8973\" upper=\"2.8973\" effort=\"{effort}\""),
+    );
+    let model = RobotModel::from_str(&edited, &panda_path()).expect("edited URDF");
+    let mut arm = Arm::new(&model, TCP_LINK, TCP_OFFSET_M, 1.0 / 240.0, 0.01).expect("arm");
+    let ready: Vec<f32> = READY.iter().map(|v| *v as f32).collect();
+    arm.set_configuration(&ready);
+    let mut target = ready.clone();
+    target[6] += 1.0;
+    arm.set_targets(&target);
+    for _ in 0..60 {
+        arm.step();
+    }
+    let mut q = vec![0.0; 7];
+    arm.joint_positions(&mut q);
+    q[6] - ready[6]
+}
+
+#[test]
+fn effort_limits_from_the_urdf_are_respected() {
+    // With Franka's 12 N m the wrist gets there; capped at 0.05 N m it cannot accelerate its
+    // inertia to follow (rapier ignores URDF efforts: the loader caps the motor force).
+    let strong = joint7_travel("12");
+    let weak = joint7_travel("0.05");
+    assert!(strong > 0.9, "12 N m moved joint 7 by {strong} rad");
+    assert!(weak < 0.5 * strong, "0.05 N m moved it by {weak} rad");
+}
