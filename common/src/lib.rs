@@ -3,6 +3,8 @@
 #![warn(missing_docs)]
 
 pub mod config;
+#[cfg(feature = "nets")]
+pub mod nets;
 pub mod rng;
 pub mod transport;
 pub mod wire;

@@ -590,40 +590,55 @@ pub struct SampledBatchMut<'a> {
     pub weights: &'a mut [f32],
 }
 
-impl<'a> SampledBatch<'a> {
-    /// Reads the columns out of payload bytes laid out by `layout`.
-    pub fn parse(layout: BatchLayout, bytes: &'a [u8]) -> Result<Self, WireError> {
-        let expected = layout.byte_len();
-        if bytes.len() != expected {
+impl BatchLayout {
+    /// Checks that `len` payload bytes fit this layout; the byte offset of the float columns.
+    fn check(&self, len: usize) -> Result<usize, WireError> {
+        let expected = self.byte_len();
+        if len != expected {
             return Err(WireError::BadLength {
                 message: "SampledBatch",
-                found: bytes.len(),
+                found: len,
                 expected,
             });
         }
-        let misaligned = |_| WireError::Misaligned {
-            message: "SampledBatch",
-        };
-        let (key_bytes, rest) = bytes.split_at(layout.batch_size * 8);
-        let keys: &[u64] = bytemuck::try_cast_slice(key_bytes).map_err(misaligned)?;
-        let floats: &[f32] = bytemuck::try_cast_slice(rest).map_err(misaligned)?;
-        let [c0, c1, c2, c3, c4, c5, _] = layout.float_counts();
-        let (states, rest) = floats.split_at(c0);
-        let (mask, rest) = rest.split_at(c1);
-        let (actions, rest) = rest.split_at(c2);
-        let (rewards, rest) = rest.split_at(c3);
-        let (terminals, rest) = rest.split_at(c4);
-        let (truncations, weights) = rest.split_at(c5);
+        Ok(self.batch_size * 8)
+    }
+
+    /// Ends of the float columns in the float section: states, mask, actions, rewards,
+    /// terminals, truncations (weights run to the end).
+    fn float_ends(&self) -> [usize; 6] {
+        let c = self.float_counts();
+        let mut ends = [0; 6];
+        let mut at = 0;
+        for (e, n) in ends.iter_mut().zip(c) {
+            at += n;
+            *e = at;
+        }
+        ends
+    }
+}
+
+const MISALIGNED: WireError = WireError::Misaligned {
+    message: "SampledBatch",
+};
+
+impl<'a> SampledBatch<'a> {
+    /// Reads the columns out of payload bytes laid out by `layout`.
+    pub fn parse(layout: BatchLayout, bytes: &'a [u8]) -> Result<Self, WireError> {
+        let (key_bytes, rest) = bytes.split_at(layout.check(bytes.len())?);
+        let keys: &[u64] = bytemuck::try_cast_slice(key_bytes).map_err(|_| MISALIGNED)?;
+        let floats: &[f32] = bytemuck::try_cast_slice(rest).map_err(|_| MISALIGNED)?;
+        let [e0, e1, e2, e3, e4, e5] = layout.float_ends();
         Ok(Self {
             layout,
             keys,
-            states,
-            mask,
-            actions,
-            rewards,
-            terminals,
-            truncations,
-            weights,
+            states: &floats[..e0],
+            mask: &floats[e0..e1],
+            actions: &floats[e1..e2],
+            rewards: &floats[e2..e3],
+            terminals: &floats[e3..e4],
+            truncations: &floats[e4..e5],
+            weights: &floats[e5..],
         })
     }
 }
@@ -631,27 +646,16 @@ impl<'a> SampledBatch<'a> {
 impl<'a> SampledBatchMut<'a> {
     /// Splits payload bytes laid out by `layout` into writable columns.
     pub fn parse(layout: BatchLayout, bytes: &'a mut [u8]) -> Result<Self, WireError> {
-        let expected = layout.byte_len();
-        if bytes.len() != expected {
-            return Err(WireError::BadLength {
-                message: "SampledBatch",
-                found: bytes.len(),
-                expected,
-            });
-        }
-        let misaligned = |_| WireError::Misaligned {
-            message: "SampledBatch",
-        };
-        let (key_bytes, rest) = bytes.split_at_mut(layout.batch_size * 8);
-        let keys: &mut [u64] = bytemuck::try_cast_slice_mut(key_bytes).map_err(misaligned)?;
-        let floats: &mut [f32] = bytemuck::try_cast_slice_mut(rest).map_err(misaligned)?;
-        let [c0, c1, c2, c3, c4, c5, _] = layout.float_counts();
-        let (states, rest) = floats.split_at_mut(c0);
-        let (mask, rest) = rest.split_at_mut(c1);
-        let (actions, rest) = rest.split_at_mut(c2);
-        let (rewards, rest) = rest.split_at_mut(c3);
-        let (terminals, rest) = rest.split_at_mut(c4);
-        let (truncations, weights) = rest.split_at_mut(c5);
+        let (key_bytes, rest) = bytes.split_at_mut(layout.check(bytes.len())?);
+        let keys: &mut [u64] = bytemuck::try_cast_slice_mut(key_bytes).map_err(|_| MISALIGNED)?;
+        let floats: &mut [f32] = bytemuck::try_cast_slice_mut(rest).map_err(|_| MISALIGNED)?;
+        let [e0, e1, e2, e3, e4, e5] = layout.float_ends();
+        let (states, rest) = floats.split_at_mut(e0);
+        let (mask, rest) = rest.split_at_mut(e1 - e0);
+        let (actions, rest) = rest.split_at_mut(e2 - e1);
+        let (rewards, rest) = rest.split_at_mut(e3 - e2);
+        let (terminals, rest) = rest.split_at_mut(e4 - e3);
+        let (truncations, weights) = rest.split_at_mut(e5 - e4);
         Ok(Self {
             layout,
             keys,
