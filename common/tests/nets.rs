@@ -290,3 +290,111 @@ fn squashed_gaussian_log_prob_matches_the_density_of_tanh_of_a_gaussian() {
         );
     }
 }
+
+mod adam {
+    use alsac_common::nets::adam::Adam;
+    use candle_core::{DType, Device, Tensor};
+    use candle_nn::{Init, VarMap};
+
+    fn quadratic(varmap: &VarMap) -> Tensor {
+        let vars = varmap.all_vars();
+        let x = vars[0].as_tensor();
+        let target = Tensor::new(&[3.0f32, -2.0], &Device::Cpu).expect("target");
+        (x - target)
+            .expect("sub")
+            .sqr()
+            .expect("sqr")
+            .sum_all()
+            .expect("sum")
+    }
+
+    fn problem() -> VarMap {
+        let varmap = VarMap::new();
+        varmap
+            .get(2, "x", Init::Const(0.0), DType::F32, &Device::Cpu)
+            .expect("var");
+        varmap
+    }
+
+    #[test]
+    fn the_first_step_is_the_formula_and_it_converges() {
+        let varmap = problem();
+        let mut adam = Adam::new(&varmap, 0.1).expect("adam");
+        adam.step(&quadratic(&varmap).backward().expect("grads"))
+            .expect("step");
+        // Step 1: m_hat = g, v_hat = g^2, so the update is lr * g / (|g| + eps) = 0.1 sign(g).
+        let x = varmap.all_vars()[0]
+            .as_tensor()
+            .to_vec1::<f32>()
+            .expect("x");
+        assert!(
+            (x[0] - 0.1).abs() < 1e-6 && (x[1] + 0.1).abs() < 1e-6,
+            "{x:?}"
+        );
+        for _ in 0..500 {
+            adam.step(&quadratic(&varmap).backward().expect("grads"))
+                .expect("step");
+        }
+        let loss = quadratic(&varmap).to_scalar::<f32>().expect("loss");
+        assert!(loss < 1e-3, "loss {loss}");
+        assert_eq!(adam.steps(), 501);
+    }
+
+    #[test]
+    fn a_restored_state_continues_bit_for_bit() {
+        // Uninterrupted: 20 steps.
+        let a = problem();
+        let mut adam_a = Adam::new(&a, 0.05).expect("adam");
+        for _ in 0..20 {
+            adam_a
+                .step(&quadratic(&a).backward().expect("g"))
+                .expect("step");
+        }
+        // Interrupted after 7: weights and state through safetensors bytes, then 13 more.
+        let b = problem();
+        let mut adam_b = Adam::new(&b, 0.05).expect("adam");
+        for _ in 0..7 {
+            adam_b
+                .step(&quadratic(&b).backward().expect("g"))
+                .expect("step");
+        }
+        let mut saved = adam_b.state().expect("state");
+        saved.insert("x".into(), b.all_vars()[0].as_tensor().clone());
+        let bytes = safetensors::serialize(&saved, None).expect("serialize");
+        let loaded = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).expect("load");
+        let c = problem();
+        c.all_vars()[0].set(&loaded["x"]).expect("restore x");
+        let mut adam_c = Adam::new(&c, 0.05).expect("adam");
+        adam_c.load_state(&loaded).expect("restore adam");
+        assert_eq!(adam_c.steps(), 7);
+        for _ in 0..13 {
+            adam_c
+                .step(&quadratic(&c).backward().expect("g"))
+                .expect("step");
+        }
+        let xa = a.all_vars()[0].as_tensor().to_vec1::<f32>().expect("a");
+        let xc = c.all_vars()[0].as_tensor().to_vec1::<f32>().expect("c");
+        assert_eq!(
+            xa.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            xc.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        );
+    }
+
+    #[test]
+    fn a_state_of_another_shape_is_refused_naming_the_tensor_and_both_shapes() {
+        let varmap = problem();
+        let adam = Adam::new(&varmap, 0.1).expect("adam");
+        let mut state = adam.state().expect("state");
+        state.insert(
+            "adam.m.x".into(),
+            Tensor::zeros(3, DType::F32, &Device::Cpu).expect("t"),
+        );
+        let mut other = Adam::new(&varmap, 0.1).expect("adam");
+        let err = other.load_state(&state).expect_err("wrong shape");
+        let msg = err.to_string();
+        assert!(
+            msg.contains("adam.m.x") && msg.contains("[3]") && msg.contains("[2]"),
+            "{msg}"
+        );
+    }
+}

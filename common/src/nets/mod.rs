@@ -9,6 +9,12 @@
 //! Inputs are windows: `states` `[B, K, 30]` (oldest first, the current state last) and `mask`
 //! `[B, K]` (1 for real states, 0 for the zero padding before an episode's start).
 
+pub mod adam;
+
+/// candle itself, for the learner's algorithms (so that this module stays its only door).
+pub use candle_core as candle;
+pub use candle_nn;
+
 use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::rnn::{LSTMConfig, LSTMState, RNN};
 use candle_nn::{linear, Linear, VarBuilder};
