@@ -110,6 +110,8 @@ impl Sac {
             nets,
             VarBuilder::from_varmap(&target_vars, DType::F32, &device),
         )?;
+        alsac_common::nets::init_seeded(&actor_vars, seed ^ 0xac70)?;
+        alsac_common::nets::init_seeded(&critic_vars, seed ^ 0xc217)?;
         for (src, dst) in pairs(&critic_vars, &target_vars)? {
             dst.set(src.as_tensor())?;
         }
@@ -169,6 +171,12 @@ impl Sac {
     /// The actor, for acting.
     pub fn actor(&self) -> &GaussianPolicy {
         &self.actor
+    }
+
+    /// An exploratory action for each window, drawn with this learner's seeded generator.
+    pub fn explore(&mut self, states: &Tensor, mask: &Tensor) -> Result<Tensor> {
+        let noise = self.noise(states.dim(0)?)?;
+        Ok(self.actor.sample(states, mask, &noise)?.action)
     }
 
     /// The actor's variables (the weights broadcast to actors).

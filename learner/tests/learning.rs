@@ -71,8 +71,8 @@ fn evaluate(mut policy: impl FnMut(&[f32; OBS_DIM]) -> [f32; 3], episodes: usize
     total / episodes as f32
 }
 
-#[test]
-fn sac_learns_to_reach_the_goal() {
+/// Trains SAC from `seed` and returns the deterministic policy's mean return.
+fn train_and_evaluate(seed: u64) -> (f32, f32) {
     let nets = NetsConfig {
         encoder: EncoderKind::Mlp,
         history_len: 1,
@@ -88,7 +88,7 @@ fn sac_learns_to_reach_the_goal() {
         batch_size: 64,
         ..LearnerConfig::default()
     };
-    let mut sac = Sac::new(&learner, &nets, 7).expect("sac");
+    let mut sac = Sac::new(&learner, &nets, seed).expect("sac");
     let mut rng = Rng::new(3);
     let mut random = Rng::new(4);
     let random_return = evaluate(
@@ -117,12 +117,9 @@ fn sac_learns_to_reach_the_goal() {
             let s = Tensor::from_slice(&obs, (1, 1, OBS_DIM), &device).expect("s");
             let m =
                 Tensor::ones((1, 1), alsac_common::nets::candle::DType::F32, &device).expect("m");
-            let noise = Tensor::randn(0f32, 1.0, (1, 3), &device).expect("noise");
             let v = sac
-                .actor()
-                .sample(&s, &m, &noise)
-                .expect("sample")
-                .action
+                .explore(&s, &m)
+                .expect("explore")
                 .flatten_all()
                 .expect("flat")
                 .to_vec1::<f32>()
@@ -175,8 +172,20 @@ fn sac_learns_to_reach_the_goal() {
         "random {random_return}, learned {learned_return}, alpha {}",
         sac.alpha().expect("alpha")
     );
+    (random_return, learned_return)
+}
+
+#[test]
+fn sac_learns_to_reach_the_goal_and_the_same_seed_learns_the_same() {
+    let (random_return, learned_return) = train_and_evaluate(7);
     assert!(
         learned_return > 0.5 * random_return,
         "learned {learned_return} vs random {random_return}"
+    );
+    let (_, again) = train_and_evaluate(7);
+    assert_eq!(
+        learned_return.to_bits(),
+        again.to_bits(),
+        "a fixed seed gives a fixed result"
     );
 }

@@ -17,7 +17,7 @@ pub use candle_nn;
 
 use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::rnn::{LSTMConfig, LSTMState, RNN};
-use candle_nn::{linear, Linear, VarBuilder};
+use candle_nn::{linear, Linear, VarBuilder, VarMap};
 
 use crate::config::{EncoderKind, NetsConfig};
 use crate::wire::{ACTION_DIM, ENTITIES, ENTITY_DIM, OBS_DIM};
@@ -389,4 +389,44 @@ pub fn config_hash(cfg: &NetsConfig) -> u32 {
         cfg.encoder, cfg.history_len, cfg.embed_dim, cfg.lstm_hidden, cfg.hidden
     );
     crc32fast::hash(text.as_bytes())
+}
+
+/// Re-initialises every variable of `varmap` from a seeded generator, with PyTorch's default
+/// bounds: Linear weights and biases U(+-1/sqrt(fan_in)), LSTM parameters U(+-1/sqrt(hidden)).
+///
+/// candle's CPU backend cannot be seeded (`Device::Cpu.set_seed` fails with "cannot seed the
+/// CPU rng"), so networks built through a `VarBuilder` start from different weights in every
+/// run; this makes the same seed give the same networks. Variables are visited by name.
+pub fn init_seeded(varmap: &VarMap, seed: u64) -> Result<()> {
+    let vars = varmap
+        .data()
+        .lock()
+        .map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
+    let mut names: Vec<&String> = vars.keys().collect();
+    names.sort();
+    let mut rng = crate::rng::Rng::new(seed);
+    for name in names {
+        let var = &vars[name];
+        let dims = var.as_tensor().dims().to_vec();
+        let leaf = name.rsplit('.').next().unwrap_or(name);
+        let bound = if leaf.starts_with("weight_") || leaf.starts_with("bias_") {
+            // LSTM: [4 hidden, in], [4 hidden, hidden], [4 hidden].
+            1.0 / ((dims[0] / 4).max(1) as f64).sqrt()
+        } else if dims.len() == 2 {
+            1.0 / (dims[1].max(1) as f64).sqrt()
+        } else {
+            // A Linear bias: the fan-in of its weight.
+            let weight = format!("{}weight", &name[..name.len() - leaf.len()]);
+            let fan_in = vars
+                .get(&weight)
+                .map_or(dims[0], |w| w.as_tensor().dims()[1]);
+            1.0 / (fan_in.max(1) as f64).sqrt()
+        };
+        let n: usize = dims.iter().product();
+        let values: Vec<f32> = (0..n)
+            .map(|_| ((rng.next_f64() * 2.0 - 1.0) * bound) as f32)
+            .collect();
+        var.set(&Tensor::from_vec(values, dims.as_slice(), var.device())?)?;
+    }
+    Ok(())
 }
