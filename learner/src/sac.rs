@@ -55,11 +55,10 @@ pub struct Sac {
     device: Device,
     actor_vars: VarMap,
     actor: GaussianPolicy,
-    critic_vars: VarMap,
     critic: TwinQ,
-    target_vars: VarMap,
     target: TwinQ,
-    alpha_vars: VarMap,
+    /// (online, target) critic variables, paired once by name for the Polyak update.
+    target_pairs: Vec<(Var, Var)>,
     log_alpha: Var,
     actor_opt: Adam,
     critic_opt: Adam,
@@ -112,7 +111,8 @@ impl Sac {
         )?;
         alsac_common::nets::init_seeded(&actor_vars, seed ^ 0xac70)?;
         alsac_common::nets::init_seeded(&critic_vars, seed ^ 0xc217)?;
-        for (src, dst) in pairs(&critic_vars, &target_vars)? {
+        let target_pairs = pairs(&critic_vars, &target_vars)?;
+        for (src, dst) in &target_pairs {
             dst.set(src.as_tensor())?;
         }
         let alpha_vars = VarMap::new();
@@ -137,11 +137,9 @@ impl Sac {
             device,
             actor_vars,
             actor,
-            critic_vars,
             critic,
-            target_vars,
+            target_pairs,
             target,
-            alpha_vars,
             log_alpha,
             gamma: learner.gamma,
             tau: learner.tau,
@@ -248,11 +246,10 @@ impl Sac {
         self.alpha_opt.step(&grads)?;
 
         // Polyak averaging of the targets.
-        for (src, dst) in pairs(&self.critic_vars, &self.target_vars)? {
+        for (src, dst) in &self.target_pairs {
             let mixed = ((src.as_tensor() * self.tau)? + (dst.as_tensor() * (1.0 - self.tau))?)?;
             dst.set(&mixed)?;
         }
-        let _ = &self.alpha_vars;
         Ok(UpdateStats {
             critic_loss: critic_loss.to_scalar::<f32>()?,
             actor_loss: actor_loss.to_scalar::<f32>()?,

@@ -49,6 +49,8 @@ pub struct Arm {
     ik_options: InverseKinematicsOption,
     displacements: DVector<f32>,
     targets: Vec<f32>,
+    /// Scratch for the measured configuration, so a step allocates nothing.
+    current: Vec<f32>,
     /// What the arm was built from, to rebuild it after the state went non-finite.
     recipe: Recipe,
 }
@@ -285,6 +287,7 @@ impl Arm {
             },
             displacements: DVector::zeros(dofs),
             targets: vec![0.0; dofs],
+            current: vec![0.0; dofs],
             recipe: Recipe {
                 model: model.clone(),
                 tcp_link: tcp_link.to_string(),
@@ -422,39 +425,45 @@ impl Arm {
     pub fn inverse_kinematics(&mut self, target: &Pose, out: &mut [f32]) {
         // The IK moves the last body; ask for the body pose that puts the TCP on target.
         let body_target = *target * self.tcp_local.inverse();
-        let mut current = vec![0.0; self.dofs()];
+        let mut current = std::mem::take(&mut self.current);
         self.joint_positions(&mut current);
-        let Some(mb) = self
+        // nalgebra's SVD inside rapier's IK never returns on NaN input: never hand it one.
+        let finite = current.iter().chain(&self.targets).all(|v| v.is_finite())
+            && target.is_finite()
+            && self.is_finite();
+        let multibody = self
             .world
             .multibody_joints
             .get(self.joints[0])
-            .map(|(mb, _)| mb)
-        else {
-            out.copy_from_slice(&current);
-            return;
-        };
-        let last = self.links[self.links.len() - 1];
-        // Start from the commanded configuration: consecutive solves stay continuous.
-        self.displacements.fill(0.0);
-        for (k, l) in self.links.iter().enumerate() {
-            if let Some(link) = mb.link(*l) {
-                self.displacements[link.assembly_id()] = self.targets[k] - current[k];
+            .map(|(mb, _)| mb);
+        match (multibody, finite) {
+            (Some(mb), true) => {
+                let last = self.links[self.links.len() - 1];
+                // Start from the commanded configuration: consecutive solves stay continuous.
+                self.displacements.fill(0.0);
+                for (k, l) in self.links.iter().enumerate() {
+                    if let Some(link) = mb.link(*l) {
+                        self.displacements[link.assembly_id()] = self.targets[k] - current[k];
+                    }
+                }
+                mb.inverse_kinematics(
+                    &self.world.bodies,
+                    last,
+                    &self.ik_options,
+                    &body_target,
+                    |_| true,
+                    &mut self.displacements,
+                );
+                for (k, l) in self.links.iter().enumerate() {
+                    let d = mb
+                        .link(*l)
+                        .map_or(0.0, |link| self.displacements[link.assembly_id()]);
+                    out[k] = (current[k] + d).clamp(self.lower[k], self.upper[k]);
+                }
             }
+            _ => out.copy_from_slice(&self.targets),
         }
-        mb.inverse_kinematics(
-            &self.world.bodies,
-            last,
-            &self.ik_options,
-            &body_target,
-            |_| true,
-            &mut self.displacements,
-        );
-        for (k, l) in self.links.iter().enumerate() {
-            let d = mb
-                .link(*l)
-                .map_or(0.0, |link| self.displacements[link.assembly_id()]);
-            out[k] = (current[k] + d).clamp(self.lower[k], self.upper[k]);
-        }
+        self.current = current;
     }
 
     /// Recomputes the world poses of the collision shapes.

@@ -205,6 +205,17 @@ pub fn log_one_minus_tanh_sq(u: &Tensor) -> Result<Tensor> {
     ((u * -1.0)? - softplus)?.affine(2.0, 2.0 * std::f64::consts::LN_2)
 }
 
+/// The encoder and MLP trunk every actor starts with, and the trunk's output width.
+fn encoder_and_trunk(cfg: &NetsConfig, vb: &VarBuilder) -> Result<(Encoder, Mlp, usize)> {
+    let widths: Vec<usize> = cfg.hidden.iter().map(|w| *w as usize).collect();
+    let last = *widths.last().unwrap_or(&256);
+    Ok((
+        Encoder::new(cfg, vb.pp("encoder"))?,
+        Mlp::new(Encoder::out_dim(cfg), &widths, true, vb.pp("trunk"))?,
+        last,
+    ))
+}
+
 /// An action drawn from the squashed Gaussian.
 #[derive(Debug, Clone)]
 pub struct PolicySample {
@@ -230,11 +241,10 @@ pub struct GaussianPolicy {
 impl GaussianPolicy {
     /// The actor of `cfg` under `vb`.
     pub fn new(cfg: &NetsConfig, vb: VarBuilder) -> Result<Self> {
-        let widths: Vec<usize> = cfg.hidden.iter().map(|w| *w as usize).collect();
-        let last = *widths.last().unwrap_or(&256);
+        let (encoder, trunk, last) = encoder_and_trunk(cfg, &vb)?;
         Ok(Self {
-            encoder: Encoder::new(cfg, vb.pp("encoder"))?,
-            trunk: Mlp::new(Encoder::out_dim(cfg), &widths, true, vb.pp("trunk"))?,
+            encoder,
+            trunk,
             mean: linear(last, ACTION_DIM, vb.pp("mean"))?,
             log_std: linear(last, ACTION_DIM, vb.pp("log_std"))?,
             log_std_min: cfg.log_std_min as f64,
@@ -290,11 +300,10 @@ pub struct DeterministicPolicy {
 impl DeterministicPolicy {
     /// The actor of `cfg` under `vb`.
     pub fn new(cfg: &NetsConfig, vb: VarBuilder) -> Result<Self> {
-        let widths: Vec<usize> = cfg.hidden.iter().map(|w| *w as usize).collect();
-        let last = *widths.last().unwrap_or(&256);
+        let (encoder, trunk, last) = encoder_and_trunk(cfg, &vb)?;
         Ok(Self {
-            encoder: Encoder::new(cfg, vb.pp("encoder"))?,
-            trunk: Mlp::new(Encoder::out_dim(cfg), &widths, true, vb.pp("trunk"))?,
+            encoder,
+            trunk,
             out: linear(last, ACTION_DIM, vb.pp("out"))?,
         })
     }
