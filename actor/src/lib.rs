@@ -1,5 +1,6 @@
-//! The actor: the Panda tracking environment ([`sim`]) and, later, the actor process that steps
-//! it with the latest policy and publishes transitions.
+//! The actor: the Panda tracking environment ([`sim`]) and the actor process ([`process`]) that
+//! steps it with the newest policy and publishes transitions.
 #![warn(missing_docs)]
 
+pub mod process;
 pub mod sim;

@@ -183,6 +183,18 @@ fn attention_matches_a_hand_computation() {
     ];
     let eye = vec![1.0f32, 0.0, 0.0, 1.0];
     let zero2 = vec![0.0f32; 2];
+    // Each slot's learned embedding is added to its token's.
+    let entity: [[f32; 2]; 5] = [
+        [0.05, 0.0],
+        [0.0, 0.1],
+        [-0.1, 0.2],
+        [0.3, -0.2],
+        [0.0, 0.0],
+    ];
+    // The pool as a mean over the 5 tokens: [I/5 I/5 I/5 I/5 I/5].
+    let mean_pool: Vec<f32> = (0..2)
+        .flat_map(|row| (0..10).map(move |col| if col % 2 == row { 0.2 } else { 0.0 }))
+        .collect();
     set(
         &mut varmap,
         HashMap::from([
@@ -196,15 +208,23 @@ fn attention_matches_a_hand_computation() {
             ("att.k.bias", (zero2.clone(), vec![2])),
             ("att.v.weight", (eye, vec![2, 2])),
             ("att.v.bias", (zero2, vec![2])),
+            (
+                "att.entity",
+                (entity.iter().flatten().copied().collect(), vec![5, 2]),
+            ),
+            ("att.pool.weight", (mean_pool, vec![2, 10])),
+            ("att.pool.bias", (vec![0.0; 2], vec![2])),
         ]),
     );
-    let tokens: [[f32; 2]; 5] = [[0.1, 0.2], [0.5, 0.1], [0.3, 0.9], [0.7, 0.7], [0.2, 0.4]];
+    let raw: [[f32; 2]; 5] = [[0.1, 0.2], [0.5, 0.1], [0.3, 0.9], [0.7, 0.7], [0.2, 0.4]];
     let mut state = vec![0.0f32; 30];
-    for (t, p) in tokens.iter().enumerate() {
+    for (t, p) in raw.iter().enumerate() {
         state[6 * t] = p[0];
         state[6 * t + 1] = p[1];
     }
-    // By hand: alpha_ij = softmax_j(e_i . e_j / sqrt 2), H = mean_i sum_j alpha_ij e_j.
+    let tokens: [[f32; 2]; 5] =
+        std::array::from_fn(|t| [raw[t][0] + entity[t][0], raw[t][1] + entity[t][1]]);
+    // By hand: alpha_ij = softmax_j(e_i . e_j / sqrt 2), H = mean_i (sum_j alpha_ij e_j + e_i).
     let mut expected = [0.0f32; 2];
     for ei in tokens {
         let scores: Vec<f32> = tokens
@@ -212,6 +232,8 @@ fn attention_matches_a_hand_computation() {
             .map(|ej| (ei[0] * ej[0] + ei[1] * ej[1]) / 2f32.sqrt())
             .collect();
         let z: f32 = scores.iter().map(|s| s.exp()).sum();
+        expected[0] += ei[0] / 5.0;
+        expected[1] += ei[1] / 5.0;
         for (ej, s) in tokens.iter().zip(&scores) {
             let a = s.exp() / z;
             expected[0] += a * ej[0] / 5.0;

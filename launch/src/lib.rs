@@ -2,8 +2,10 @@
 #![warn(missing_docs)]
 
 pub mod bench;
+pub mod plot;
 pub mod probe;
 pub mod tools;
+pub mod train;
 
 use std::sync::atomic::{AtomicU64, Ordering};
 

@@ -21,9 +21,35 @@ struct Cli {
 enum Command {
     /// Train with the embedded default config, or the one given.
     Train {
-        /// Config file (TOML); default: the embedded paper defaults.
+        /// Config file (TOML); default: the embedded paper defaults (AL-SAC, Env1, 2 actors).
         #[arg(long)]
         config: Option<PathBuf>,
+        /// The task.
+        #[arg(long, value_enum)]
+        env: Option<alsac_launch::train::EnvName>,
+        /// The algorithm (sets `learner.algorithm` and `nets.encoder`).
+        #[arg(long, value_enum)]
+        algo: Option<alsac_launch::train::Algo>,
+        /// Actor processes.
+        #[arg(long)]
+        actors: Option<u32>,
+        /// Environments per actor.
+        #[arg(long)]
+        envs_per_actor: Option<u32>,
+        /// Stop after this many episodes in total.
+        #[arg(long)]
+        episodes: Option<u64>,
+        /// The run's seed.
+        #[arg(long)]
+        seed: Option<u64>,
+        /// The run directory (default `runs/<name>`).
+        #[arg(long)]
+        run_dir: Option<PathBuf>,
+    },
+    /// Continue a stopped or crashed run from its checkpoints and replay snapshot.
+    Resume {
+        /// The run directory.
+        run_dir: PathBuf,
     },
     /// Inspect configs.
     Config {
@@ -146,18 +172,50 @@ fn load(config: Option<&PathBuf>) -> Result<RunConfig> {
     }
 }
 
+fn finish(outcome: &alsac_launch::train::RunOutcome) -> Result<()> {
+    println!("{}", serde_json::to_string(outcome)?);
+    if outcome.interrupted {
+        eprintln!(
+            "alsac: stopped after {} episodes; continue with `alsac resume {}`",
+            outcome.episodes,
+            outcome.run_dir.display()
+        );
+    } else {
+        eprintln!(
+            "alsac: done, {} episodes; plots in {}",
+            outcome.episodes,
+            outcome.run_dir.join("plots").display()
+        );
+    }
+    Ok(())
+}
+
 fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
-        Command::Train { config } => {
-            let config = load(config.as_ref())?;
-            bail!(
-                "config valid ({} actors, encoder {:?}), but the actor, replay and learner \
-                 processes are not part of this build yet: `alsac train` cannot start a run",
-                config.run.actors,
-                config.nets.encoder
-            )
+        Command::Train {
+            config,
+            env,
+            algo,
+            actors,
+            envs_per_actor,
+            episodes,
+            seed,
+            run_dir,
+        } => {
+            let outcome = alsac_launch::train::train(&alsac_launch::train::TrainOptions {
+                config,
+                env,
+                algo,
+                actors,
+                envs_per_actor,
+                episodes,
+                seed,
+                run_dir,
+            })?;
+            finish(&outcome)
         }
+        Command::Resume { run_dir } => finish(&alsac_launch::train::resume(&run_dir)?),
         Command::Config {
             command: ConfigCommand::Show { config },
         } => {

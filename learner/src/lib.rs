@@ -1,5 +1,12 @@
-//! The learner: the learning algorithms on the networks of `alsac_common::nets` (SAC today;
-//! TD3, checkpoints and the learner process are issue 5's remaining work).
+//! The learner: the learning algorithms on the networks of `alsac_common::nets` ([`sac`] and
+//! [`td3`] behind the [`algorithm::Algorithm`] trait), exact [`checkpoint`]s, and the learner
+//! process loop ([`process`]): batches from the replay server in, weights and priorities out.
 #![warn(missing_docs)]
 
+pub mod algorithm;
+pub mod checkpoint;
+pub mod process;
 pub mod sac;
+pub mod td3;
+
+pub use algorithm::{Algorithm, AlgorithmError, AlgorithmState, TrainBatch, UpdateStats};

@@ -1,61 +1,36 @@
 //! Soft Actor-Critic (Haarnoja et al. 2018; the paper's Algorithm 1): twin Q critics with
-//! Polyak-averaged targets, a tanh-Gaussian actor, automatic entropy temperature. The encoder
-//! of `[nets]` makes it SAC (mlp), LSTM-SAC (lstm) or AL-SAC (attn-lstm).
+//! Polyak-averaged targets, a tanh-Gaussian actor, automatic entropy temperature, no separate V
+//! network. The encoder of `[nets]` makes it SAC (mlp), LSTM-SAC (lstm) or AL-SAC (attn-lstm).
 //!
-//! Hyperparameters (paper Table 1, `[learner]`): learning rates 5e-4, batch 256, gamma 0.99,
-//! tau 0.005, target entropy -|A| = -3. Time-limit truncations bootstrap; true terminals do not.
+//! Hyperparameters (paper Table 1, `[learner]`): learning rates 5e-4 for actor, critics and
+//! temperature; batch 256; gamma 0.99; tau 0.005; target entropy -|A| = -3. Time-limit
+//! truncations bootstrap; true terminals do not. Importance weights from prioritized replay
+//! scale the critic loss, and |TD error| of the first critic is the new priority.
+
+use std::collections::{BTreeMap, HashMap};
 
 use alsac_common::config::{LearnerConfig, NetsConfig};
 use alsac_common::nets::adam::Adam;
-use alsac_common::nets::candle::{DType, Device, Result, Tensor, Var, D};
-use alsac_common::nets::candle_nn::{VarBuilder, VarMap};
+use alsac_common::nets::candle::{DType, Device, Tensor, Var, D};
+use alsac_common::nets::candle_nn::{Init, VarBuilder, VarMap};
 use alsac_common::nets::{GaussianPolicy, TwinQ};
 use alsac_common::rng::Rng;
-use alsac_common::wire::{ACTION_DIM, OBS_DIM};
+use alsac_common::wire::ACTION_DIM;
 
-/// A training batch in plain floats: windows of K + 1 states (the state window is the first K,
-/// the next-state window the last K).
-#[derive(Debug, Clone, Copy)]
-pub struct TrainBatch<'a> {
-    /// B.
-    pub batch_size: usize,
-    /// K.
-    pub history_len: usize,
-    /// `[B][K+1][30]`.
-    pub states: &'a [f32],
-    /// `[B][K+1]`.
-    pub mask: &'a [f32],
-    /// `[B][3]`.
-    pub actions: &'a [f32],
-    /// `[B]`.
-    pub rewards: &'a [f32],
-    /// `[B]` 1 where the next state is terminal.
-    pub terminals: &'a [f32],
-    /// `[B]` importance weights (1 for uniform sampling).
-    pub weights: &'a [f32],
-}
-
-/// What one update measured.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct UpdateStats {
-    /// Critic loss (both critics).
-    pub critic_loss: f32,
-    /// Actor loss.
-    pub actor_loss: f32,
-    /// Temperature after the update.
-    pub alpha: f32,
-    /// Mean -log pi of the batch (an entropy estimate).
-    pub entropy: f32,
-    /// Mean Q of the batch.
-    pub mean_q: f32,
-}
+use crate::algorithm::{
+    adam_states, check_vars, export, export_adam, finite, group, hard_update, load_adams,
+    load_vars, normal_noise, pairs, polyak, Algorithm, AlgorithmError, AlgorithmState,
+    BatchTensors, CandleError, TrainBatch, UpdateStats,
+};
 
 /// The SAC learner state.
 pub struct Sac {
     device: Device,
     actor_vars: VarMap,
     actor: GaussianPolicy,
+    critic_vars: VarMap,
     critic: TwinQ,
+    target_vars: VarMap,
     target: TwinQ,
     /// (online, target) critic variables, paired once by name for the Polyak update.
     target_pairs: Vec<(Var, Var)>,
@@ -67,32 +42,13 @@ pub struct Sac {
     tau: f64,
     target_entropy: f64,
     rng: Rng,
-    /// New priorities of the last batch: |TD error| of the first critic.
-    pub priorities: Vec<f32>,
-}
-
-fn pairs(a: &VarMap, b: &VarMap) -> Result<Vec<(Var, Var)>> {
-    let a = a
-        .data()
-        .lock()
-        .map_err(|_| alsac_common::nets::candle::Error::Msg("lock".into()))?;
-    let b = b
-        .data()
-        .lock()
-        .map_err(|_| alsac_common::nets::candle::Error::Msg("lock".into()))?;
-    let mut out = Vec::with_capacity(a.len());
-    for (name, va) in a.iter() {
-        let vb = b.get(name).ok_or_else(|| {
-            alsac_common::nets::candle::Error::Msg(format!("target has no {name}"))
-        })?;
-        out.push((va.clone(), vb.clone()));
-    }
-    Ok(out)
+    updates: u64,
+    priorities: Vec<f32>,
 }
 
 impl Sac {
     /// Fresh networks (seeded) and optimisers.
-    pub fn new(learner: &LearnerConfig, nets: &NetsConfig, seed: u64) -> Result<Self> {
+    pub fn new(learner: &LearnerConfig, nets: &NetsConfig, seed: u64) -> Result<Self, CandleError> {
         let device = Device::Cpu;
         let actor_vars = VarMap::new();
         let actor = GaussianPolicy::new(
@@ -112,24 +68,22 @@ impl Sac {
         alsac_common::nets::init_seeded(&actor_vars, seed ^ 0xac70)?;
         alsac_common::nets::init_seeded(&critic_vars, seed ^ 0xc217)?;
         let target_pairs = pairs(&critic_vars, &target_vars)?;
-        for (src, dst) in &target_pairs {
-            dst.set(src.as_tensor())?;
-        }
+        hard_update(&target_pairs)?;
         let alpha_vars = VarMap::new();
-        alpha_vars.get(
-            1,
+        let log_alpha = alpha_vars.get(
+            (),
             "log_alpha",
-            alsac_common::nets::candle_nn::Init::Const(learner.initial_alpha.ln()),
+            Init::Const(learner.initial_alpha.ln()),
             DType::F32,
             &device,
         )?;
         let log_alpha = alpha_vars
             .data()
             .lock()
-            .map_err(|_| alsac_common::nets::candle::Error::Msg("lock".into()))?
+            .map_err(|_| CandleError::Msg("VarMap lock poisoned".into()))?
             .get("log_alpha")
             .cloned()
-            .ok_or_else(|| alsac_common::nets::candle::Error::Msg("log_alpha".into()))?;
+            .ok_or_else(|| CandleError::Msg(format!("log_alpha {:?}", log_alpha.dims())))?;
         Ok(Self {
             actor_opt: Adam::new(&actor_vars, learner.actor_lr)?,
             critic_opt: Adam::new(&critic_vars, learner.critic_lr)?,
@@ -137,7 +91,9 @@ impl Sac {
             device,
             actor_vars,
             actor,
+            critic_vars,
             critic,
+            target_vars,
             target_pairs,
             target,
             log_alpha,
@@ -149,91 +105,56 @@ impl Sac {
                 learner.target_entropy
             },
             rng: Rng::new(seed),
+            updates: 0,
             priorities: Vec::new(),
         })
     }
 
-    fn noise(&mut self, b: usize) -> Result<Tensor> {
-        let mut v = Vec::with_capacity(b * ACTION_DIM);
-        while v.len() < b * ACTION_DIM {
-            let u1 = self.rng.next_f64().max(1e-12);
-            let u2 = self.rng.next_f64();
-            let r = (-2.0 * u1.ln()).sqrt();
-            v.push((r * (std::f64::consts::TAU * u2).cos()) as f32);
-            v.push((r * (std::f64::consts::TAU * u2).sin()) as f32);
-        }
-        v.truncate(b * ACTION_DIM);
-        Tensor::from_vec(v, (b, ACTION_DIM), &self.device)
-    }
-
-    /// The actor, for acting.
+    /// The actor network.
     pub fn actor(&self) -> &GaussianPolicy {
         &self.actor
     }
 
-    /// An exploratory action for each window, drawn with this learner's seeded generator.
-    pub fn explore(&mut self, states: &Tensor, mask: &Tensor) -> Result<Tensor> {
-        let noise = self.noise(states.dim(0)?)?;
-        Ok(self.actor.sample(states, mask, &noise)?.action)
-    }
-
-    /// The actor's variables (the weights broadcast to actors).
-    pub fn actor_vars(&self) -> &VarMap {
-        &self.actor_vars
-    }
-
     /// The current temperature.
-    pub fn alpha(&self) -> Result<f32> {
-        self.log_alpha
-            .as_tensor()
-            .exp()?
-            .flatten_all()?
-            .to_vec1::<f32>()
-            .map(|v| v[0])
+    pub fn alpha(&self) -> Result<f32, CandleError> {
+        self.log_alpha.as_tensor().exp()?.to_scalar::<f32>()
     }
 
-    /// One gradient step of critics, actor and temperature, then the target update.
-    pub fn update(&mut self, batch: &TrainBatch) -> Result<UpdateStats> {
-        let (b, k) = (batch.batch_size, batch.history_len);
-        let states = Tensor::from_slice(batch.states, (b, k + 1, OBS_DIM), &self.device)?;
-        let mask = Tensor::from_slice(batch.mask, (b, k + 1), &self.device)?;
-        let (s, s_mask) = (states.narrow(1, 0, k)?, mask.narrow(1, 0, k)?);
-        let (s2, s2_mask) = (states.narrow(1, 1, k)?, mask.narrow(1, 1, k)?);
-        let actions = Tensor::from_slice(batch.actions, (b, ACTION_DIM), &self.device)?;
-        let rewards = Tensor::from_slice(batch.rewards, b, &self.device)?;
-        let not_done = (1.0 - Tensor::from_slice(batch.terminals, b, &self.device)?)?;
-        let weights = Tensor::from_slice(batch.weights, b, &self.device)?;
+    fn step(&mut self, batch: &TrainBatch) -> Result<UpdateStats, AlgorithmError> {
+        let t = BatchTensors::new(batch, &self.device)?;
+        let b = batch.batch_size;
         let alpha = self.log_alpha.as_tensor().exp()?.detach();
         let alpha_b = alpha.broadcast_as(b)?;
 
         // Target: r + gamma (1 - terminal) (min Q'(s', a') - alpha log pi(a'|s')), no gradient.
-        let noise = self.noise(b)?;
-        let next = self.actor.sample(&s2, &s2_mask, &noise)?;
-        let q1t = self.target.q1.q(&s2, &s2_mask, &next.action)?;
-        let q2t = self.target.q2.q(&s2, &s2_mask, &next.action)?;
+        let noise = normal_noise(&mut self.rng, b, 1.0, &self.device)?;
+        let next = self.actor.sample(&t.s2, &t.s2_mask, &noise)?;
+        let q1t = self.target.q1.q(&t.s2, &t.s2_mask, &next.action)?;
+        let q2t = self.target.q2.q(&t.s2, &t.s2_mask, &next.action)?;
         let soft = (q1t.minimum(&q2t)? - (&alpha_b * &next.log_prob)?)?;
-        let y = (rewards + ((not_done * soft)? * self.gamma)?)?.detach();
+        let y = (&t.rewards + ((&t.not_done * soft)? * self.gamma)?)?.detach();
 
-        // Critics.
-        let q1 = self.critic.q1.q(&s, &s_mask, &actions)?;
-        let q2 = self.critic.q2.q(&s, &s_mask, &actions)?;
+        // Critics, weighted by the importance weights.
+        let q1 = self.critic.q1.q(&t.s, &t.s_mask, &t.actions)?;
+        let q2 = self.critic.q2.q(&t.s, &t.s_mask, &t.actions)?;
         let e1 = (&q1 - &y)?;
         let e2 = (&q2 - &y)?;
-        let critic_loss = ((e1.sqr()? + e2.sqr()?)? * &weights)?.mean_all()?;
+        let critic_loss = ((e1.sqr()? + e2.sqr()?)? * &t.weights)?.mean_all()?;
         let grads = critic_loss.backward()?;
         self.critic_opt.step(&grads)?;
         self.priorities = e1.abs()?.to_vec1::<f32>()?;
 
         // Actor: maximise min Q(s, a~pi) - alpha log pi.
-        let noise = self.noise(b)?;
-        let pi = self.actor.sample(&s, &s_mask, &noise)?;
+        let noise = normal_noise(&mut self.rng, b, 1.0, &self.device)?;
+        let pi = self.actor.sample(&t.s, &t.s_mask, &noise)?;
         let q_pi = self
             .critic
             .q1
-            .q(&s, &s_mask, &pi.action)?
-            .minimum(&self.critic.q2.q(&s, &s_mask, &pi.action)?)?;
+            .q(&t.s, &t.s_mask, &pi.action)?
+            .minimum(&self.critic.q2.q(&t.s, &t.s_mask, &pi.action)?)?;
         let actor_loss = ((&alpha_b * &pi.log_prob)? - &q_pi)?.mean_all()?;
         let grads = actor_loss.backward()?;
+        // The actor loss also reaches the critics; only the actor's optimiser uses it.
         self.actor_opt.step(&grads)?;
 
         // Temperature: alpha follows the entropy target.
@@ -245,17 +166,113 @@ impl Sac {
         let grads = alpha_loss.backward()?;
         self.alpha_opt.step(&grads)?;
 
-        // Polyak averaging of the targets.
-        for (src, dst) in &self.target_pairs {
-            let mixed = ((src.as_tensor() * self.tau)? + (dst.as_tensor() * (1.0 - self.tau))?)?;
-            dst.set(&mixed)?;
-        }
+        polyak(&self.target_pairs, self.tau)?;
+        self.updates += 1;
+        let u = self.updates;
         Ok(UpdateStats {
-            critic_loss: critic_loss.to_scalar::<f32>()?,
-            actor_loss: actor_loss.to_scalar::<f32>()?,
-            alpha: self.alpha()?,
+            critic_loss: finite(critic_loss.to_scalar::<f32>()?, "the critic loss", u)?,
+            actor_loss: finite(actor_loss.to_scalar::<f32>()?, "the actor loss", u)?,
+            alpha: finite(self.alpha()?, "the temperature", u)?,
             entropy: log_pi.mean_all()?.neg()?.to_scalar::<f32>()?,
             mean_q: q1.mean(D::Minus1)?.to_scalar::<f32>()?,
         })
+    }
+}
+
+impl Algorithm for Sac {
+    fn name(&self) -> &'static str {
+        "sac"
+    }
+
+    fn update(&mut self, batch: &TrainBatch) -> Result<UpdateStats, AlgorithmError> {
+        self.step(batch)
+    }
+
+    fn priorities(&self) -> &[f32] {
+        &self.priorities
+    }
+
+    fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    fn policy_vars(&self) -> &VarMap {
+        &self.actor_vars
+    }
+
+    fn act(&self, states: &Tensor, mask: &Tensor) -> Result<Tensor, AlgorithmError> {
+        Ok(self.actor.act(states, mask)?)
+    }
+
+    fn explore(&mut self, states: &Tensor, mask: &Tensor) -> Result<Tensor, AlgorithmError> {
+        let noise = normal_noise(&mut self.rng, states.dim(0)?, 1.0, &self.device)?;
+        Ok(self.actor.sample(states, mask, &noise)?.action)
+    }
+
+    fn state(&self) -> Result<AlgorithmState, AlgorithmError> {
+        let mut groups = BTreeMap::new();
+        for (name, map) in [
+            ("actor", &self.actor_vars),
+            ("critics", &self.critic_vars),
+            ("targets", &self.target_vars),
+        ] {
+            let mut tensors = HashMap::new();
+            export(map, "", &mut tensors)?;
+            groups.insert(name.to_string(), tensors);
+        }
+        let mut opt = HashMap::new();
+        export_adam(
+            &[
+                ("actor.", &self.actor_opt),
+                ("critic.", &self.critic_opt),
+                ("alpha.", &self.alpha_opt),
+            ],
+            &mut opt,
+        )?;
+        groups.insert("optimizer".into(), opt);
+        Ok(AlgorithmState {
+            algorithm: self.name().into(),
+            groups,
+            updates: self.updates,
+            rng: self.rng.state(),
+            log_alpha: Some(self.log_alpha.as_tensor().to_scalar::<f32>()?),
+        })
+    }
+
+    fn restore(&mut self, state: &AlgorithmState) -> Result<(), AlgorithmError> {
+        if state.algorithm != self.name() {
+            return Err(AlgorithmError::WrongAlgorithm {
+                expected: self.name(),
+                found: state.algorithm.clone(),
+            });
+        }
+        let log_alpha = state.log_alpha.ok_or_else(|| AlgorithmError::Missing {
+            group: "manifest".into(),
+            tensor: "log_alpha".into(),
+        })?;
+        let checks = [
+            ("actor", &self.actor_vars),
+            ("critics", &self.critic_vars),
+            ("targets", &self.target_vars),
+        ];
+        for (name, map) in checks {
+            check_vars(name, group(state, name)?, &[("", map)])?;
+        }
+        let opt = adam_states(group(state, "optimizer")?, &["actor.", "critic.", "alpha."]);
+        load_adams(
+            &mut [
+                ("actor.", &mut self.actor_opt),
+                ("critic.", &mut self.critic_opt),
+                ("alpha.", &mut self.alpha_opt),
+            ],
+            &opt,
+        )?;
+        for (name, map) in checks {
+            load_vars(group(state, name)?, &[("", map)])?;
+        }
+        self.log_alpha.set(&Tensor::new(log_alpha, &self.device)?)?;
+        self.updates = state.updates;
+        self.rng = Rng::from_state(state.rng);
+        Ok(())
     }
 }

@@ -1,14 +1,16 @@
-//! Learning is tested by learning: SAC on a small continuous-control task that a random or
-//! broken learner cannot solve.
+//! Learning is tested by learning: SAC with each encoder (mlp, lstm, attn-lstm) and TD3 on a
+//! small continuous-control task that a random or broken learner cannot solve, in a fixed
+//! number of updates from a fixed seed.
 
-use alsac_common::config::{EncoderKind, LearnerConfig, NetsConfig};
+use alsac_common::config::{AlgorithmKind, EncoderKind, LearnerConfig, NetsConfig};
 use alsac_common::nets::candle::{Device, Tensor};
 use alsac_common::rng::Rng;
 use alsac_common::wire::OBS_DIM;
-use alsac_learner::sac::{Sac, TrainBatch};
+use alsac_learner::algorithm::{build, Algorithm, TrainBatch};
 
-/// Move a point to a goal in 3-D: the point is obs[0..3], the goal obs[6..9]; an action moves
-/// the point by 0.1 a; the reward is minus the distance; 25 steps per episode.
+/// Move a point to a goal in 3-D: the point is obs[0..3] (the first entity token), the goal
+/// obs[6..9] (the second), so attention must relate two tokens; an action moves the point by
+/// 0.1 a; the reward is minus the distance; 25 steps per episode.
 struct PointToGoal {
     rng: Rng,
     point: [f32; 3],
@@ -18,10 +20,15 @@ struct PointToGoal {
 
 const EPISODE: u32 = 25;
 
-/// (s, a, r, s') as the test's plain replay buffer stores it.
-type Stored = ([f32; OBS_DIM], [f32; 3], f32, [f32; OBS_DIM]);
-
 impl PointToGoal {
+    fn new(seed: u64) -> Self {
+        Self {
+            rng: Rng::new(seed),
+            point: [0.0; 3],
+            goal: [0.0; 3],
+            step: 0,
+        }
+    }
     fn reset(&mut self) -> [f32; OBS_DIM] {
         for k in 0..3 {
             self.point[k] = self.rng.next_f64() as f32 * 2.0 - 1.0;
@@ -49,20 +56,51 @@ impl PointToGoal {
     }
 }
 
-fn evaluate(mut policy: impl FnMut(&[f32; OBS_DIM]) -> [f32; 3], episodes: usize) -> f32 {
-    let mut env = PointToGoal {
-        rng: Rng::new(99),
-        point: [0.0; 3],
-        goal: [0.0; 3],
-        step: 0,
-    };
+/// The last `k` states of an episode as a window with its mask (zero padding before the start).
+fn window(history: &[[f32; OBS_DIM]], k: usize, states: &mut [f32], mask: &mut [f32]) {
+    states.fill(0.0);
+    mask.fill(0.0);
+    let n = history.len().min(k);
+    for (j, s) in history[history.len() - n..].iter().enumerate() {
+        let slot = k - n + j;
+        states[slot * OBS_DIM..(slot + 1) * OBS_DIM].copy_from_slice(s);
+        mask[slot] = 1.0;
+    }
+}
+
+fn action_of(
+    algo: &mut dyn Algorithm,
+    history: &[[f32; OBS_DIM]],
+    k: usize,
+    explore: bool,
+) -> [f32; 3] {
+    let (mut s, mut m) = (vec![0.0; k * OBS_DIM], vec![0.0; k]);
+    window(history, k, &mut s, &mut m);
+    let dev = Device::Cpu;
+    let s = Tensor::from_vec(s, (1, k, OBS_DIM), &dev).expect("s");
+    let m = Tensor::from_vec(m, (1, k), &dev).expect("m");
+    let a = if explore {
+        algo.explore(&s, &m)
+    } else {
+        algo.act(&s, &m)
+    }
+    .expect("action")
+    .flatten_all()
+    .expect("flat")
+    .to_vec1::<f32>()
+    .expect("vec");
+    [a[0], a[1], a[2]]
+}
+
+fn evaluate(mut policy: impl FnMut(&[[f32; OBS_DIM]]) -> [f32; 3], episodes: usize) -> f32 {
+    let mut env = PointToGoal::new(99);
     let mut total = 0.0;
     for _ in 0..episodes {
-        let mut obs = env.reset();
+        let mut history = vec![env.reset()];
         loop {
-            let (next, r, done) = env.step(policy(&obs));
+            let (next, r, done) = env.step(policy(&history));
             total += r;
-            obs = next;
+            history.push(next);
             if done {
                 break;
             }
@@ -71,76 +109,63 @@ fn evaluate(mut policy: impl FnMut(&[f32; OBS_DIM]) -> [f32; 3], episodes: usize
     total / episodes as f32
 }
 
-/// Trains SAC from `seed` and returns the deterministic policy's mean return.
-fn train_and_evaluate(seed: u64) -> (f32, f32) {
-    let nets = NetsConfig {
-        encoder: EncoderKind::Mlp,
-        history_len: 1,
-        hidden: vec![64, 64],
-        ..NetsConfig::default()
-    };
-    let learner = LearnerConfig {
-        actor_lr: 1e-3,
-        critic_lr: 1e-3,
-        alpha_lr: 1e-3,
-        initial_alpha: 0.2,
-        gamma: 0.95,
-        batch_size: 64,
-        ..LearnerConfig::default()
-    };
-    let mut sac = Sac::new(&learner, &nets, seed).expect("sac");
-    let mut rng = Rng::new(3);
+/// Trains from `seed` for `steps` env steps (one update per step after 500 random ones) and
+/// returns (random policy's return, learned deterministic policy's return).
+fn train_and_evaluate(
+    learner: LearnerConfig,
+    nets: NetsConfig,
+    seed: u64,
+    steps: usize,
+) -> (f32, f32) {
+    let k = nets.history_len as usize;
+    let b = learner.batch_size as usize;
+    let mut algo = build(&learner, &nets, seed).expect("build");
     let mut random = Rng::new(4);
     let random_return = evaluate(
         |_| [0, 1, 2].map(|_| random.next_f64() as f32 * 2.0 - 1.0),
         20,
     );
 
-    // A plain replay buffer of (s, a, r, s'); windows of K + 1 = 2 states.
-    let mut buffer: Vec<Stored> = Vec::new();
-    let mut env = PointToGoal {
-        rng: Rng::new(5),
-        point: [0.0; 3],
-        goal: [0.0; 3],
-        step: 0,
-    };
-    let mut obs = env.reset();
-    let b = 64;
-    let (mut states, mut mask) = (vec![0.0f32; b * 2 * OBS_DIM], vec![1.0f32; b * 2]);
+    // A plain replay buffer of windows of K + 1 states with their masks.
+    let width = (k + 1) * OBS_DIM;
+    let (mut w_states, mut w_mask, mut w_actions, mut w_rewards) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut env = PointToGoal::new(5);
+    let mut rng = Rng::new(3);
+    let mut history = vec![env.reset()];
+    let (mut states, mut mask) = (vec![0.0f32; b * width], vec![0.0f32; b * (k + 1)]);
     let (mut actions, mut rewards) = (vec![0.0f32; b * 3], vec![0.0f32; b]);
     let (terminals, weights) = (vec![0.0f32; b], vec![1.0f32; b]);
-    let device = Device::Cpu;
-    for t in 0..4000 {
+    let (mut ws, mut wm) = (vec![0.0; width], vec![0.0; k + 1]);
+    for t in 0..steps {
         let a = if t < 500 {
             [0, 1, 2].map(|_| rng.next_f64() as f32 * 2.0 - 1.0)
         } else {
-            let s = Tensor::from_slice(&obs, (1, 1, OBS_DIM), &device).expect("s");
-            let m =
-                Tensor::ones((1, 1), alsac_common::nets::candle::DType::F32, &device).expect("m");
-            let v = sac
-                .explore(&s, &m)
-                .expect("explore")
-                .flatten_all()
-                .expect("flat")
-                .to_vec1::<f32>()
-                .expect("v");
-            [v[0], v[1], v[2]]
+            action_of(algo.as_mut(), &history, k, true)
         };
         let (next, r, done) = env.step(a);
-        buffer.push((obs, a, r, next));
-        obs = if done { env.reset() } else { next };
+        history.push(next);
+        window(&history, k + 1, &mut ws, &mut wm);
+        w_states.extend_from_slice(&ws);
+        w_mask.extend_from_slice(&wm);
+        w_actions.extend_from_slice(&a);
+        w_rewards.push(r);
+        if done {
+            history = vec![env.reset()];
+        }
         if t >= 500 {
             for i in 0..b {
-                let (s, a, r, s2) = &buffer[rng.below(buffer.len() as u64) as usize];
-                states[i * 2 * OBS_DIM..(i * 2 + 1) * OBS_DIM].copy_from_slice(s);
-                states[(i * 2 + 1) * OBS_DIM..(i * 2 + 2) * OBS_DIM].copy_from_slice(s2);
-                actions[i * 3..i * 3 + 3].copy_from_slice(a);
-                rewards[i] = *r;
+                let j = rng.below(w_rewards.len() as u64) as usize;
+                states[i * width..(i + 1) * width]
+                    .copy_from_slice(&w_states[j * width..(j + 1) * width]);
+                mask[i * (k + 1)..(i + 1) * (k + 1)]
+                    .copy_from_slice(&w_mask[j * (k + 1)..(j + 1) * (k + 1)]);
+                actions[i * 3..i * 3 + 3].copy_from_slice(&w_actions[j * 3..j * 3 + 3]);
+                rewards[i] = w_rewards[j];
             }
-            mask.fill(1.0);
-            sac.update(&TrainBatch {
+            algo.update(&TrainBatch {
                 batch_size: b,
-                history_len: 1,
+                history_len: k,
                 states: &states,
                 mask: &mask,
                 actions: &actions,
@@ -151,41 +176,73 @@ fn train_and_evaluate(seed: u64) -> (f32, f32) {
             .expect("update");
         }
     }
-    let learned_return = evaluate(
-        |o| {
-            let s = Tensor::from_slice(o, (1, 1, OBS_DIM), &device).expect("s");
-            let m =
-                Tensor::ones((1, 1), alsac_common::nets::candle::DType::F32, &device).expect("m");
-            let v = sac
-                .actor()
-                .act(&s, &m)
-                .expect("act")
-                .flatten_all()
-                .expect("flat")
-                .to_vec1::<f32>()
-                .expect("v");
-            [v[0], v[1], v[2]]
-        },
-        20,
-    );
+    let learned_return = evaluate(|h| action_of(algo.as_mut(), h, k, false), 20);
     eprintln!(
-        "random {random_return}, learned {learned_return}, alpha {}",
-        sac.alpha().expect("alpha")
+        "{:?}/{:?}: random {random_return}, learned {learned_return}",
+        learner.algorithm, nets.encoder
     );
     (random_return, learned_return)
 }
 
-#[test]
-fn sac_learns_to_reach_the_goal_and_the_same_seed_learns_the_same() {
-    let (random_return, learned_return) = train_and_evaluate(7);
+fn config(algorithm: AlgorithmKind, encoder: EncoderKind, k: u32) -> (LearnerConfig, NetsConfig) {
+    (
+        LearnerConfig {
+            algorithm,
+            actor_lr: 1e-3,
+            critic_lr: 1e-3,
+            alpha_lr: 1e-3,
+            initial_alpha: 0.2,
+            gamma: 0.95,
+            batch_size: 64,
+            ..LearnerConfig::default()
+        },
+        NetsConfig {
+            encoder,
+            history_len: k,
+            embed_dim: 32,
+            lstm_hidden: 32,
+            hidden: vec![64, 64],
+            ..NetsConfig::default()
+        },
+    )
+}
+
+/// The random policy averages about -32 per episode here; the deterministic learned policy
+/// must at least halve the distance it leaves (a learner with a broken gradient, target or
+/// sign stays near the random return or below it).
+fn assert_learns(algorithm: AlgorithmKind, encoder: EncoderKind, k: u32, steps: usize) -> f32 {
+    let (learner, nets) = config(algorithm, encoder, k);
+    let (random_return, learned_return) = train_and_evaluate(learner, nets, 7, steps);
     assert!(
         learned_return > 0.5 * random_return,
-        "learned {learned_return} vs random {random_return}"
+        "{algorithm:?} with {encoder:?}: learned {learned_return} vs random {random_return}"
     );
-    let (_, again) = train_and_evaluate(7);
+    learned_return
+}
+
+#[test]
+fn sac_with_the_mlp_encoder_learns_and_the_same_seed_learns_the_same() {
+    let first = assert_learns(AlgorithmKind::Sac, EncoderKind::Mlp, 1, 4000);
+    let (learner, nets) = config(AlgorithmKind::Sac, EncoderKind::Mlp, 1);
+    let (_, again) = train_and_evaluate(learner, nets, 7, 4000);
     assert_eq!(
-        learned_return.to_bits(),
+        first.to_bits(),
         again.to_bits(),
         "a fixed seed gives a fixed result"
     );
+}
+
+#[test]
+fn lstm_sac_learns() {
+    assert_learns(AlgorithmKind::Sac, EncoderKind::Lstm, 2, 4000);
+}
+
+#[test]
+fn al_sac_learns() {
+    assert_learns(AlgorithmKind::Sac, EncoderKind::AttnLstm, 2, 6000);
+}
+
+#[test]
+fn td3_learns() {
+    assert_learns(AlgorithmKind::Td3, EncoderKind::Mlp, 1, 4000);
 }

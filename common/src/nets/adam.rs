@@ -31,7 +31,9 @@ pub enum AdamStateError {
     Candle(#[from] candle_core::Error),
 }
 
-/// Adam over the variables of one `VarMap`, in a fixed order (sorted by name).
+/// Adam over the variables of one `VarMap`, in a fixed order (sorted by name). A clone shares
+/// the variables and holds its own moments.
+#[derive(Debug, Clone)]
 pub struct Adam {
     names: Vec<String>,
     vars: Vec<Var>,

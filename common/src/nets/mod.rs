@@ -57,11 +57,26 @@ impl Module for Mlp {
 }
 
 /// Single-head scaled dot-product attention over the 5 entity tokens of one state, pooled to
-/// one vector (paper eq. 1-3): `e = MLP(token)`, `alpha = softmax(e_Q e_K^T / sqrt(d))`,
-/// `H = mean over tokens of alpha e_V`.
+/// one vector (paper eq. 1-3): `e = MLP(token, slot)` (two layers, ReLU),
+/// `alpha = softmax(e_Q e_K^T / sqrt(d))`, `A = alpha e_V + e` (`[5, d]`), pooled to one `d`
+/// vector by a learned linear map of the 5 attended tokens (`pool`, `[d, 5 d]`).
+///
+/// Three additions to the paper's equations. The residual `+ e` (as in every transformer
+/// block): without it the chain embedding -> V -> pool -> LSTM trains so slowly that a
+/// supervised probe (regress `tanh(2 (target - tcp))`) sat at 1/3 of its initial loss after 900
+/// Adam steps, where the LSTM encoder reached 0.1% in 300. And two because the tokens' slots
+/// (end effector, target, obstacle 1, 2, 3) matter: the embedding MLP sees the slot (a learned `[5, d]`
+/// parameter `entity` added to its first layer's output, the same as a one-hot slot id
+/// concatenated to the token), and the pooling is slot-aware. With one MLP shared by all tokens
+/// and a mean over them, attention is permutation invariant and cannot tell the end effector
+/// from the target: the learning test's AL-SAC stayed at the random return with a mean pool
+/// (a mean is the special case `pool = [I/5 ... I/5]`, which the hand-computed test uses).
 #[derive(Debug, Clone)]
 pub struct EntityAttention {
-    embed: Mlp,
+    embed_in: Linear,
+    entity: Tensor,
+    embed_out: Linear,
+    pool: Linear,
     q: Linear,
     k: Linear,
     v: Linear,
@@ -72,7 +87,10 @@ impl EntityAttention {
     /// Tokens of 6 floats embedded to `dim`.
     pub fn new(dim: usize, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            embed: Mlp::new(ENTITY_DIM, &[dim, dim], true, vb.pp("embed"))?,
+            embed_in: linear(ENTITY_DIM, dim, vb.pp("embed").pp("0"))?,
+            entity: vb.get((ENTITIES, dim), "entity")?,
+            embed_out: linear(dim, dim, vb.pp("embed").pp("1"))?,
+            pool: linear(ENTITIES * dim, dim, vb.pp("pool"))?,
             q: linear(dim, dim, vb.pp("q"))?,
             k: linear(dim, dim, vb.pp("k"))?,
             v: linear(dim, dim, vb.pp("v"))?,
@@ -84,15 +102,20 @@ impl EntityAttention {
     pub fn forward(&self, states: &Tensor) -> Result<Tensor> {
         let n = states.dim(0)?;
         let tokens = states.reshape((n, ENTITIES, ENTITY_DIM))?;
-        let e = self.embed.forward(&tokens)?; // [N, 5, d]
+        let h = self
+            .embed_in
+            .forward(&tokens)?
+            .broadcast_add(&self.entity)?
+            .relu()?;
+        let e = self.embed_out.forward(&h)?.relu()?; // [N, 5, d]
         let q = self.q.forward(&e)?;
         let k = self.k.forward(&e)?;
         let v = self.v.forward(&e)?;
         let scores = (q.matmul(&k.transpose(1, 2)?)? / (self.dim as f64).sqrt())?; // [N, 5, 5]
                                                                                    // The differentiable softmax: the fused `softmax_last_dim` has no backward pass.
         let alpha = candle_nn::ops::softmax(&scores, D::Minus1)?;
-        let h = alpha.matmul(&v)?; // [N, 5, d]
-        h.mean(1)
+        let h = (alpha.matmul(&v)? + &e)?; // [N, 5, d]
+        self.pool.forward(&h.reshape((n, ENTITIES * self.dim))?)
     }
 }
 
@@ -438,4 +461,151 @@ pub fn init_seeded(varmap: &VarMap, seed: u64) -> Result<()> {
         var.set(&Tensor::from_vec(values, dims.as_slice(), var.device())?)?;
     }
     Ok(())
+}
+
+/// Why weights could not be loaded into a network.
+#[derive(Debug, thiserror::Error)]
+pub enum WeightsError {
+    /// The bytes are not a safetensors file.
+    #[error("not a safetensors file: {0}")]
+    Malformed(String),
+    /// A parameter of the network is not in the file.
+    #[error("the weights have no tensor {tensor:?}")]
+    Missing {
+        /// The parameter.
+        tensor: String,
+    },
+    /// A tensor's shape differs from the network's parameter.
+    #[error("tensor {tensor:?} has shape {found:?} but the configured network has {expected:?}")]
+    Shape {
+        /// The parameter.
+        tensor: String,
+        /// The network's shape.
+        expected: Vec<usize>,
+        /// The file's shape.
+        found: Vec<usize>,
+    },
+    /// A tensor that is no parameter of the network.
+    #[error("tensor {tensor:?} belongs to no parameter of the configured network")]
+    Unexpected {
+        /// Its name.
+        tensor: String,
+    },
+    /// A value is NaN or infinite.
+    #[error("tensor {tensor:?} holds NaN or infinite values")]
+    NonFinite {
+        /// Its name.
+        tensor: String,
+    },
+    /// candle failed.
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+}
+
+/// The variables of `varmap` as a safetensors file (the weights message; PyTorch's
+/// `safetensors.torch.load` reads it).
+pub fn export_safetensors(varmap: &VarMap) -> std::result::Result<Vec<u8>, WeightsError> {
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
+    let tensors: std::collections::HashMap<String, Tensor> = data
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
+    safetensors::serialize(&tensors, None).map_err(|e| WeightsError::Malformed(e.to_string()))
+}
+
+/// Loads a safetensors file into the variables of `varmap`. Every variable must be there with
+/// its shape and finite values, and nothing else; nothing changes unless all of it fits.
+pub fn import_safetensors(varmap: &VarMap, bytes: &[u8]) -> std::result::Result<(), WeightsError> {
+    let tensors = candle_core::safetensors::load_buffer(bytes, &Device::Cpu)
+        .map_err(|e| WeightsError::Malformed(e.to_string()))?;
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for name in &names {
+        let t = tensors.get(*name).ok_or_else(|| WeightsError::Missing {
+            tensor: (*name).clone(),
+        })?;
+        let want = data[*name].as_tensor().dims();
+        if t.dims() != want {
+            return Err(WeightsError::Shape {
+                tensor: (*name).clone(),
+                expected: want.to_vec(),
+                found: t.dims().to_vec(),
+            });
+        }
+        let finite = t
+            .flatten_all()?
+            .to_dtype(DType::F32)?
+            .to_vec1::<f32>()?
+            .iter()
+            .all(|v| v.is_finite());
+        if !finite {
+            return Err(WeightsError::NonFinite {
+                tensor: (*name).clone(),
+            });
+        }
+    }
+    if let Some(extra) = tensors.keys().find(|k| !data.contains_key(*k)) {
+        return Err(WeightsError::Unexpected {
+            tensor: extra.clone(),
+        });
+    }
+    for name in names {
+        data[name].set(&tensors[name].to_dtype(DType::F32)?)?;
+    }
+    Ok(())
+}
+
+/// The policy an actor runs: SAC's squashed Gaussian or TD3's deterministic actor, with the
+/// same parameter names as the learner's actor so the weights message loads into it.
+#[derive(Debug, Clone)]
+pub enum ActingPolicy {
+    /// SAC: explores by sampling the squashed Gaussian.
+    Gaussian(GaussianPolicy),
+    /// TD3: explores with Gaussian noise of this std on the deterministic action.
+    Deterministic(DeterministicPolicy, f64),
+}
+
+impl ActingPolicy {
+    /// The policy of `algorithm` on `cfg`, its variables in `varmap`.
+    pub fn new(
+        algorithm: crate::config::AlgorithmKind,
+        exploration_std: f64,
+        cfg: &NetsConfig,
+        varmap: &VarMap,
+    ) -> Result<Self> {
+        let vb = VarBuilder::from_varmap(varmap, DType::F32, &Device::Cpu);
+        Ok(match algorithm {
+            crate::config::AlgorithmKind::Sac => {
+                ActingPolicy::Gaussian(GaussianPolicy::new(cfg, vb)?)
+            }
+            crate::config::AlgorithmKind::Td3 => {
+                ActingPolicy::Deterministic(DeterministicPolicy::new(cfg, vb)?, exploration_std)
+            }
+        })
+    }
+
+    /// Exploratory actions `[B, 3]` from standard-normal `noise` `[B, 3]`.
+    pub fn explore(&self, states: &Tensor, mask: &Tensor, noise: &Tensor) -> Result<Tensor> {
+        match self {
+            ActingPolicy::Gaussian(p) => Ok(p.sample(states, mask, noise)?.action),
+            ActingPolicy::Deterministic(p, std) => {
+                (p.act(states, mask)? + (noise * *std)?)?.clamp(-1.0, 1.0)
+            }
+        }
+    }
+
+    /// The deterministic actions `[B, 3]` (evaluation).
+    pub fn act(&self, states: &Tensor, mask: &Tensor) -> Result<Tensor> {
+        match self {
+            ActingPolicy::Gaussian(p) => p.act(states, mask),
+            ActingPolicy::Deterministic(p, _) => p.act(states, mask),
+        }
+    }
 }

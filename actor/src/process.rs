@@ -1,0 +1,299 @@
+//! The actor process's loop: steps a [`VecEnv`] of E environments, runs the policy once per
+//! step for all of them with the newest weights (uniform random actions until the warm-up is
+//! over and the first weights have arrived), keeps each environment's last K observations,
+//! publishes transitions in batches and a summary at each episode's end.
+//!
+//! New weights are picked up without ever blocking the loop: the weights service keeps only
+//! the newest message, and the loop looks at it every `weights_check_steps` steps.
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use alsac_common::config::RunConfig;
+use alsac_common::nets::candle::{Device, Tensor};
+use alsac_common::nets::candle_nn::VarMap;
+use alsac_common::nets::{config_hash, import_safetensors, ActingPolicy, WeightsError};
+use alsac_common::rng::Rng;
+use alsac_common::transport::topology::Topology;
+use alsac_common::transport::{Transport, TransportError};
+use alsac_common::wire::{ActorId, PolicyVersion, SenderId, Transition, ACTION_DIM, OBS_DIM};
+use alsac_common::{RunId, Shutdown};
+
+use crate::sim::env::VecEnv;
+use crate::sim::model::RobotModel;
+use crate::sim::SimError;
+
+/// How often (in vectorised steps) the loop looks for new weights.
+pub const WEIGHTS_CHECK_STEPS: u64 = 10;
+
+/// What an actor needs to run.
+#[derive(Debug, Clone)]
+pub struct ActorSettings {
+    /// The run whose services to use.
+    pub run: RunId,
+    /// The run's config.
+    pub config: RunConfig,
+    /// This actor's id (0-based).
+    pub actor: ActorId,
+    /// The robot description (resolved path).
+    pub urdf: PathBuf,
+    /// Stop after this many env steps (None: until shut down).
+    pub max_env_steps: Option<u64>,
+}
+
+/// What an actor did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ActorReport {
+    /// Env steps taken (all environments).
+    pub env_steps: u64,
+    /// Transitions published.
+    pub published: u64,
+    /// Episodes finished.
+    pub episodes: u64,
+    /// The newest weights version in use at the end (None: still random).
+    pub policy_version: Option<u64>,
+    /// Weights messages refused (wrong network, NaN).
+    pub refused_weights: u64,
+}
+
+/// Why an actor stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum ActorError {
+    /// The simulation failed.
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    /// The transport failed.
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+    /// The policy could not be built or run.
+    #[error("policy: {0}")]
+    Policy(#[from] alsac_common::nets::candle::Error),
+    /// The policy produced NaN or infinite actions.
+    #[error("actor {actor}: the policy of version {version} produced a non-finite action")]
+    NonFiniteAction {
+        /// The actor.
+        actor: u32,
+        /// The weights version.
+        version: u64,
+    },
+}
+
+/// The seed of actor `actor` in a run seeded `seed`.
+pub fn actor_seed(seed: u64, actor: ActorId) -> u64 {
+    seed ^ 0xa5a5_0000_0000_0000 ^ (u64::from(actor.0) + 1).wrapping_mul(0xd134_2543_de82_ef95)
+}
+
+/// The policy and its K-step windows for E environments.
+struct Acting {
+    varmap: VarMap,
+    policy: ActingPolicy,
+    version: Option<u64>,
+    k: usize,
+    /// `[E][K][30]`, oldest first.
+    window: Vec<f32>,
+    /// `[E][K]`.
+    mask: Vec<f32>,
+    noise: Vec<f32>,
+}
+
+impl Acting {
+    /// Starts env `i`'s window at `obs` (an episode start).
+    fn restart(&mut self, i: usize, obs: &[f32]) {
+        let (k, w) = (self.k, &mut self.window);
+        w[i * k * OBS_DIM..(i + 1) * k * OBS_DIM].fill(0.0);
+        w[(i * k + k - 1) * OBS_DIM..(i * k + k) * OBS_DIM].copy_from_slice(obs);
+        self.mask[i * k..(i + 1) * k].fill(0.0);
+        self.mask[i * k + k - 1] = 1.0;
+    }
+
+    /// Appends `obs` to env `i`'s window.
+    fn push(&mut self, i: usize, obs: &[f32]) {
+        let k = self.k;
+        let w = &mut self.window[i * k * OBS_DIM..(i + 1) * k * OBS_DIM];
+        w.copy_within(OBS_DIM.., 0);
+        w[(k - 1) * OBS_DIM..].copy_from_slice(obs);
+        let m = &mut self.mask[i * k..(i + 1) * k];
+        m.copy_within(1.., 0);
+        m[k - 1] = 1.0;
+    }
+
+    fn actions(&mut self, e: usize, rng: &mut Rng, out: &mut [f32]) -> Result<(), ActorError> {
+        for v in self.noise.iter_mut() {
+            let u1 = rng.next_f64().max(1e-12);
+            let u2 = rng.next_f64();
+            *v = ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32;
+        }
+        let dev = Device::Cpu;
+        let states = Tensor::from_slice(&self.window, (e, self.k, OBS_DIM), &dev)?;
+        let mask = Tensor::from_slice(&self.mask, (e, self.k), &dev)?;
+        let noise = Tensor::from_slice(&self.noise, (e, ACTION_DIM), &dev)?;
+        let a = self
+            .policy
+            .explore(&states, &mask, &noise)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        out.copy_from_slice(&a);
+        Ok(())
+    }
+}
+
+/// Steps the environments until `shutdown` is triggered (or `max_env_steps`).
+pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, ActorError> {
+    let config = &settings.config;
+    let actor = settings.actor;
+    let e = config.actor.envs_per_actor as usize;
+    let k = config.nets.history_len as usize;
+    let seed = actor_seed(config.run.seed, actor);
+    let model = RobotModel::from_file(&settings.urdf)?;
+    let mut envs = VecEnv::new(&config.env, &model, e, seed, actor)?;
+    let mut rng = Rng::new(seed ^ 0x0ac7);
+    let nets_hash = config_hash(&config.nets);
+
+    let topology = Topology::new(config);
+    let transport = Transport::connect(
+        &settings.run,
+        topology,
+        Duration::from_secs(config.transport.send_timeout_secs),
+        &format!("actor-{}", actor.0),
+    )?;
+    let mut transitions = transport.transitions_publisher(SenderId::actor(actor))?;
+    let mut episodes = transport.episodes_publisher(SenderId::actor(actor))?;
+    let mut weights = transport.weights_subscriber()?;
+
+    let varmap = VarMap::new();
+    let policy = ActingPolicy::new(
+        config.learner.algorithm,
+        config.learner.td3_exploration_noise,
+        &config.nets,
+        &varmap,
+    )?;
+    let mut acting = Acting {
+        varmap,
+        policy,
+        version: None,
+        k,
+        window: vec![0.0; e * k * OBS_DIM],
+        mask: vec![0.0; e * k],
+        noise: vec![0.0; e * ACTION_DIM],
+    };
+    for i in 0..e {
+        acting.restart(i, &envs.obs[i * OBS_DIM..(i + 1) * OBS_DIM]);
+    }
+
+    let batch_len = config.actor.publish_batch_transitions.max(1) as usize;
+    let mut batch: Vec<Transition> = Vec::with_capacity(batch_len + e);
+    let mut actions = vec![0.0f32; e * ACTION_DIM];
+    let mut prev_obs = vec![0.0f32; e * OBS_DIM];
+    let mut positions = vec![(alsac_common::wire::EpisodeId(0), 0u32); e];
+    let mut report = ActorReport {
+        env_steps: 0,
+        published: 0,
+        episodes: 0,
+        policy_version: None,
+        refused_weights: 0,
+    };
+    let mut last_log = Instant::now();
+    let mut vec_steps = 0u64;
+    while !shutdown.is_triggered() && settings.max_env_steps.is_none_or(|m| report.env_steps < m) {
+        if vec_steps.is_multiple_of(WEIGHTS_CHECK_STEPS) {
+            let outcome = weights.latest_weights(|w| {
+                let version = w.header.header.policy_version.0;
+                if w.header.nets_hash != nets_hash {
+                    return Err(format!(
+                        "weights {version} are for another network (hash {:08x}, ours {nets_hash:08x})",
+                        w.header.nets_hash
+                    ));
+                }
+                import_safetensors(&acting.varmap, w.safetensors)
+                    .map(|()| version)
+                    .map_err(|e: WeightsError| format!("weights {version}: {e}"))
+            })?;
+            match outcome {
+                Some(Ok(version)) => acting.version = Some(version),
+                Some(Err(why)) => {
+                    report.refused_weights += 1;
+                    eprintln!("actor {}: refused {why}", actor.0);
+                }
+                None => {}
+            }
+        }
+        let random = report.env_steps < config.actor.warmup_steps || acting.version.is_none();
+        if random {
+            for a in actions.iter_mut() {
+                *a = rng.next_f64() as f32 * 2.0 - 1.0;
+            }
+        } else {
+            acting.actions(e, &mut rng, &mut actions)?;
+            if actions.iter().any(|a| !a.is_finite()) {
+                return Err(ActorError::NonFiniteAction {
+                    actor: actor.0,
+                    version: acting.version.unwrap_or(0),
+                });
+            }
+        }
+        let version = PolicyVersion(if random {
+            0
+        } else {
+            acting.version.unwrap_or(0)
+        });
+        prev_obs.copy_from_slice(&envs.obs);
+        for (p, env) in positions.iter_mut().zip(envs.envs()) {
+            *p = env.position();
+        }
+        envs.step(&actions)?;
+        vec_steps += 1;
+        report.env_steps += e as u64;
+        for i in 0..e {
+            let o = envs.outcomes[i];
+            let mut t = Transition {
+                reward: o.reward,
+                actor,
+                env: alsac_common::wire::EnvId(i as u32),
+                episode: positions[i].0,
+                step: positions[i].1,
+                terminal: u8::from(o.terminal),
+                truncated: u8::from(o.truncated),
+                policy_version: version,
+                ..Transition::default()
+            };
+            t.obs
+                .copy_from_slice(&prev_obs[i * OBS_DIM..(i + 1) * OBS_DIM]);
+            t.action
+                .copy_from_slice(&actions[i * ACTION_DIM..(i + 1) * ACTION_DIM]);
+            t.next_obs
+                .copy_from_slice(&envs.next_obs[i * OBS_DIM..(i + 1) * OBS_DIM]);
+            // A diverged simulation's step is abandoned, not learned from.
+            if !o.diverged {
+                batch.push(t);
+            }
+            let obs = &envs.obs[i * OBS_DIM..(i + 1) * OBS_DIM];
+            if let Some(summary) = envs.finished[i] {
+                episodes.publish(summary, version)?;
+                report.episodes += 1;
+                acting.restart(i, obs);
+            } else {
+                acting.push(i, obs);
+            }
+        }
+        if batch.len() >= batch_len {
+            transitions.publish(&batch)?;
+            report.published += batch.len() as u64;
+            batch.clear();
+        }
+        if last_log.elapsed() > Duration::from_secs(30) {
+            eprintln!(
+                "actor {}: {} env steps, {} episodes, policy {:?}",
+                actor.0, report.env_steps, report.episodes, acting.version
+            );
+            last_log = Instant::now();
+        }
+    }
+    if !batch.is_empty() {
+        transitions.publish(&batch)?;
+        report.published += batch.len() as u64;
+    }
+    // Let the replay server take what was just sent before the publisher goes away.
+    transitions.close(Duration::from_millis(500))?;
+    report.policy_version = acting.version;
+    Ok(report)
+}

@@ -1,0 +1,382 @@
+//! The learner process's loop: resume from the newest checkpoint, pull batches from the replay
+//! server, update, send new priorities, broadcast weights every `publish_every_updates`
+//! (version = update count), write metrics, checkpoint every `checkpoint_every_updates` or
+//! `checkpoint_every_secs` and when stopped.
+
+use std::collections::BTreeMap;
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use alsac_common::config::{RunConfig, SamplerKind};
+use alsac_common::nets::{config_hash, export_safetensors, WeightsError};
+use alsac_common::transport::topology::Topology;
+use alsac_common::transport::{Transport, TransportError};
+use alsac_common::wire::{LearnerStats, PolicyVersion, PriorityUpdate, SampleStatus, SenderId};
+use alsac_common::{RunId, Shutdown};
+
+use crate::algorithm::{build, Algorithm, AlgorithmError, TrainBatch, UpdateStats};
+use crate::checkpoint::{self, CheckpointError};
+
+/// Added to |TD error| so that no item's priority is ever 0.
+pub const PRIORITY_EPSILON: f32 = 1e-3;
+/// Columns of `learner.csv`.
+pub const METRICS_HEADER: &str =
+    "updates,wall_secs,critic_loss,actor_loss,alpha,entropy,mean_q,updates_per_sec,sampled_transitions";
+
+/// What the learner needs to run.
+#[derive(Debug, Clone)]
+pub struct LearnerSettings {
+    /// The run whose services to use.
+    pub run: RunId,
+    /// The run's config.
+    pub config: RunConfig,
+    /// `<run dir>/checkpoints`.
+    pub checkpoint_dir: PathBuf,
+    /// `<run dir>/metrics/learner.csv` (appended to on resume).
+    pub metrics_path: PathBuf,
+    /// Stop after this many updates in total (None: until shut down).
+    pub max_updates: Option<u64>,
+}
+
+/// What the learner did, returned when it stops.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LearnerReport {
+    /// Updates in total (the checkpoint's included).
+    pub updates: u64,
+    /// Updates done by this process.
+    pub updates_here: u64,
+    /// Transitions sampled by this process.
+    pub sampled_here: u64,
+    /// The checkpoint resumed from.
+    pub resumed_from: Option<PathBuf>,
+    /// The checkpoint written at the end.
+    pub final_checkpoint: Option<PathBuf>,
+    /// The last weights version broadcast.
+    pub published_version: u64,
+}
+
+/// Why the learner stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum LearnerError {
+    /// The transport failed.
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+    /// Writing or reading a checkpoint failed.
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    /// The newest checkpoint does not fit the configured networks.
+    #[error("checkpoint {path}: {source}")]
+    Restore {
+        /// The checkpoint.
+        path: PathBuf,
+        /// What does not fit.
+        source: AlgorithmError,
+    },
+    /// An update failed.
+    #[error(transparent)]
+    Algorithm(#[from] AlgorithmError),
+    /// Exporting the weights failed.
+    #[error("exporting weights: {0}")]
+    Weights(#[from] WeightsError),
+    /// The metrics file could not be written.
+    #[error("{path}: {source}")]
+    Metrics {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// The replay server sent a batch of another shape than the config says.
+    #[error("service samples: the batch has history {found}, the config says {expected}")]
+    BatchShape {
+        /// The config's K.
+        expected: u32,
+        /// The batch's.
+        found: u32,
+    },
+}
+
+/// The networks, the checkpoint resumed (if any) and the warnings about skipped checkpoints:
+/// what the launcher checks before it starts anything.
+pub fn prepare(
+    config: &RunConfig,
+    checkpoint_dir: &Path,
+) -> Result<
+    (
+        Box<dyn Algorithm>,
+        Option<checkpoint::Checkpoint>,
+        Vec<String>,
+    ),
+    LearnerError,
+> {
+    let mut algorithm = build(&config.learner, &config.nets, config.run.seed)?;
+    let (newest, warnings) = checkpoint::newest(checkpoint_dir)?;
+    if let Some(c) = &newest {
+        algorithm
+            .restore(&c.state)
+            .map_err(|source| LearnerError::Restore {
+                path: c.path.clone(),
+                source,
+            })?;
+    }
+    Ok((algorithm, newest, warnings))
+}
+
+struct Metrics {
+    path: PathBuf,
+    file: fs::File,
+}
+
+impl Metrics {
+    fn open(path: &Path) -> Result<Self, LearnerError> {
+        let err = |source| LearnerError::Metrics {
+            path: path.to_path_buf(),
+            source,
+        };
+        if let Some(parent) = path.parent() {
+            fs::create_dir_all(parent).map_err(err)?;
+        }
+        let fresh = fs::metadata(path).map(|m| m.len() == 0).unwrap_or(true);
+        let mut file = fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .map_err(err)?;
+        if fresh {
+            writeln!(file, "{METRICS_HEADER}").map_err(err)?;
+        }
+        Ok(Self {
+            path: path.to_path_buf(),
+            file,
+        })
+    }
+
+    fn row(
+        &mut self,
+        updates: u64,
+        wall: f64,
+        s: &UpdateStats,
+        ups: f64,
+        sampled: u64,
+    ) -> Result<(), LearnerError> {
+        writeln!(
+            self.file,
+            "{updates},{wall:.3},{},{},{},{},{},{ups:.2},{sampled}",
+            s.critic_loss, s.actor_loss, s.alpha, s.entropy, s.mean_q
+        )
+        .and_then(|_| self.file.flush())
+        .map_err(|source| LearnerError::Metrics {
+            path: self.path.clone(),
+            source,
+        })
+    }
+}
+
+/// Trains until `shutdown` is triggered (or `max_updates`), then writes a final checkpoint.
+pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerReport, LearnerError> {
+    let config = &settings.config;
+    let learner = &config.learner;
+    let nets_hash = config_hash(&config.nets);
+    let (mut algorithm, resumed, warnings) = prepare(config, &settings.checkpoint_dir)?;
+    for w in &warnings {
+        eprintln!("learner: warning: {w}");
+    }
+    let mut counters: BTreeMap<String, u64> = resumed
+        .as_ref()
+        .map(|c| c.manifest.counters.clone())
+        .unwrap_or_default();
+    let resumed_from = resumed.as_ref().map(|c| c.path.clone());
+    if let Some(c) = &resumed {
+        eprintln!(
+            "learner: resumed from {} at update {}",
+            c.path.display(),
+            algorithm.updates()
+        );
+    }
+    drop(resumed);
+
+    let topology = Topology::new(config);
+    let transport = Transport::connect(
+        &settings.run,
+        topology,
+        Duration::from_secs(config.transport.send_timeout_secs),
+        "learner",
+    )?;
+    let mut client = transport.sample_client(SenderId::LEARNER)?;
+    let mut weights = transport.weights_publisher()?;
+    let mut priorities = if config.replay.sampler == SamplerKind::Prioritized {
+        Some(transport.priorities_publisher()?)
+    } else {
+        None
+    };
+    let mut stats_out = transport.learner_stats_publisher()?;
+    let mut metrics = Metrics::open(&settings.metrics_path)?;
+
+    let publish = |algorithm: &dyn Algorithm,
+                   weights: &mut alsac_common::transport::WeightsPublisher|
+     -> Result<u64, LearnerError> {
+        let bytes = export_safetensors(algorithm.policy_vars())?;
+        let version = algorithm.updates();
+        weights.publish(PolicyVersion(version), nets_hash, &bytes)?;
+        Ok(version)
+    };
+    let mut published_version = publish(algorithm.as_ref(), &mut weights)?;
+
+    let started = Instant::now();
+    let trained_before = counters.get("train_secs").copied().unwrap_or(0);
+    let sampled_before = counters.get("sampled_transitions").copied().unwrap_or(0);
+    let mut last_checkpoint = Instant::now();
+    let mut last_checkpoint_updates = algorithm.updates();
+    let mut window_start = (Instant::now(), algorithm.updates());
+    let mut updates_per_sec = 0.0f64;
+    let mut updates_here = 0u64;
+    let mut sampled_here = 0u64;
+    let mut waiting_since: Option<Instant> = None;
+    let k = config.nets.history_len;
+    let b = learner.batch_size;
+    let mut prio_buf = Vec::with_capacity(b as usize);
+
+    let save = |algorithm: &dyn Algorithm,
+                counters: &mut BTreeMap<String, u64>,
+                sampled_here: u64|
+     -> Result<PathBuf, LearnerError> {
+        counters.insert(
+            "train_secs".into(),
+            trained_before + started.elapsed().as_secs(),
+        );
+        counters.insert("sampled_transitions".into(), sampled_before + sampled_here);
+        let state = algorithm.state()?;
+        Ok(checkpoint::save(
+            &settings.checkpoint_dir,
+            &state,
+            nets_hash,
+            counters,
+            learner.keep_checkpoints as usize,
+        )?)
+    };
+
+    while !shutdown.is_triggered() && settings.max_updates.is_none_or(|m| algorithm.updates() < m) {
+        let beta = config.replay.importance_beta(algorithm.updates());
+        let response = match client.sample(
+            b,
+            beta,
+            Duration::from_millis(100),
+            PolicyVersion(algorithm.updates()),
+            Duration::from_millis(500),
+        ) {
+            Ok(r) => r,
+            Err(TransportError::Timeout { .. }) => {
+                if waiting_since.is_none() {
+                    eprintln!("learner: waiting for the replay server");
+                    waiting_since = Some(Instant::now());
+                }
+                continue;
+            }
+            Err(e) => return Err(e.into()),
+        };
+        match response.status() {
+            SampleStatus::Ok => {}
+            SampleStatus::NotReady | SampleStatus::RateLimited => {
+                std::thread::sleep(Duration::from_millis(2));
+                continue;
+            }
+            other => {
+                eprintln!("learner: warning: the replay server answered {other:?}");
+                std::thread::sleep(Duration::from_millis(50));
+                continue;
+            }
+        }
+        waiting_since = None;
+        let batch = response.batch()?;
+        if batch.layout.history_len != k as usize {
+            return Err(LearnerError::BatchShape {
+                expected: k,
+                found: batch.layout.history_len as u32,
+            });
+        }
+        let train = TrainBatch {
+            batch_size: batch.layout.batch_size as usize,
+            history_len: k as usize,
+            states: batch.states,
+            mask: batch.mask,
+            actions: batch.actions,
+            rewards: batch.rewards,
+            terminals: batch.terminals,
+            weights: batch.weights,
+        };
+        let stats = algorithm.update(&train)?;
+        sampled_here += train.batch_size as u64;
+        updates_here += 1;
+        if let Some(p) = priorities.as_mut() {
+            prio_buf.clear();
+            prio_buf.extend(
+                batch
+                    .keys
+                    .iter()
+                    .zip(algorithm.priorities())
+                    .map(|(key, td)| PriorityUpdate {
+                        key: *key,
+                        priority: td + PRIORITY_EPSILON,
+                        reserved: 0,
+                    }),
+            );
+            drop(response);
+            p.publish(&prio_buf, PolicyVersion(algorithm.updates()))?;
+        } else {
+            drop(response);
+        }
+        let updates = algorithm.updates();
+
+        if updates.is_multiple_of(learner.publish_every_updates.max(1)) {
+            published_version = publish(algorithm.as_ref(), &mut weights)?;
+            let dt = window_start.0.elapsed().as_secs_f64();
+            if dt > 0.0 {
+                updates_per_sec = (updates - window_start.1) as f64 / dt;
+            }
+            window_start = (Instant::now(), updates);
+            let sampled_total = sampled_before + sampled_here;
+            metrics.row(
+                updates,
+                started.elapsed().as_secs_f64(),
+                &stats,
+                updates_per_sec,
+                sampled_total,
+            )?;
+            stats_out.publish(
+                LearnerStats {
+                    updates,
+                    updates_per_sec: updates_per_sec as f32,
+                    critic_loss: stats.critic_loss,
+                    actor_loss: stats.actor_loss,
+                    alpha: stats.alpha,
+                    entropy: stats.entropy,
+                    mean_q: stats.mean_q,
+                },
+                PolicyVersion(updates),
+            )?;
+        }
+        let due_updates =
+            updates - last_checkpoint_updates >= learner.checkpoint_every_updates.max(1);
+        let due_time =
+            last_checkpoint.elapsed() >= Duration::from_secs(learner.checkpoint_every_secs.max(1));
+        if due_updates || due_time {
+            save(algorithm.as_ref(), &mut counters, sampled_here)?;
+            last_checkpoint = Instant::now();
+            last_checkpoint_updates = updates;
+        }
+    }
+    let final_checkpoint = Some(save(algorithm.as_ref(), &mut counters, sampled_here)?);
+    if algorithm.updates() != published_version {
+        published_version = publish(algorithm.as_ref(), &mut weights)?;
+    }
+    Ok(LearnerReport {
+        updates: algorithm.updates(),
+        updates_here,
+        sampled_here,
+        resumed_from,
+        final_checkpoint,
+        published_version,
+    })
+}
