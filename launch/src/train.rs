@@ -495,6 +495,18 @@ pub fn write_plots(dir: &RunDir) -> Result<()> {
     Ok(())
 }
 
+/// `pids`: one `name pid` line per child (0 while it waits for a restart), for tools and tests.
+fn write_pids(dir: &RunDir, children: &[Supervised]) {
+    let text: String = children
+        .iter()
+        .map(|c| format!("{} {}\n", c.name, c.pid().unwrap_or(0)))
+        .collect();
+    let tmp = dir.root.join("pids.tmp");
+    if fs::write(&tmp, text).is_ok() {
+        let _ = fs::rename(&tmp, dir.root.join("pids"));
+    }
+}
+
 fn bar(done: u64, total: u64, width: usize) -> String {
     let filled = ((done as f64 / total.max(1) as f64).min(1.0) * width as f64) as usize;
     format!("[{}{}]", "#".repeat(filled), ".".repeat(width - filled))
@@ -620,14 +632,7 @@ fn supervise(
         c.spawn()?;
         event(&format!("started {} (pid {:?})", c.name, c.pid()));
     }
-    fs::write(
-        dir.root.join("pids"),
-        children
-            .iter()
-            .map(|c| format!("{} {}\n", c.name, c.pid().unwrap_or(0)))
-            .collect::<String>(),
-    )
-    .ok();
+    write_pids(dir, &children);
 
     // Episode metrics, continued across sessions.
     let episodes_path = dir.metrics().join("episodes.csv");
@@ -665,6 +670,7 @@ fn supervise(
     while episodes_done < target && !stop.load(Ordering::Relaxed) && failure.is_none() {
         std::thread::sleep(Duration::from_millis(50));
         // Children.
+        let mut respawned = false;
         for c in &mut children {
             if let Some(at) = c.restart_at {
                 if Instant::now() >= at {
@@ -676,6 +682,7 @@ fn supervise(
                         c.pid(),
                         c.restarts
                     ));
+                    respawned = true;
                 }
                 continue;
             }
@@ -701,6 +708,9 @@ fn supervise(
                 "\nalsac: {msg}; restarting in {:.1} s",
                 backoff.as_secs_f64()
             );
+        }
+        if respawned {
+            write_pids(dir, &children);
         }
         // Metrics.
         let now_secs = started.elapsed().as_secs_f64();

@@ -1,4 +1,5 @@
 //! End-to-end scenarios against the real binaries, one module per area.
 
 mod replay;
+mod system;
 mod transport;

@@ -1,0 +1,427 @@
+//! The whole system from `alsac train`: a short run's outputs and counters, children killed
+//! mid-run, a killed launcher and `alsac resume`, a truncated checkpoint, the run lock, and the
+//! checks that stop a launcher before any child starts.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use alsac_tests::{alsac, Proc};
+use anyhow::{bail, Context, Result};
+use serde_json::Value;
+
+fn smoke() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../assets/configs/smoke.toml")
+}
+
+/// A fresh folder under the system temp dir for one test's run directory.
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!(
+        "alsac-e2e-{name}-{}-{}",
+        std::process::id(),
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.subsec_nanos())
+            .unwrap_or(0)
+    ));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("scratch dir");
+    d
+}
+
+fn train(run_dir: &Path, episodes: u64) -> Result<Proc> {
+    let mut cmd = Command::new(alsac()?);
+    cmd.args(["train", "--config"])
+        .arg(smoke())
+        .arg("--run-dir")
+        .arg(run_dir)
+        .args(["--episodes", &episodes.to_string()]);
+    Proc::spawn(cmd)
+}
+
+fn resume(run_dir: &Path) -> Result<Proc> {
+    let mut cmd = Command::new(alsac()?);
+    cmd.arg("resume").arg(run_dir);
+    Proc::spawn(cmd)
+}
+
+/// Polls `f` every 50 ms until it returns Some, or fails after `timeout` saying `what`.
+fn wait_for<T>(what: &str, timeout: Duration, mut f: impl FnMut() -> Option<T>) -> Result<T> {
+    let start = Instant::now();
+    loop {
+        if let Some(v) = f() {
+            return Ok(v);
+        }
+        if start.elapsed() > timeout {
+            bail!("timed out after {timeout:?} waiting for {what}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn read(path: &Path) -> String {
+    std::fs::read_to_string(path).unwrap_or_default()
+}
+
+/// The pid of child `name` from the run's `pids` file (0 while it waits for a restart).
+fn pid_of(run_dir: &Path, name: &str) -> Option<i32> {
+    read(&run_dir.join("pids")).lines().find_map(|l| {
+        let (n, p) = l.split_once(' ')?;
+        (n == name).then(|| p.trim().parse().ok()).flatten()
+    })
+}
+
+fn alive(pid: i32) -> bool {
+    // Not a zombie and still there.
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .map(|s| !s.contains(") Z "))
+        .unwrap_or(false)
+}
+
+fn sigkill(pid: i32) {
+    // SAFETY: kill(2) with a pid read from the run's own pids file.
+    unsafe {
+        libc::kill(pid, libc::SIGKILL);
+    }
+}
+
+fn sigint(pid: i32) {
+    // SAFETY: as above.
+    unsafe {
+        libc::kill(pid, libc::SIGINT);
+    }
+}
+
+/// Update counts of the complete checkpoints, newest first.
+fn checkpoints(run_dir: &Path) -> Vec<u64> {
+    let mut v: Vec<u64> = std::fs::read_dir(run_dir.join("checkpoints"))
+        .map(|d| {
+            d.flatten()
+                .filter(|e| e.path().join("COMPLETE").is_file())
+                .filter_map(|e| e.file_name().to_str()?.strip_prefix("ckpt-")?.parse().ok())
+                .collect()
+        })
+        .unwrap_or_default();
+    v.sort_unstable_by(|a, b| b.cmp(a));
+    v
+}
+
+fn outcome(p: &mut Proc, timeout: Duration) -> Result<Value> {
+    let v = p.json(timeout).context("the launcher's outcome line")?;
+    let code = p.wait(Duration::from_secs(60))?;
+    if code != Some(0) {
+        bail!("the launcher exited with {code:?}");
+    }
+    Ok(v)
+}
+
+fn u(v: &Value, path: &[&str]) -> u64 {
+    let mut x = v;
+    for p in path {
+        x = &x[*p];
+    }
+    x.as_u64().unwrap_or_else(|| panic!("{path:?} in {v}"))
+}
+
+#[test]
+fn a_short_run_writes_checkpoints_metrics_and_plots_and_its_counters_add_up() -> Result<()> {
+    let root = scratch("short");
+    let run = root.join("run");
+    let mut p = train(&run, 120)?;
+    let out = outcome(&mut p, Duration::from_secs(240))?;
+    assert_eq!(out["interrupted"], false, "{out}");
+    assert!(u(&out, &["episodes"]) >= 120, "{out}");
+
+    // Checkpoints, complete, with their files.
+    let ckpts = checkpoints(&run);
+    assert!(!ckpts.is_empty(), "no checkpoint");
+    assert_eq!(
+        ckpts[0],
+        u(&out, &["learner", "updates"]),
+        "the final checkpoint is the last update"
+    );
+    // Metrics: one row per episode; the learner's CSV has rows.
+    let episodes_csv = read(&run.join("metrics/episodes.csv"));
+    let rows: Vec<&str> = episodes_csv.lines().skip(1).collect();
+    assert_eq!(rows.len() as u64, u(&out, &["episodes"]));
+    let steps: u64 = rows
+        .iter()
+        .map(|r| {
+            r.split(',')
+                .nth(8)
+                .and_then(|s| s.parse::<u64>().ok())
+                .expect("length")
+        })
+        .sum();
+    assert_eq!(steps, u(&out, &["env_steps"]));
+    assert!(read(&run.join("metrics/learner.csv")).lines().count() > 1);
+    // Plots are PNG files.
+    for plot in ["success_rate.png", "safety_rate.png", "return.png"] {
+        let bytes = std::fs::read(run.join("plots").join(plot))?;
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{plot}");
+    }
+    // Counters: every published transition was stored (none dropped); every sampled batch
+    // was learned from; the stored ones cover every finished episode.
+    let published: u64 = out["actors"]
+        .as_array()
+        .expect("actors")
+        .iter()
+        .map(|a| a["published"].as_u64().expect("published"))
+        .sum();
+    assert_eq!(u(&out, &["replay", "inserted"]), published, "{out}");
+    assert!(published >= steps, "{out}");
+    assert_eq!(
+        u(&out, &["learner", "sampled_here"]),
+        32 * u(&out, &["learner", "updates_here"]),
+        "{out}"
+    );
+    assert!(
+        u(&out, &["replay", "sampled"]) >= u(&out, &["learner", "sampled_here"]),
+        "{out}"
+    );
+    assert!(u(&out, &["learner", "updates"]) > 0, "{out}");
+    assert_eq!(u(&out, &["replay", "rejected_wire"]), 0);
+    let _ = std::fs::remove_dir_all(&root);
+    Ok(())
+}
+
+#[test]
+fn killed_children_are_restarted_and_continue_from_their_state() -> Result<()> {
+    let root = scratch("kill");
+    let run = root.join("run");
+    let mut p = train(&run, 1_000_000)?;
+    wait_for("the children", Duration::from_secs(60), || {
+        pid_of(&run, "actor-1").filter(|p| *p != 0)
+    })?;
+
+    // A second live run on the same directory is refused.
+    let second = Command::new(alsac()?).arg("resume").arg(&run).output()?;
+    let text = String::from_utf8_lossy(&second.stderr);
+    assert!(
+        !second.status.success() && text.contains("in use"),
+        "{text}"
+    );
+    let again = Command::new(alsac()?)
+        .args(["train", "--run-dir"])
+        .arg(&run)
+        .output()?;
+    let text = String::from_utf8_lossy(&again.stderr);
+    assert!(
+        !again.status.success() && text.contains("already holds a run"),
+        "{text}"
+    );
+
+    // The learner: killed after a checkpoint, it resumes from it, never from zero.
+    let before = wait_for(
+        "a checkpoint past 100 updates",
+        Duration::from_secs(120),
+        || checkpoints(&run).first().copied().filter(|u| *u >= 100),
+    )?;
+    let learner = pid_of(&run, "learner").context("learner pid")?;
+    sigkill(learner);
+    let resumed_at = wait_for("the learner to resume", Duration::from_secs(60), || {
+        let log = read(&run.join("logs/learner.log"));
+        let line = log
+            .lines()
+            .find(|l| l.contains("resumed from"))?
+            .to_string();
+        line.rsplit(' ').next()?.parse::<u64>().ok()
+    })?;
+    assert!(
+        resumed_at >= before,
+        "resumed at {resumed_at}, a checkpoint at {before} existed"
+    );
+    wait_for(
+        "a checkpoint after the restart",
+        Duration::from_secs(120),
+        || {
+            checkpoints(&run)
+                .first()
+                .copied()
+                .filter(|u| *u > resumed_at)
+        },
+    )?;
+
+    // An actor.
+    let actor = pid_of(&run, "actor-0").context("actor pid")?;
+    sigkill(actor);
+    wait_for("actor-0 restarted", Duration::from_secs(30), || {
+        pid_of(&run, "actor-0").filter(|p| *p != actor && *p != 0 && alive(*p))
+    })?;
+
+    // The replay server: it restores its newest snapshot.
+    wait_for("a replay snapshot", Duration::from_secs(30), || {
+        std::fs::read_dir(run.join("replay"))
+            .ok()?
+            .flatten()
+            .any(|e| e.file_name().to_string_lossy().starts_with("snapshot-"))
+            .then_some(())
+    })?;
+    let replay = pid_of(&run, "replay").context("replay pid")?;
+    sigkill(replay);
+    wait_for(
+        "the replay server to restore",
+        Duration::from_secs(60),
+        || {
+            read(&run.join("logs/replay.log"))
+                .contains("restored")
+                .then_some(())
+        },
+    )?;
+    // The run goes on: the learner checkpoints past where it was.
+    let now = checkpoints(&run).first().copied().unwrap_or(0);
+    wait_for(
+        "learning to go on after the replay restart",
+        Duration::from_secs(120),
+        || checkpoints(&run).first().copied().filter(|u| *u > now),
+    )?;
+
+    // Ctrl-C: a clean stop that says it was interrupted.
+    sigint(p.pid() as i32);
+    let out = outcome(&mut p, Duration::from_secs(120))?;
+    assert_eq!(out["interrupted"], true, "{out}");
+    let restarts: Vec<(String, u64)> = out["restarts"]
+        .as_array()
+        .expect("restarts")
+        .iter()
+        .map(|r| {
+            (
+                r[0].as_str().unwrap_or("").to_string(),
+                r[1].as_u64().unwrap_or(0),
+            )
+        })
+        .collect();
+    for name in ["learner", "actor-0", "replay"] {
+        assert!(
+            restarts.iter().any(|(n, c)| n == name && *c >= 1),
+            "{name} was not restarted: {restarts:?}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&root);
+    Ok(())
+}
+
+#[test]
+fn a_killed_launcher_leaves_no_process_and_resume_skips_a_truncated_checkpoint() -> Result<()> {
+    let root = scratch("launcher");
+    let run = root.join("run");
+    let p = train(&run, 1_000_000)?;
+    wait_for("two checkpoints", Duration::from_secs(120), || {
+        (checkpoints(&run).len() >= 2).then_some(())
+    })?;
+    let children: Vec<i32> = ["replay", "learner", "actor-0", "actor-1"]
+        .iter()
+        .map(|n| pid_of(&run, n).expect("pid"))
+        .collect();
+    let episodes_before = read(&run.join("metrics/episodes.csv")).lines().count();
+    drop(p); // SIGKILL
+    wait_for(
+        "every child to exit with the launcher",
+        Duration::from_secs(60),
+        || children.iter().all(|pid| !alive(*pid)).then_some(()),
+    )?;
+
+    // Resume to 100 episodes past where the first session stopped.
+    let mut config = alsac_common::config::RunConfig::from_toml_file(&run.join("config.toml"))?;
+    config.run.episodes = episodes_before as u64 + 100;
+    std::fs::write(run.join("config.toml"), config.to_toml_string()?)?;
+
+    // Truncate the newest checkpoint: resume must use the one before it.
+    let ckpts = checkpoints(&run);
+    let newest = run
+        .join("checkpoints")
+        .join(format!("ckpt-{:012}", ckpts[0]));
+    let file = newest.join("actor.safetensors");
+    let len = std::fs::metadata(&file)?.len();
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(&file)?
+        .set_len(len / 3)?;
+
+    let mut r = resume(&run)?;
+    let out = outcome(&mut r, Duration::from_secs(300))?;
+    assert_eq!(out["interrupted"], false, "{out}");
+    assert!(
+        u(&out, &["episodes"]) >= episodes_before as u64 + 100,
+        "{out}"
+    );
+    let log = read(&run.join("logs/learner.log"));
+    assert!(
+        log.contains("skipping checkpoint") && log.contains("truncated"),
+        "no warning about the truncated checkpoint:\n{log}"
+    );
+    let resumed = log
+        .lines()
+        .find(|l| l.contains("resumed from"))
+        .context("the learner did not resume")?;
+    assert!(
+        resumed.contains(&format!("ckpt-{:012}", ckpts[1])),
+        "{resumed}"
+    );
+    // The episode metrics continue the first session's.
+    let episodes_after = read(&run.join("metrics/episodes.csv")).lines().count();
+    assert!(episodes_after > episodes_before);
+    let _ = std::fs::remove_dir_all(&root);
+    Ok(())
+}
+
+#[test]
+fn bad_input_stops_the_launcher_before_any_child_starts() -> Result<()> {
+    let root = scratch("bad");
+    // A malformed config names the field.
+    let bad = root.join("bad.toml");
+    std::fs::write(&bad, "[learner]\nbatch_sise = 3\n")?;
+    let o = Command::new(alsac()?)
+        .args(["train", "--config"])
+        .arg(&bad)
+        .arg("--run-dir")
+        .arg(root.join("run-bad"))
+        .output()?;
+    let text = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && text.contains("batch_sise"), "{text}");
+    assert!(!root.join("run-bad").exists(), "a run dir was created");
+
+    // A missing URDF names env.urdf.
+    let missing = root.join("missing.toml");
+    std::fs::write(&missing, "[env]\nurdf = \"no/such/panda.urdf\"\n")?;
+    let o = Command::new(alsac()?)
+        .args(["train", "--config"])
+        .arg(&missing)
+        .arg("--run-dir")
+        .arg(root.join("run-missing"))
+        .output()?;
+    let text = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && text.contains("env.urdf") && text.contains("no/such/panda.urdf"),
+        "{text}"
+    );
+    assert!(
+        !root.join("run-missing/logs").exists(),
+        "children were prepared"
+    );
+
+    // A checkpoint of another network shape names the tensor and both shapes.
+    let run = root.join("run");
+    let mut p = train(&run, 60)?;
+    outcome(&mut p, Duration::from_secs(240))?;
+    let mut config = alsac_common::config::RunConfig::from_toml_file(&run.join("config.toml"))?;
+    assert_eq!(config.nets.hidden, vec![32, 32]);
+    config.nets.hidden = vec![48, 32];
+    std::fs::write(run.join("config.toml"), config.to_toml_string()?)?;
+    let starts_before = read(&run.join("logs/launcher.log"))
+        .matches("start run")
+        .count();
+    let o = Command::new(alsac()?).arg("resume").arg(&run).output()?;
+    let text = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{text}");
+    assert!(
+        text.contains("trunk.0") && text.contains("[32]") && text.contains("[48]"),
+        "{text}"
+    );
+    let starts_after = read(&run.join("logs/launcher.log"))
+        .matches("start run")
+        .count();
+    assert_eq!(starts_before, starts_after, "children were started");
+    let _ = std::fs::remove_dir_all(&root);
+    Ok(())
+}
