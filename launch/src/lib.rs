@@ -2,6 +2,7 @@
 #![warn(missing_docs)]
 
 pub mod bench;
+pub mod children;
 pub mod plot;
 pub mod probe;
 pub mod tools;

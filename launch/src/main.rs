@@ -71,6 +71,45 @@ enum Command {
         #[command(subcommand)]
         command: EnvCommand,
     },
+    /// The replay server, as `alsac train` starts it.
+    #[command(hide = true)]
+    ChildReplay {
+        #[command(flatten)]
+        common: alsac_launch::children::Common,
+        /// Folder for snapshots.
+        #[arg(long)]
+        snapshot_dir: PathBuf,
+    },
+    /// The learner, as `alsac train` starts it.
+    #[command(hide = true)]
+    ChildLearner {
+        #[command(flatten)]
+        common: alsac_launch::children::Common,
+        /// Folder of the checkpoints.
+        #[arg(long)]
+        checkpoint_dir: PathBuf,
+        /// The metrics CSV.
+        #[arg(long)]
+        metrics: PathBuf,
+        /// Stop after this many updates in total.
+        #[arg(long)]
+        max_updates: Option<u64>,
+    },
+    /// One actor, as `alsac train` starts it.
+    #[command(hide = true)]
+    ChildActor {
+        #[command(flatten)]
+        common: alsac_launch::children::Common,
+        /// This actor's id.
+        #[arg(long)]
+        actor: u32,
+        /// The robot description.
+        #[arg(long)]
+        urdf: Option<PathBuf>,
+        /// Stop after this many env steps.
+        #[arg(long)]
+        max_env_steps: Option<u64>,
+    },
     /// A transport peer role (used by the tests and `alsac bench transport`).
     #[command(hide = true)]
     TransportProbe {
@@ -284,5 +323,21 @@ fn main() -> Result<()> {
             Ok(())
         }
         Command::TransportProbe { role } => alsac_launch::probe::run(role),
+        Command::ChildReplay {
+            common,
+            snapshot_dir,
+        } => alsac_launch::children::replay(&common, snapshot_dir),
+        Command::ChildLearner {
+            common,
+            checkpoint_dir,
+            metrics,
+            max_updates,
+        } => alsac_launch::children::learner(&common, checkpoint_dir, metrics, max_updates),
+        Command::ChildActor {
+            common,
+            actor,
+            urdf,
+            max_env_steps,
+        } => alsac_launch::children::actor(&common, actor, urdf, max_env_steps),
     }
 }

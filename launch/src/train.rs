@@ -344,6 +344,8 @@ const MAX_RESTARTS: u32 = 5;
 
 struct Supervised {
     name: String,
+    /// argv[0] as `ps` shows it (`alsac-replay`, ...).
+    arg0: String,
     command: Vec<std::ffi::OsString>,
     threads: u32,
     log: PathBuf,
@@ -361,7 +363,8 @@ impl Supervised {
             .with_context(|| format!("opening {}", self.log.display()))?;
         let err = log.try_clone().context("cloning a log handle")?;
         let mut cmd = Command::new(&self.command[0]);
-        cmd.args(&self.command[1..])
+        cmd.arg0(&self.arg0)
+            .args(&self.command[1..])
             .env("RAYON_NUM_THREADS", self.threads.to_string())
             .env("OMP_NUM_THREADS", self.threads.to_string())
             .stdin(Stdio::null())
@@ -396,20 +399,6 @@ impl Supervised {
     fn pid(&self) -> Option<u32> {
         self.child.as_ref().map(|c| c.id())
     }
-}
-
-fn sibling_binary(name: &str) -> Result<PathBuf> {
-    let exe = std::env::current_exe().context("locating the alsac binary")?;
-    let dir = exe.parent().context("the alsac binary has no folder")?;
-    let path = dir.join(name);
-    if !path.is_file() {
-        bail!(
-            "{} not found next to {}: build the workspace (`cargo build --release --workspace --bins`)",
-            name,
-            exe.display()
-        );
-    }
-    Ok(path)
 }
 
 fn last_json_line(path: &Path) -> Option<serde_json::Value> {
@@ -570,23 +559,24 @@ fn supervise(
 
     let config_path = dir.config();
     let os = |s: &str| std::ffi::OsString::from(s);
-    let common = |bin: &Path| -> Vec<std::ffi::OsString> {
+    // The children are this binary's hidden subcommands: never a stale build of another package.
+    let exe = std::env::current_exe().context("locating the alsac binary")?;
+    let common = |role: &str| -> Vec<std::ffi::OsString> {
         vec![
-            bin.as_os_str().to_owned(),
+            exe.as_os_str().to_owned(),
+            os(role),
             os("--run"),
             os(run_id.as_str()),
             os("--config"),
             config_path.as_os_str().to_owned(),
         ]
     };
-    let replay_bin = sibling_binary("alsac-replay")?;
-    let learner_bin = sibling_binary("alsac-learner")?;
-    let actor_bin = sibling_binary("alsac-actor")?;
     let mut children = Vec::new();
-    let mut replay_cmd = common(&replay_bin);
+    let mut replay_cmd = common("child-replay");
     replay_cmd.extend([os("--snapshot-dir"), dir.replay().into_os_string()]);
     children.push(Supervised {
         name: "replay".into(),
+        arg0: "alsac-replay".into(),
         command: replay_cmd,
         threads: 1,
         log: dir.logs().join("replay.log"),
@@ -594,7 +584,7 @@ fn supervise(
         restarts: 0,
         restart_at: None,
     });
-    let mut learner_cmd = common(&learner_bin);
+    let mut learner_cmd = common("child-learner");
     learner_cmd.extend([
         os("--checkpoint-dir"),
         dir.checkpoints().into_os_string(),
@@ -603,6 +593,7 @@ fn supervise(
     ]);
     children.push(Supervised {
         name: "learner".into(),
+        arg0: "alsac-learner".into(),
         command: learner_cmd,
         threads: config.learner.threads.max(1),
         log: dir.logs().join("learner.log"),
@@ -611,7 +602,7 @@ fn supervise(
         restart_at: None,
     });
     for a in 0..config.run.actors {
-        let mut cmd = common(&actor_bin);
+        let mut cmd = common("child-actor");
         cmd.extend([
             os("--actor"),
             os(&a.to_string()),
@@ -620,6 +611,7 @@ fn supervise(
         ]);
         children.push(Supervised {
             name: format!("actor-{a}"),
+            arg0: "alsac-actor".into(),
             command: cmd,
             threads: 1,
             log: dir.logs().join(format!("actor-{a}.log")),
