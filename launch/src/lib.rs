@@ -3,6 +3,7 @@
 
 pub mod bench;
 pub mod children;
+pub mod eval;
 pub mod plot;
 pub mod probe;
 pub mod tools;

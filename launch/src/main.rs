@@ -46,6 +46,27 @@ enum Command {
         #[arg(long)]
         run_dir: Option<PathBuf>,
     },
+    /// Evaluate the deterministic policy of a checkpoint on fresh episodes.
+    Eval {
+        /// A run directory (its newest checkpoint).
+        #[arg(long, conflicts_with = "checkpoint")]
+        run: Option<PathBuf>,
+        /// A checkpoint folder (`<run>/checkpoints/ckpt-...`).
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
+        /// The task (default: the run's).
+        #[arg(long, value_enum)]
+        env: Option<alsac_launch::train::EnvName>,
+        /// Episodes.
+        #[arg(long, default_value_t = 20)]
+        episodes: u64,
+        /// Seed of the scenes.
+        #[arg(long, default_value_t = 12345)]
+        seed: u64,
+        /// Also write the report as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Continue a stopped or crashed run from its checkpoints and replay snapshot.
     Resume {
         /// The run directory.
@@ -253,6 +274,28 @@ fn main() -> Result<()> {
                 run_dir,
             })?;
             finish(&outcome)
+        }
+        Command::Eval {
+            run,
+            checkpoint,
+            env,
+            episodes,
+            seed,
+            json,
+        } => {
+            let report = alsac_launch::eval::eval(
+                run.as_deref(),
+                checkpoint.as_deref(),
+                env,
+                episodes,
+                seed,
+            )?;
+            alsac_launch::eval::print(&report);
+            if let Some(path) = json {
+                std::fs::write(&path, serde_json::to_string_pretty(&report)?)
+                    .with_context(|| format!("writing {}", path.display()))?;
+            }
+            Ok(())
         }
         Command::Resume { run_dir } => finish(&alsac_launch::train::resume(&run_dir)?),
         Command::Config {

@@ -179,6 +179,7 @@ fn ticks(lo: f64, hi: f64, n: usize) -> Vec<f64> {
 }
 
 fn label(v: f64) -> String {
+    let v = if v.abs() < 1e-9 { 0.0 } else { v };
     if v.abs() >= 1000.0 || v == v.round() {
         format!("{v:.0}")
     } else if v.abs() >= 1.0 {
@@ -251,7 +252,7 @@ impl Axes {
             BLACK,
             1,
         );
-        c.text(4, t as i64 - 10, yname, BLACK, 1);
+        c.text((l as i64 - 64).max(0), t as i64 - 12, yname, BLACK, 1);
     }
 }
 
