@@ -2,6 +2,7 @@
 #![warn(missing_docs)]
 
 pub mod bench;
+pub mod bench_system;
 pub mod children;
 pub mod eval;
 pub mod plot;

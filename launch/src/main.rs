@@ -210,6 +210,42 @@ enum BenchCommand {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// The learner's updates per second on synthetic batches of the config's shape.
+    Learner {
+        /// Config file (TOML); default: the embedded paper defaults.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// The algorithm (sets `learner.algorithm` and `nets.encoder`).
+        #[arg(long, value_enum)]
+        algo: Option<alsac_launch::train::Algo>,
+        /// Seconds to run.
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        /// Also write the results as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// The whole system: collection alone, the standalone learner, then everything.
+    System {
+        /// Config file (TOML); default: the embedded paper defaults.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// The algorithm (sets `learner.algorithm` and `nets.encoder`).
+        #[arg(long, value_enum)]
+        algo: Option<alsac_launch::train::Algo>,
+        /// Actor processes.
+        #[arg(long)]
+        actors: Option<u32>,
+        /// Environments per actor.
+        #[arg(long)]
+        envs_per_actor: Option<u32>,
+        /// Seconds each phase is measured (after 5 s of warm-up).
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        /// Also write the results as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Transport throughput and sample round trip between two processes.
     Transport {
         /// Repeats per measurement (the median is reported).
@@ -310,6 +346,58 @@ fn main() -> Result<()> {
             let exe = std::env::current_exe().context("locating the alsac binary")?;
             let result = alsac_launch::bench::transport(&exe, repeats.max(1))?;
             alsac_launch::bench::report_transport(&result, json.as_ref())
+        }
+        Command::Bench {
+            command:
+                BenchCommand::Learner {
+                    config,
+                    algo,
+                    seconds,
+                    json,
+                },
+        } => {
+            let config = alsac_launch::train::resolve_config(&alsac_launch::train::TrainOptions {
+                config,
+                algo,
+                ..Default::default()
+            })?;
+            let r = alsac_launch::bench_system::learner(&config, seconds)?;
+            println!(
+                "{}: {:.2} updates/s ({:.1} ms per update, batch {}, K {}, {} threads, {} updates)",
+                r.algorithm,
+                r.updates_per_sec,
+                r.ms_per_update,
+                r.batch_size,
+                r.history_len,
+                r.threads,
+                r.updates
+            );
+            if let Some(path) = json {
+                std::fs::write(&path, serde_json::to_string_pretty(&r)?)
+                    .with_context(|| format!("writing {}", path.display()))?;
+            }
+            Ok(())
+        }
+        Command::Bench {
+            command:
+                BenchCommand::System {
+                    config,
+                    algo,
+                    actors,
+                    envs_per_actor,
+                    seconds,
+                    json,
+                },
+        } => {
+            let config = alsac_launch::train::resolve_config(&alsac_launch::train::TrainOptions {
+                config,
+                algo,
+                actors,
+                envs_per_actor,
+                ..Default::default()
+            })?;
+            let r = alsac_launch::bench_system::system(&config, seconds)?;
+            alsac_launch::bench_system::report_system(&r, json.as_ref())
         }
         Command::Bench {
             command: BenchCommand::Replay { seconds, json },

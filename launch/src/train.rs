@@ -356,34 +356,13 @@ struct Supervised {
 
 impl Supervised {
     fn spawn(&mut self) -> Result<()> {
-        let log = fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&self.log)
-            .with_context(|| format!("opening {}", self.log.display()))?;
-        let err = log.try_clone().context("cloning a log handle")?;
-        let mut cmd = Command::new(&self.command[0]);
-        cmd.arg0(&self.arg0)
-            .args(&self.command[1..])
-            .env("RAYON_NUM_THREADS", self.threads.to_string())
-            .env("OMP_NUM_THREADS", self.threads.to_string())
-            .stdin(Stdio::null())
-            .stdout(log)
-            .stderr(err);
-        // SAFETY: prctl is async-signal-safe; the closure allocates nothing. The child gets
-        // SIGTERM when the launcher dies, so none outlives it holding shared memory.
-        unsafe {
-            cmd.pre_exec(|| {
-                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
-                    return Err(std::io::Error::last_os_error());
-                }
-                Ok(())
-            });
-        }
-        let child = cmd
-            .spawn()
-            .with_context(|| format!("starting {} ({:?})", self.name, self.command[0]))?;
-        self.child = Some(child);
+        self.child = Some(spawn_child(
+            &self.name,
+            &self.arg0,
+            &self.command,
+            self.threads,
+            &self.log,
+        )?);
         Ok(())
     }
 
@@ -401,7 +380,45 @@ impl Supervised {
     }
 }
 
-fn last_json_line(path: &Path) -> Option<serde_json::Value> {
+/// Starts `command` (argv[0] shown as `arg0`) with its output appended to `log`, compute
+/// threads limited to `threads`, and SIGTERM delivered to it when the launcher dies.
+pub(crate) fn spawn_child(
+    name: &str,
+    arg0: &str,
+    command: &[std::ffi::OsString],
+    threads: u32,
+    log: &Path,
+) -> Result<Child> {
+    let out = fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(log)
+        .with_context(|| format!("opening {}", log.display()))?;
+    let err = out.try_clone().context("cloning a log handle")?;
+    let mut cmd = Command::new(&command[0]);
+    cmd.arg0(arg0)
+        .args(&command[1..])
+        .env("RAYON_NUM_THREADS", threads.to_string())
+        .env("OMP_NUM_THREADS", threads.to_string())
+        .stdin(Stdio::null())
+        .stdout(out)
+        .stderr(err);
+    // SAFETY: prctl is async-signal-safe; the closure allocates nothing. The child gets
+    // SIGTERM when the launcher dies, so none outlives it holding shared memory.
+    unsafe {
+        cmd.pre_exec(|| {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    cmd.spawn()
+        .with_context(|| format!("starting {name} ({:?})", command[0]))
+}
+
+/// The last line of `path` that parses as a JSON object (a child's final report).
+pub(crate) fn last_json_line(path: &Path) -> Option<serde_json::Value> {
     let f = fs::File::open(path).ok()?;
     let mut last = None;
     for line in std::io::BufReader::new(f).lines().map_while(Result::ok) {
