@@ -215,6 +215,7 @@ fn phase(
             &cmd,
             1,
             &phase_dir.join("replay.log"),
+            with_learner,
         )?,
     ));
     if with_learner {
@@ -233,6 +234,7 @@ fn phase(
                 &cmd,
                 config.learner.threads.max(1),
                 &phase_dir.join("learner.log"),
+                true,
             )?,
         ));
     }
@@ -247,6 +249,7 @@ fn phase(
                 &cmd,
                 1,
                 &phase_dir.join(format!("actor-{a}.log")),
+                with_learner,
             )?,
         ));
     }
@@ -296,9 +299,11 @@ fn phase(
         ),
         _ => (0.0, 0.0),
     };
+    // The learner's stats come once a second; a learner slower than that is measured by the
+    // batches it took instead.
     let updates = match (l0, l1) {
-        (Some(a), Some(b)) => (b.updates - a.updates) as f64 / dt,
-        _ => 0.0,
+        (Some(a), Some(b)) if b.updates - a.updates >= 5 => (b.updates - a.updates) as f64 / dt,
+        _ => sampled / f64::from(config.learner.batch_size.max(1)),
     };
     drop(kids);
     Ok(Phase {
@@ -351,6 +356,7 @@ pub fn system(config: &RunConfig, seconds: f64) -> Result<SystemBench> {
         &cmd,
         config.learner.threads.max(1),
         &dir.join("bench-learner.log"),
+        true,
     )?;
     let status = child.wait()?;
     if !status.success() {

@@ -341,6 +341,8 @@ pub struct RunOutcome {
 }
 
 const MAX_RESTARTS: u32 = 5;
+/// The niceness actors run at (see [`spawn_child`]).
+pub const ACTOR_NICE: i32 = 19;
 
 struct Supervised {
     name: String,
@@ -362,6 +364,7 @@ impl Supervised {
             &self.command,
             self.threads,
             &self.log,
+            true,
         )?);
         Ok(())
     }
@@ -381,14 +384,32 @@ impl Supervised {
 }
 
 /// Starts `command` (argv[0] shown as `arg0`) with its output appended to `log`, compute
-/// threads limited to `threads`, and SIGTERM delivered to it when the launcher dies.
+/// threads limited to `threads`, and SIGTERM delivered to it when the launcher dies. With
+/// `pin` (a run with a learner), the learner and the rest get separate cores.
 pub(crate) fn spawn_child(
     name: &str,
     arg0: &str,
     command: &[std::ffi::OsString],
     threads: u32,
     log: &Path,
+    pin: bool,
 ) -> Result<Child> {
+    // Actors yield the CPU to the learner: on 2 cores, N actors at the default priority would
+    // take a learner's core share down to 2/(N+1). At nice 19 the scheduler weighs them 15/1024
+    // of the learner, so the learner keeps its core and the actors share what is left (nice 10
+    // left the learner 80% of a core: 79% efficiency in `alsac bench system`).
+    let nice = if arg0 == "alsac-actor" { ACTOR_NICE } else { 0 };
+    // And the learner gets cores of its own: with C cores and T learner threads, the learner
+    // runs on cores 0..T and everything else on T..C (when C > T). Without this, 25 times a
+    // second an actor took the learner's core for a time slice (72% of a core, 73% efficiency).
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let learner_cores = (threads as usize).min(cores.saturating_sub(1));
+    let cpus: Option<std::ops::Range<usize>> = match arg0 {
+        _ if learner_cores == 0 || !pin => None,
+        "alsac-learner" => Some(0..learner_cores),
+        "alsac-actor" | "alsac-replay" => Some(learner_cores..cores),
+        _ => None,
+    };
     let out = fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -406,9 +427,20 @@ pub(crate) fn spawn_child(
     // SAFETY: prctl is async-signal-safe; the closure allocates nothing. The child gets
     // SIGTERM when the launcher dies, so none outlives it holding shared memory.
     unsafe {
-        cmd.pre_exec(|| {
+        cmd.pre_exec(move || {
             if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
                 return Err(std::io::Error::last_os_error());
+            }
+            if nice != 0 && libc::setpriority(libc::PRIO_PROCESS, 0, nice) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            if let Some(range) = cpus.clone() {
+                let mut set: libc::cpu_set_t = std::mem::zeroed();
+                for cpu in range {
+                    libc::CPU_SET(cpu, &mut set);
+                }
+                // Best effort: a container may forbid it; the run still works without.
+                libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
             }
             Ok(())
         });

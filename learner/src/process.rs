@@ -329,8 +329,12 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
         }
         let updates = algorithm.updates();
 
-        if updates.is_multiple_of(learner.publish_every_updates.max(1)) {
+        let publish_due = updates.is_multiple_of(learner.publish_every_updates.max(1));
+        if publish_due {
             published_version = publish(algorithm.as_ref(), &mut weights)?;
+        }
+        // Metrics and stats at every publication, and at least once a second for slow learners.
+        if publish_due || window_start.0.elapsed() >= Duration::from_secs(1) {
             let dt = window_start.0.elapsed().as_secs_f64();
             if dt > 0.0 {
                 updates_per_sec = (updates - window_start.1) as f64 / dt;
