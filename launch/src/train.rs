@@ -495,28 +495,20 @@ fn read_episode_rows(path: &Path) -> Vec<EpisodeRow> {
 pub fn write_plots(dir: &RunDir) -> Result<()> {
     let rows = read_episode_rows(&dir.metrics().join("episodes.csv"));
     let x: Vec<f64> = (1..=rows.len()).map(|i| i as f64).collect();
-    let curves: [(
-        &str,
-        &str,
-        Box<dyn Fn(&EpisodeRow) -> f64>,
-        Option<(f64, f64)>,
-    ); 3] = [
-        (
-            "success_rate.png",
-            "SUCCESS RATE",
-            Box::new(|r| 100.0 * r.success),
-            Some((0.0, 100.0)),
-        ),
-        (
-            "safety_rate.png",
-            "SAFETY RATE",
-            Box::new(|r| 100.0 * r.safety),
-            Some((0.0, 100.0)),
-        ),
-        ("return.png", "RETURN", Box::new(|r| r.ret), None),
+    let curves = [
+        ("success_rate.png", "SUCCESS RATE", Some((0.0, 100.0))),
+        ("safety_rate.png", "SAFETY RATE", Some((0.0, 100.0))),
+        ("return.png", "RETURN", None),
     ];
-    for (file, title, f, range) in curves {
-        let v: Vec<f64> = rows.iter().map(&f).collect();
+    for (i, (file, title, range)) in curves.into_iter().enumerate() {
+        let v: Vec<f64> = rows
+            .iter()
+            .map(|r| match i {
+                0 => 100.0 * r.success,
+                1 => 100.0 * r.safety,
+                _ => r.ret,
+            })
+            .collect();
         let avg = crate::plot::moving_average(&v, 20);
         let raw: Vec<(f64, f64)> = x.iter().copied().zip(v).collect();
         let smooth: Vec<(f64, f64)> = x.iter().copied().zip(avg).collect();

@@ -98,19 +98,17 @@ pub enum LearnerError {
     },
 }
 
+/// What [`prepare`] gives: the algorithm (restored when a checkpoint was found), that
+/// checkpoint, and a warning for each newer damaged checkpoint that was skipped.
+pub type Prepared = (
+    Box<dyn Algorithm>,
+    Option<checkpoint::Checkpoint>,
+    Vec<String>,
+);
+
 /// The networks, the checkpoint resumed (if any) and the warnings about skipped checkpoints:
 /// what the launcher checks before it starts anything.
-pub fn prepare(
-    config: &RunConfig,
-    checkpoint_dir: &Path,
-) -> Result<
-    (
-        Box<dyn Algorithm>,
-        Option<checkpoint::Checkpoint>,
-        Vec<String>,
-    ),
-    LearnerError,
-> {
+pub fn prepare(config: &RunConfig, checkpoint_dir: &Path) -> Result<Prepared, LearnerError> {
     let mut algorithm = build(&config.learner, &config.nets, config.run.seed)?;
     let (newest, warnings) = checkpoint::newest(checkpoint_dir)?;
     if let Some(c) = &newest {

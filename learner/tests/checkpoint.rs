@@ -176,9 +176,11 @@ fn an_interrupted_and_resumed_learner_matches_an_uninterrupted_one() {
         train(first.as_mut(), 0, 7); // an odd count: TD3 is between actor updates
         save(dir.path(), first.as_ref(), 3);
         drop(first);
-        let mut config = RunConfig::default();
-        config.learner = learner(kind);
-        config.nets = nets(vec![16, 16]);
+        let mut config = RunConfig {
+            learner: learner(kind),
+            nets: nets(vec![16, 16]),
+            ..RunConfig::default()
+        };
         config.run.seed = 1234; // a fresh learner would start elsewhere: the checkpoint decides
         let (mut resumed, from, warnings) = prepare(&config, dir.path()).expect("prepare");
         assert!(from.is_some() && warnings.is_empty());
@@ -197,9 +199,11 @@ fn a_checkpoint_of_another_shape_names_the_tensor_and_both_shapes() {
     let dir = tempfile::tempdir().expect("tmp");
     let a = build(&learner(AlgorithmKind::Sac), &nets(vec![16, 16]), 3).expect("build");
     save(dir.path(), a.as_ref(), 3);
-    let mut config = RunConfig::default();
-    config.learner = learner(AlgorithmKind::Sac);
-    config.nets = nets(vec![24, 16]);
+    let mut config = RunConfig {
+        learner: learner(AlgorithmKind::Sac),
+        nets: nets(vec![24, 16]),
+        ..RunConfig::default()
+    };
     let err = match prepare(&config, dir.path()) {
         Err(e) => e,
         Ok(_) => panic!("a checkpoint of another shape was accepted"),
