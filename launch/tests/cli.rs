@@ -37,11 +37,18 @@ fn a_bad_config_stops_with_file_and_field() {
 }
 
 #[test]
-fn train_says_plainly_that_it_cannot_run_yet() {
-    let out = alsac(&["train"]);
-    assert!(!out.status.success(), "train must not pretend to succeed");
+fn train_checks_its_command_line_options_before_creating_anything() {
+    let dir = std::env::temp_dir().join(format!("alsac-cli-actors-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let run_dir = dir.to_string_lossy().into_owned();
+    let out = alsac(&["train", "--actors", "0", "--run-dir", &run_dir]);
+    assert!(!out.status.success(), "zero actors must be refused");
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("not part of this build"), "{err}");
+    assert!(err.contains("run.actors"), "{err}");
+    assert!(
+        !dir.exists(),
+        "a run directory was created for a refused config"
+    );
 }
 
 #[test]
