@@ -466,6 +466,35 @@ pub(crate) fn last_json_line(path: &Path) -> Option<serde_json::Value> {
 /// The episode metrics file: one row per finished episode, appended across sessions.
 const EPISODES_HEADER: &str = "episode,actor,env,actor_episode,return,success_rate,safety_rate,collision_steps,length_steps,final_distance_m,policy_version,env_steps_total,wall_secs";
 
+/// Appends one `episodes.csv` row (columns of [`EPISODES_HEADER`]).
+fn episode_row(
+    rows: &mut String,
+    episode: u64,
+    h: &alsac_common::wire::Header,
+    s: &EpisodeSummary,
+    env_steps: u64,
+    wall_secs: f64,
+) {
+    use std::fmt::Write as _;
+    let _ = writeln!(
+        rows,
+        "{},{},{},{},{:.4},{:.4},{:.4},{},{},{:.4},{},{},{:.3}",
+        episode,
+        s.actor.0,
+        s.env.0,
+        s.episode.0,
+        s.episode_return,
+        s.success_rate,
+        s.safety_rate,
+        s.collision_steps,
+        s.length_steps,
+        s.final_distance_m,
+        h.policy_version.0,
+        env_steps,
+        wall_secs
+    );
+}
+
 struct EpisodeRow {
     ret: f64,
     success: f64,
@@ -760,22 +789,7 @@ fn supervise(
             if recent.len() > 20 {
                 recent.pop_front();
             }
-            rows.push_str(&format!(
-                "{},{},{},{},{:.4},{:.4},{:.4},{},{},{:.4},{},{},{:.3}\n",
-                episodes_done,
-                s.actor.0,
-                s.env.0,
-                s.episode.0,
-                s.episode_return,
-                s.success_rate,
-                s.safety_rate,
-                s.collision_steps,
-                s.length_steps,
-                s.final_distance_m,
-                h.policy_version.0,
-                env_steps,
-                now_secs
-            ));
+            episode_row(&mut rows, episodes_done, h, s, env_steps, now_secs);
         })?;
         if !rows.is_empty() {
             episodes_csv.write_all(rows.as_bytes())?;
@@ -870,22 +884,8 @@ fn supervise(
     episodes_in.drain(usize::MAX, |h, s: &EpisodeSummary| {
         episodes_done += 1;
         env_steps += u64::from(s.length_steps);
-        rows.push_str(&format!(
-            "{},{},{},{},{:.4},{:.4},{:.4},{},{},{:.4},{},{},{:.3}\n",
-            episodes_done,
-            s.actor.0,
-            s.env.0,
-            s.episode.0,
-            s.episode_return,
-            s.success_rate,
-            s.safety_rate,
-            s.collision_steps,
-            s.length_steps,
-            s.final_distance_m,
-            h.policy_version.0,
-            env_steps,
-            started.elapsed().as_secs_f64()
-        ));
+        let now_secs = started.elapsed().as_secs_f64();
+        episode_row(&mut rows, episodes_done, h, s, env_steps, now_secs);
     })?;
     episodes_csv.write_all(rows.as_bytes())?;
     episodes_csv.flush()?;
