@@ -6,7 +6,6 @@ use std::process::Child;
 use std::time::{Duration, Instant};
 
 use alsac_common::config::RunConfig;
-use alsac_common::nets::candle::{Device, Tensor};
 use alsac_common::rng::Rng;
 use alsac_common::transport::topology::Topology;
 use alsac_common::transport::Transport;
@@ -85,8 +84,6 @@ pub fn learner(config: &RunConfig, seconds: f64) -> Result<LearnerBench> {
     }
     windows.sort_by(f64::total_cmp);
     let median = windows[windows.len() / 2];
-    // Keep the compiler from discarding the work.
-    let _ = Tensor::zeros(1, alsac_common::nets::candle::DType::F32, &Device::Cpu)?;
     Ok(LearnerBench {
         algorithm: format!("{:?}/{:?}", config.learner.algorithm, config.nets.encoder)
             .to_lowercase(),
@@ -267,7 +264,6 @@ fn phase(
         }
         episodes.drain(usize::MAX, |_, _| {})?;
     }
-    let _ = (last_replay, last_learner);
     let t0 = Instant::now();
     let cpu0: Vec<Option<u64>> = kids.0.iter().map(|(_, c)| cpu_ticks(c.id())).collect();
     let r0 = replay_stats.latest()?.map(|(_, s)| s).or(last_replay);
