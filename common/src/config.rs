@@ -341,6 +341,17 @@ pub enum AlgorithmKind {
     Td3,
 }
 
+/// How the learner computes SAC's updates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LearnerEngine {
+    /// Hand-written forward and backward passes over flat parameters (the fast one).
+    Fused,
+    /// candle's autograd over `common::nets` (the reference the fused engine is tested
+    /// against). TD3 always runs on it.
+    Candle,
+}
+
 /// `[learner]`: the learner and its algorithm (SPEC §4, paper Table 1).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -381,6 +392,9 @@ pub struct LearnerConfig {
     pub keep_checkpoints: u32,
     /// Compute threads of the learner. Default 1 (it shares 2 cores with the actors).
     pub threads: u32,
+    /// `fused` or `candle`: how SAC's updates are computed (the same results to float
+    /// rounding). Default `fused`.
+    pub engine: LearnerEngine,
 }
 
 impl Default for LearnerConfig {
@@ -404,6 +418,7 @@ impl Default for LearnerConfig {
             checkpoint_every_secs: 600,
             keep_checkpoints: 3,
             threads: 1,
+            engine: LearnerEngine::Fused,
         }
     }
 }

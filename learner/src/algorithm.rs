@@ -4,7 +4,7 @@
 
 use std::collections::{BTreeMap, HashMap};
 
-use alsac_common::config::{AlgorithmKind, LearnerConfig, NetsConfig};
+use alsac_common::config::{AlgorithmKind, LearnerConfig, LearnerEngine, NetsConfig};
 use alsac_common::nets::adam::{Adam, AdamStateError};
 use alsac_common::nets::candle::{Device, Tensor, Var};
 use alsac_common::nets::candle_nn::VarMap;
@@ -39,6 +39,34 @@ pub struct TrainBatch<'a> {
     pub weights: &'a [f32],
 }
 
+impl TrainBatch<'_> {
+    /// Fails unless every column has the length B and K imply.
+    pub fn check(&self) -> Result<(), AlgorithmError> {
+        let (b, k) = (self.batch_size, self.history_len);
+        let expect = |what: &'static str, len: usize, want: usize| {
+            if len == want {
+                Ok(())
+            } else {
+                Err(AlgorithmError::Batch { what, len, want })
+            }
+        };
+        expect("states", self.states.len(), b * (k + 1) * OBS_DIM)?;
+        expect("mask", self.mask.len(), b * (k + 1))?;
+        expect("actions", self.actions.len(), b * ACTION_DIM)?;
+        expect("rewards", self.rewards.len(), b)?;
+        expect("terminals", self.terminals.len(), b)?;
+        expect("weights", self.weights.len(), b)?;
+        if b == 0 || k == 0 {
+            return Err(AlgorithmError::Batch {
+                what: "batch_size and history_len",
+                len: 0,
+                want: 1,
+            });
+        }
+        Ok(())
+    }
+}
+
 /// The batch as tensors: state and next-state windows, and the per-item columns.
 pub(crate) struct BatchTensors {
     pub s: Tensor,
@@ -53,20 +81,8 @@ pub(crate) struct BatchTensors {
 
 impl BatchTensors {
     pub(crate) fn new(batch: &TrainBatch, device: &Device) -> Result<Self, AlgorithmError> {
+        batch.check()?;
         let (b, k) = (batch.batch_size, batch.history_len);
-        let expect = |what: &'static str, len: usize, want: usize| {
-            if len == want {
-                Ok(())
-            } else {
-                Err(AlgorithmError::Batch { what, len, want })
-            }
-        };
-        expect("states", batch.states.len(), b * (k + 1) * OBS_DIM)?;
-        expect("mask", batch.mask.len(), b * (k + 1))?;
-        expect("actions", batch.actions.len(), b * ACTION_DIM)?;
-        expect("rewards", batch.rewards.len(), b)?;
-        expect("terminals", batch.terminals.len(), b)?;
-        expect("weights", batch.weights.len(), b)?;
         let states = Tensor::from_slice(batch.states, (b, k + 1, OBS_DIM), device)?;
         let mask = Tensor::from_slice(batch.mask, (b, k + 1), device)?;
         Ok(Self {
@@ -226,7 +242,10 @@ pub fn build(
     seed: u64,
 ) -> Result<Box<dyn Algorithm>, AlgorithmError> {
     Ok(match learner.algorithm {
-        AlgorithmKind::Sac => Box::new(Sac::new(learner, nets, seed)?),
+        AlgorithmKind::Sac => match learner.engine {
+            LearnerEngine::Fused => Box::new(crate::fused::FusedSac::new(learner, nets, seed)?),
+            LearnerEngine::Candle => Box::new(Sac::new(learner, nets, seed)?),
+        },
         AlgorithmKind::Td3 => Box::new(Td3::new(learner, nets, seed)?),
     })
 }
@@ -238,17 +257,24 @@ pub(crate) fn normal_noise(
     std: f64,
     device: &Device,
 ) -> Result<Tensor, CandleError> {
+    let mut v = Vec::with_capacity(rows * ACTION_DIM + 1);
+    normal_values(rng, rows, std, &mut v);
+    Tensor::from_vec(v, (rows, ACTION_DIM), device)
+}
+
+/// `rows * 3` normal floats (Box-Muller) from `rng` into `out`, the values [`normal_noise`]
+/// makes.
+pub(crate) fn normal_values(rng: &mut Rng, rows: usize, std: f64, out: &mut Vec<f32>) {
     let n = rows * ACTION_DIM;
-    let mut v = Vec::with_capacity(n + 1);
-    while v.len() < n {
+    out.clear();
+    while out.len() < n {
         let u1 = rng.next_f64().max(1e-12);
         let u2 = rng.next_f64();
         let r = (-2.0 * u1.ln()).sqrt() * std;
-        v.push((r * (std::f64::consts::TAU * u2).cos()) as f32);
-        v.push((r * (std::f64::consts::TAU * u2).sin()) as f32);
+        out.push((r * (std::f64::consts::TAU * u2).cos()) as f32);
+        out.push((r * (std::f64::consts::TAU * u2).sin()) as f32);
     }
-    v.truncate(n);
-    Tensor::from_vec(v, (rows, ACTION_DIM), device)
+    out.truncate(n);
 }
 
 fn lock_err() -> CandleError {

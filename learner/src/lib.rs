@@ -5,6 +5,7 @@
 
 pub mod algorithm;
 pub mod checkpoint;
+pub mod fused;
 pub mod process;
 pub mod sac;
 pub mod td3;

@@ -34,6 +34,7 @@ pub struct Sac {
     target: TwinQ,
     /// (online, target) critic variables, paired once by name for the Polyak update.
     target_pairs: Vec<(Var, Var)>,
+    alpha_vars: VarMap,
     log_alpha: Var,
     actor_opt: Adam,
     critic_opt: Adam,
@@ -96,6 +97,7 @@ impl Sac {
             target_vars,
             target_pairs,
             target,
+            alpha_vars,
             log_alpha,
             gamma: learner.gamma,
             tau: learner.tau,
@@ -120,6 +122,57 @@ impl Sac {
         self.log_alpha.as_tensor().exp()?.to_scalar::<f32>()
     }
 
+    /// The actor's variables.
+    pub fn actor_vars(&self) -> &VarMap {
+        &self.actor_vars
+    }
+
+    /// The critics' variables (`q1.*`, `q2.*`).
+    pub fn critic_vars(&self) -> &VarMap {
+        &self.critic_vars
+    }
+
+    /// The target critics' variables.
+    pub fn target_vars(&self) -> &VarMap {
+        &self.target_vars
+    }
+
+    /// The temperature's variable (`log_alpha`).
+    pub fn alpha_vars(&self) -> &VarMap {
+        &self.alpha_vars
+    }
+
+    /// log alpha.
+    pub fn log_alpha_value(&self) -> Result<f32, CandleError> {
+        self.log_alpha.as_tensor().to_scalar::<f32>()
+    }
+
+    /// Sets log alpha.
+    pub fn set_log_alpha(&self, value: f32) -> Result<(), CandleError> {
+        self.log_alpha.set(&Tensor::new(value, &self.device)?)
+    }
+
+    /// The entropy target.
+    pub fn target_entropy(&self) -> f64 {
+        self.target_entropy
+    }
+
+    /// Sets the epsilon of all three optimisers. Tests use a large one: Adam's step is then
+    /// proportional to the gradient, so comparing steps compares gradients.
+    pub fn set_adam_eps(&mut self, eps: f64) {
+        for opt in [&mut self.actor_opt, &mut self.critic_opt, &mut self.alpha_opt] {
+            opt.eps = eps;
+        }
+    }
+
+    pub(crate) fn rng_mut(&mut self) -> &mut Rng {
+        &mut self.rng
+    }
+
+    pub(crate) fn rng_state(&self) -> [u64; 4] {
+        self.rng.state()
+    }
+
     fn step(&mut self, batch: &TrainBatch) -> Result<UpdateStats, AlgorithmError> {
         let t = BatchTensors::new(batch, &self.device)?;
         let b = batch.batch_size;
@@ -135,8 +188,10 @@ impl Sac {
         let y = (&t.rewards + ((&t.not_done * soft)? * self.gamma)?)?.detach();
 
         // Critics, weighted by the importance weights.
-        let q1 = self.critic.q1.q(&t.s, &t.s_mask, &t.actions)?;
-        let q2 = self.critic.q2.q(&t.s, &t.s_mask, &t.actions)?;
+        let enc1 = self.critic.q1.encode(&t.s, &t.s_mask)?;
+        let enc2 = self.critic.q2.encode(&t.s, &t.s_mask)?;
+        let q1 = self.critic.q1.q_encoded(&enc1, &t.actions)?;
+        let q2 = self.critic.q2.q_encoded(&enc2, &t.actions)?;
         let e1 = (&q1 - &y)?;
         let e2 = (&q2 - &y)?;
         let critic_loss = ((e1.sqr()? + e2.sqr()?)? * &t.weights)?.mean_all()?;
@@ -144,14 +199,16 @@ impl Sac {
         self.critic_opt.step(&grads)?;
         self.priorities = e1.abs()?.to_vec1::<f32>()?;
 
-        // Actor: maximise min Q(s, a~pi) - alpha log pi.
+        // Actor: maximise min Q(s, a~pi) - alpha log pi, through the updated critics' heads on
+        // the encodings of s the critic update computed (detached: the actor loss trains the
+        // actor only, and the encoders need not run again).
         let noise = normal_noise(&mut self.rng, b, 1.0, &self.device)?;
         let pi = self.actor.sample(&t.s, &t.s_mask, &noise)?;
         let q_pi = self
             .critic
             .q1
-            .q(&t.s, &t.s_mask, &pi.action)?
-            .minimum(&self.critic.q2.q(&t.s, &t.s_mask, &pi.action)?)?;
+            .q_encoded(&enc1.detach(), &pi.action)?
+            .minimum(&self.critic.q2.q_encoded(&enc2.detach(), &pi.action)?)?;
         let actor_loss = ((&alpha_b * &pi.log_prob)? - &q_pi)?.mean_all()?;
         let grads = actor_loss.backward()?;
         // The actor loss also reaches the critics; only the actor's optimiser uses it.

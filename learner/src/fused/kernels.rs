@@ -1,0 +1,841 @@
+//! The layers of `common::nets` with hand-written backward passes over flat parameter storage.
+//!
+//! Every layer reads its parameters from one flat `&[f32]` (offsets found by name in a
+//! [`Layout`](super::layout::Layout)) and adds its gradients into a flat buffer of the same layout.
+//! Activations live in tapes that keep their memory from one update to the next, so a hot loop
+//! allocates nothing after the first update. Rows are row-major; matrices are `[rows, cols]`.
+//!
+//! Each forward pass computes exactly what the candle composition in `common::nets` computes
+//! (same formulas, same order of the big reductions where it matters), so the two agree to float
+//! rounding; `learner/tests/fused.rs` checks that, gradient by gradient.
+
+use super::layout::{Layout, LayoutError};
+
+/// Matrix-product threads: 1 runs on the calling thread, more use rayon.
+#[derive(Debug, Clone, Copy)]
+pub struct Threads(pub usize);
+
+impl Threads {
+    fn parallelism(self) -> gemm::Parallelism {
+        if self.0 > 1 {
+            gemm::Parallelism::Rayon(self.0)
+        } else {
+            gemm::Parallelism::None
+        }
+    }
+}
+
+/// `c[m, n] (=|+=) op(a) op(b)`: `a` is `[m, k]` (or, with `ta`, stored as `[k, m]`), `b` is
+/// `[k, n]` (or, with `tb`, stored as `[n, k]`). `acc` adds to `c` instead of overwriting it.
+#[allow(clippy::too_many_arguments)]
+pub fn mm(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    ta: bool,
+    b: &[f32],
+    tb: bool,
+    c: &mut [f32],
+    acc: bool,
+    th: Threads,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !acc {
+            c[..m * n].fill(0.0);
+        }
+        return;
+    }
+    assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n);
+    let (a_cs, a_rs) = if ta { (m as isize, 1) } else { (1, k as isize) };
+    let (b_cs, b_rs) = if tb { (k as isize, 1) } else { (1, n as isize) };
+    // SAFETY: the asserts above keep every index the strides reach inside the three slices
+    // (row-major `[m, k]`, `[k, n]`, `[m, n]` or their stored transposes), and `c` is borrowed
+    // mutably, so it aliases neither input.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            c.as_mut_ptr(),
+            1,
+            n as isize,
+            acc,
+            a.as_ptr(),
+            a_cs,
+            a_rs,
+            b.as_ptr(),
+            b_cs,
+            b_rs,
+            1.0f32,
+            1.0f32,
+            false,
+            false,
+            false,
+            th.parallelism(),
+        );
+    }
+}
+
+/// Resizes a tape buffer; a buffer already of that length is left as it is (no zero fill).
+pub fn ensure(v: &mut Vec<f32>, n: usize) {
+    if v.len() != n {
+        v.resize(n, 0.0);
+    }
+}
+
+/// `dy *= (y > 0)`: the ReLU's backward pass from its output.
+pub fn relu_back(dy: &mut [f32], y: &[f32]) {
+    for (d, &y) in dy.iter_mut().zip(y) {
+        if y <= 0.0 {
+            *d = 0.0;
+        }
+    }
+}
+
+fn relu(y: &mut [f32]) {
+    for v in y {
+        *v = v.max(0.0);
+    }
+}
+
+/// `y = x W^T + b`: candle's `Linear`, weight `[out, in]`.
+#[derive(Debug, Clone, Copy)]
+pub struct Dense {
+    w: usize,
+    b: usize,
+    /// Input width.
+    pub inp: usize,
+    /// Output width.
+    pub out: usize,
+}
+
+impl Dense {
+    /// The `Linear` named `prefix` (`prefix.weight`, `prefix.bias`).
+    pub fn new(layout: &Layout, prefix: &str) -> Result<Self, LayoutError> {
+        let (w, shape) = layout.find(&format!("{prefix}.weight"), 2)?;
+        let (b, _) = layout.find(&format!("{prefix}.bias"), 1)?;
+        Ok(Self {
+            w,
+            b,
+            inp: shape[1],
+            out: shape[0],
+        })
+    }
+
+    fn weight<'a>(&self, p: &'a [f32]) -> &'a [f32] {
+        &p[self.w..self.w + self.out * self.inp]
+    }
+
+    /// `y[n, out]` from `x[n, in]`, with a ReLU when `relu_out`; `extra` (`[period, out]`) is
+    /// added to row `r` as row `r % period` before the ReLU.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward(
+        &self,
+        p: &[f32],
+        x: &[f32],
+        n: usize,
+        y: &mut [f32],
+        relu_out: bool,
+        extra: Option<(&[f32], usize)>,
+        th: Threads,
+    ) {
+        let bias = &p[self.b..self.b + self.out];
+        for (r, row) in y[..n * self.out].chunks_exact_mut(self.out).enumerate() {
+            row.copy_from_slice(bias);
+            if let Some((e, period)) = extra {
+                let e = &e[(r % period) * self.out..(r % period + 1) * self.out];
+                for (v, e) in row.iter_mut().zip(e) {
+                    *v += e;
+                }
+            }
+        }
+        mm(
+            n,
+            self.out,
+            self.inp,
+            x,
+            false,
+            self.weight(p),
+            true,
+            y,
+            true,
+            th,
+        );
+        if relu_out {
+            relu(&mut y[..n * self.out]);
+        }
+    }
+
+    /// From `dy[n, out]` (already through any ReLU): adds `dW`, `db` to `g` when given, and
+    /// writes (or with `dx_acc` adds) `dx[n, in]` when given.
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward(
+        &self,
+        p: &[f32],
+        g: Option<&mut [f32]>,
+        x: &[f32],
+        n: usize,
+        dy: &[f32],
+        dx: Option<&mut [f32]>,
+        dx_acc: bool,
+        th: Threads,
+    ) {
+        if let Some(g) = g {
+            let (gw, gb) = (self.w, self.b);
+            mm(
+                self.out,
+                self.inp,
+                n,
+                dy,
+                true,
+                x,
+                false,
+                &mut g[gw..gw + self.out * self.inp],
+                true,
+                th,
+            );
+            let gb = &mut g[gb..gb + self.out];
+            for row in dy[..n * self.out].chunks_exact(self.out) {
+                for (s, d) in gb.iter_mut().zip(row) {
+                    *s += d;
+                }
+            }
+        }
+        if let Some(dx) = dx {
+            mm(
+                n,
+                self.inp,
+                self.out,
+                dy,
+                false,
+                self.weight(p),
+                false,
+                dx,
+                dx_acc,
+                th,
+            );
+        }
+    }
+}
+
+/// `common::nets::Mlp`: layers with ReLU between them (and after the last with `relu_last`).
+#[derive(Debug, Clone)]
+pub struct Mlp {
+    layers: Vec<Dense>,
+    relu_last: bool,
+}
+
+/// What an [`Mlp`] forward pass keeps for its backward pass: each layer's output.
+#[derive(Debug, Default)]
+pub struct MlpTape {
+    acts: Vec<Vec<f32>>,
+    grad: [Vec<f32>; 2],
+    n: usize,
+}
+
+impl MlpTape {
+    /// The output of the last forward pass, `[n, out]`.
+    pub fn output(&self) -> &[f32] {
+        self.acts.last().map_or(&[], |v| v.as_slice())
+    }
+}
+
+impl Mlp {
+    /// Layers `prefix.0`, `prefix.1`, ... as many as the layout has.
+    pub fn new(layout: &Layout, prefix: &str, relu_last: bool) -> Result<Self, LayoutError> {
+        let mut layers = Vec::new();
+        while layout.has(&format!("{prefix}.{}.weight", layers.len())) {
+            layers.push(Dense::new(layout, &format!("{prefix}.{}", layers.len()))?);
+        }
+        if layers.is_empty() {
+            return Err(LayoutError::Missing(format!("{prefix}.0.weight")));
+        }
+        Ok(Self { layers, relu_last })
+    }
+
+    /// Output width.
+    pub fn out(&self) -> usize {
+        self.layers.last().map_or(0, |l| l.out)
+    }
+
+    /// Input width.
+    pub fn inp(&self) -> usize {
+        self.layers.first().map_or(0, |l| l.inp)
+    }
+
+    /// FLOPs of a forward pass over `n` rows (multiply-adds count 2).
+    pub fn flops(&self, n: usize) -> f64 {
+        self.layers
+            .iter()
+            .map(|l| 2.0 * (n * l.inp * l.out) as f64)
+            .sum()
+    }
+
+    /// Forward over `x[n, in]`; the output is `tape.output()`.
+    pub fn forward(&self, p: &[f32], x: &[f32], n: usize, tape: &mut MlpTape, th: Threads) {
+        tape.acts.resize_with(self.layers.len(), Vec::new);
+        tape.n = n;
+        for (i, l) in self.layers.iter().enumerate() {
+            let (before, rest) = tape.acts.split_at_mut(i);
+            let y = &mut rest[0];
+            ensure(y, n * l.out);
+            let input = if i == 0 { x } else { &before[i - 1] };
+            let relu = self.relu_last || i + 1 < self.layers.len();
+            l.forward(p, input, n, y, relu, None, th);
+        }
+    }
+
+    /// Backward from `dy[n, out]` (the gradient of the output). Adds parameter gradients to `g`
+    /// when given; writes `dx[n, in]` when given.
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward(
+        &self,
+        p: &[f32],
+        mut g: Option<&mut [f32]>,
+        x: &[f32],
+        dy: &[f32],
+        dx: Option<&mut [f32]>,
+        tape: &mut MlpTape,
+        th: Threads,
+    ) {
+        let n = tape.n;
+        let last = self.layers.len() - 1;
+        let [cur, nxt] = &mut tape.grad;
+        ensure(cur, n * self.out());
+        cur.copy_from_slice(&dy[..n * self.out()]);
+        let mut dx = dx;
+        for i in (0..=last).rev() {
+            let l = &self.layers[i];
+            if self.relu_last || i < last {
+                relu_back(cur, &tape.acts[i]);
+            }
+            let input = if i == 0 { x } else { &tape.acts[i - 1] };
+            if i == 0 {
+                l.backward(p, g.as_deref_mut(), input, n, cur, dx.take(), false, th);
+            } else {
+                ensure(nxt, n * l.inp);
+                l.backward(p, g.as_deref_mut(), input, n, cur, Some(nxt), false, th);
+                std::mem::swap(cur, nxt);
+            }
+        }
+    }
+}
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// `common::nets::MaskedLstm`: candle's LSTM (PyTorch gate order i, f, g, o; both biases),
+/// carrying the state unchanged where the mask is 0. Inputs are time-major: row `t * B + b`.
+#[derive(Debug, Clone, Copy)]
+pub struct Lstm {
+    w_ih: usize,
+    w_hh: usize,
+    b_ih: usize,
+    b_hh: usize,
+    /// Input width.
+    pub inp: usize,
+    /// Hidden width.
+    pub hidden: usize,
+}
+
+/// The input projection of every state of a window batch: `x W_ih^T + b_ih + b_hh`, `[T B, 4h]`,
+/// shared by the windows that overlap (state and next state).
+#[derive(Debug, Default)]
+pub struct LstmInput {
+    xw: Vec<f32>,
+}
+
+/// What one window pass keeps for its backward pass.
+#[derive(Debug, Default)]
+pub struct LstmTape {
+    /// Activated gates per step, `[K, B, 4h]`.
+    gates: Vec<f32>,
+    /// `tanh` of the unmasked next cell, `[K, B, h]`.
+    tanh_c: Vec<f32>,
+    /// Hidden and cell states `h_0 = 0 .. h_K`, `[K + 1, B, h]`.
+    h: Vec<f32>,
+    c: Vec<f32>,
+    /// Backward scratch.
+    dpre: Vec<f32>,
+    dh: Vec<f32>,
+    dc: Vec<f32>,
+    dh_prev: Vec<f32>,
+    b: usize,
+    k: usize,
+}
+
+impl LstmTape {
+    /// Steps of the last window pass.
+    pub fn len_k(&self) -> usize {
+        self.k
+    }
+
+    /// The last hidden state, `[B, h]`.
+    pub fn last(&self) -> &[f32] {
+        let hb = self.h.len() / (self.k + 1);
+        &self.h[self.k * hb..]
+    }
+}
+
+impl Lstm {
+    /// The LSTM named `prefix` (`weight_ih_l0`, `weight_hh_l0`, `bias_ih_l0`, `bias_hh_l0`).
+    pub fn new(layout: &Layout, prefix: &str) -> Result<Self, LayoutError> {
+        let (w_ih, shape) = layout.find(&format!("{prefix}.weight_ih_l0"), 2)?;
+        let (w_hh, _) = layout.find(&format!("{prefix}.weight_hh_l0"), 2)?;
+        let (b_ih, _) = layout.find(&format!("{prefix}.bias_ih_l0"), 1)?;
+        let (b_hh, _) = layout.find(&format!("{prefix}.bias_hh_l0"), 1)?;
+        Ok(Self {
+            w_ih,
+            w_hh,
+            b_ih,
+            b_hh,
+            inp: shape[1],
+            hidden: shape[0] / 4,
+        })
+    }
+
+    /// FLOPs of one window pass of `k` steps over `b` rows.
+    pub fn flops(&self, b: usize, k: usize) -> f64 {
+        2.0 * (b * k * 4 * self.hidden * (self.inp + self.hidden)) as f64
+    }
+
+    /// The input projection of `x[rows, in]`.
+    pub fn project(&self, p: &[f32], x: &[f32], rows: usize, out: &mut LstmInput, th: Threads) {
+        let g = 4 * self.hidden;
+        ensure(&mut out.xw, rows * g);
+        let (bi, bh) = (&p[self.b_ih..self.b_ih + g], &p[self.b_hh..self.b_hh + g]);
+        for row in out.xw.chunks_exact_mut(g) {
+            for j in 0..g {
+                row[j] = bi[j] + bh[j];
+            }
+        }
+        let w = &p[self.w_ih..self.w_ih + g * self.inp];
+        mm(rows, g, self.inp, x, false, w, true, &mut out.xw, true, th);
+    }
+
+    /// One window of `k` steps starting at time `t0` of `input` (rows `t * b ..`), with `mask`
+    /// time-major `[T, B]` read from the same times. The last hidden state is `tape.last()`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward(
+        &self,
+        p: &[f32],
+        input: &LstmInput,
+        t0: usize,
+        k: usize,
+        b: usize,
+        mask: &[f32],
+        tape: &mut LstmTape,
+        th: Threads,
+    ) {
+        let h = self.hidden;
+        let g4 = 4 * h;
+        tape.b = b;
+        tape.k = k;
+        ensure(&mut tape.gates, k * b * g4);
+        ensure(&mut tape.tanh_c, k * b * h);
+        ensure(&mut tape.h, (k + 1) * b * h);
+        ensure(&mut tape.c, (k + 1) * b * h);
+        tape.h[..b * h].fill(0.0);
+        tape.c[..b * h].fill(0.0);
+        let w_hh = &p[self.w_hh..self.w_hh + g4 * h];
+        for t in 0..k {
+            let gates = &mut tape.gates[t * b * g4..(t + 1) * b * g4];
+            gates.copy_from_slice(&input.xw[(t0 + t) * b * g4..(t0 + t + 1) * b * g4]);
+            let (hs, hn) = tape.h.split_at_mut((t + 1) * b * h);
+            let h_prev = &hs[t * b * h..];
+            mm(b, g4, h, h_prev, false, w_hh, true, gates, true, th);
+            let (cs, cn) = tape.c.split_at_mut((t + 1) * b * h);
+            let c_prev = &cs[t * b * h..];
+            let tanh_c = &mut tape.tanh_c[t * b * h..(t + 1) * b * h];
+            for r in 0..b {
+                let m = mask[(t0 + t) * b + r];
+                let gr = &mut gates[r * g4..(r + 1) * g4];
+                for j in 0..h {
+                    let i = sigmoid(gr[j]);
+                    let f = sigmoid(gr[h + j]);
+                    let gg = gr[2 * h + j].tanh();
+                    let o = sigmoid(gr[3 * h + j]);
+                    gr[j] = i;
+                    gr[h + j] = f;
+                    gr[2 * h + j] = gg;
+                    gr[3 * h + j] = o;
+                    let cp = c_prev[r * h + j];
+                    let c_next = f * cp + i * gg;
+                    let th_c = c_next.tanh();
+                    tanh_c[r * h + j] = th_c;
+                    let h_next = o * th_c;
+                    let hp = h_prev[r * h + j];
+                    hn[r * h + j] = h_next * m + hp * (1.0 - m);
+                    cn[r * h + j] = c_next * m + cp * (1.0 - m);
+                }
+            }
+        }
+    }
+
+    /// Backward of the window pass in `tape` from `dh_last[b, h]`: adds the parameter gradients
+    /// to `g` and writes the input gradient `dx[k b, in]` (time-major) when given.
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward(
+        &self,
+        p: &[f32],
+        g: &mut [f32],
+        x: &[f32],
+        t0: usize,
+        mask: &[f32],
+        dh_last: &[f32],
+        dx: Option<&mut [f32]>,
+        tape: &mut LstmTape,
+        th: Threads,
+    ) {
+        let (b, k, h) = (tape.b, tape.k, self.hidden);
+        let g4 = 4 * h;
+        ensure(&mut tape.dpre, k * b * g4);
+        ensure(&mut tape.dh, b * h);
+        ensure(&mut tape.dc, b * h);
+        ensure(&mut tape.dh_prev, b * h);
+        tape.dh.copy_from_slice(&dh_last[..b * h]);
+        tape.dc.fill(0.0);
+        let w_hh = &p[self.w_hh..self.w_hh + g4 * h];
+        for t in (0..k).rev() {
+            let gates = &tape.gates[t * b * g4..(t + 1) * b * g4];
+            let tanh_c = &tape.tanh_c[t * b * h..(t + 1) * b * h];
+            let c_prev = &tape.c[t * b * h..(t + 1) * b * h];
+            let dpre = &mut tape.dpre[t * b * g4..(t + 1) * b * g4];
+            for r in 0..b {
+                let m = mask[(t0 + t) * b + r];
+                let gr = &gates[r * g4..(r + 1) * g4];
+                let dr = &mut dpre[r * g4..(r + 1) * g4];
+                for j in 0..h {
+                    let idx = r * h + j;
+                    let (i, f, gg, o) = (gr[j], gr[h + j], gr[2 * h + j], gr[3 * h + j]);
+                    let dh_n = tape.dh[idx] * m;
+                    let th_c = tanh_c[idx];
+                    let dc_n = tape.dc[idx] * m + dh_n * o * (1.0 - th_c * th_c);
+                    dr[j] = dc_n * gg * i * (1.0 - i);
+                    dr[h + j] = dc_n * c_prev[idx] * f * (1.0 - f);
+                    dr[2 * h + j] = dc_n * i * (1.0 - gg * gg);
+                    dr[3 * h + j] = dh_n * th_c * o * (1.0 - o);
+                    tape.dh[idx] *= 1.0 - m;
+                    tape.dc[idx] = tape.dc[idx] * (1.0 - m) + dc_n * f;
+                }
+            }
+            if t > 0 {
+                // dh_{t-1} += dpre W_hh.
+                mm(b, h, g4, dpre, false, w_hh, false, &mut tape.dh, true, th);
+            }
+        }
+        // dW_hh += sum_t dpre_t^T h_{t-1}: one product over all steps.
+        mm(
+            g4,
+            h,
+            k * b,
+            &tape.dpre,
+            true,
+            &tape.h[..k * b * h],
+            false,
+            &mut g[self.w_hh..self.w_hh + g4 * h],
+            true,
+            th,
+        );
+        let xs = &x[t0 * b * self.inp..(t0 + k) * b * self.inp];
+        mm(
+            g4,
+            self.inp,
+            k * b,
+            &tape.dpre,
+            true,
+            xs,
+            false,
+            &mut g[self.w_ih..self.w_ih + g4 * self.inp],
+            true,
+            th,
+        );
+        for row in tape.dpre.chunks_exact(g4) {
+            for j in 0..g4 {
+                g[self.b_ih + j] += row[j];
+                g[self.b_hh + j] += row[j];
+            }
+        }
+        if let Some(dx) = dx {
+            let w_ih = &p[self.w_ih..self.w_ih + g4 * self.inp];
+            mm(
+                k * b,
+                self.inp,
+                g4,
+                &tape.dpre,
+                false,
+                w_ih,
+                false,
+                dx,
+                false,
+                th,
+            );
+        }
+    }
+}
+
+/// `common::nets::EntityAttention` over states of 5 tokens of 6 floats.
+#[derive(Debug, Clone, Copy)]
+pub struct Attention {
+    embed_in: Dense,
+    entity: usize,
+    embed_out: Dense,
+    q: Dense,
+    k: Dense,
+    v: Dense,
+    pool: Dense,
+    /// Token width d.
+    pub dim: usize,
+}
+
+/// Tokens per state.
+pub const TOKENS: usize = alsac_common::wire::ENTITIES;
+
+/// What an attention forward pass keeps.
+#[derive(Debug, Default)]
+pub struct AttentionTape {
+    h1: Vec<f32>,
+    e: Vec<f32>,
+    q: Vec<f32>,
+    k: Vec<f32>,
+    v: Vec<f32>,
+    alpha: Vec<f32>,
+    a: Vec<f32>,
+    /// `[N, d]` pooled outputs.
+    pub out: Vec<f32>,
+    da: Vec<f32>,
+    dq: Vec<f32>,
+    dk: Vec<f32>,
+    dv: Vec<f32>,
+    de: Vec<f32>,
+    dh1: Vec<f32>,
+}
+
+impl Attention {
+    /// The attention named `prefix`.
+    pub fn new(layout: &Layout, prefix: &str) -> Result<Self, LayoutError> {
+        let embed_in = Dense::new(layout, &format!("{prefix}.embed.0"))?;
+        let (entity, _) = layout.find(&format!("{prefix}.entity"), 2)?;
+        Ok(Self {
+            embed_in,
+            entity,
+            embed_out: Dense::new(layout, &format!("{prefix}.embed.1"))?,
+            q: Dense::new(layout, &format!("{prefix}.q"))?,
+            k: Dense::new(layout, &format!("{prefix}.k"))?,
+            v: Dense::new(layout, &format!("{prefix}.v"))?,
+            pool: Dense::new(layout, &format!("{prefix}.pool"))?,
+            dim: embed_in.out,
+        })
+    }
+
+    /// FLOPs of a forward pass over `n` states.
+    pub fn flops(&self, n: usize) -> f64 {
+        let (t, d) = ((n * TOKENS) as f64, self.dim as f64);
+        let dense = |l: &Dense| 2.0 * (l.inp * l.out) as f64;
+        t * (dense(&self.embed_in) + 4.0 * dense(&self.embed_out))
+            + n as f64 * dense(&self.pool)
+            + 2.0 * 2.0 * (n * TOKENS * TOKENS) as f64 * d
+    }
+
+    /// `states[n, 30]` -> `tape.out[n, d]`.
+    pub fn forward(
+        &self,
+        p: &[f32],
+        states: &[f32],
+        n: usize,
+        tape: &mut AttentionTape,
+        th: Threads,
+    ) {
+        let (d, rows) = (self.dim, n * TOKENS);
+        for buf in [
+            &mut tape.h1,
+            &mut tape.e,
+            &mut tape.q,
+            &mut tape.k,
+            &mut tape.v,
+            &mut tape.a,
+        ] {
+            ensure(buf, rows * d);
+        }
+        ensure(&mut tape.alpha, rows * TOKENS);
+        ensure(&mut tape.out, n * d);
+        let entity = &p[self.entity..self.entity + TOKENS * d];
+        self.embed_in
+            .forward(p, states, rows, &mut tape.h1, true, Some((entity, TOKENS)), th);
+        self.embed_out
+            .forward(p, &tape.h1, rows, &mut tape.e, true, None, th);
+        self.q.forward(p, &tape.e, rows, &mut tape.q, false, None, th);
+        self.k.forward(p, &tape.e, rows, &mut tape.k, false, None, th);
+        self.v.forward(p, &tape.e, rows, &mut tape.v, false, None, th);
+        let scale = 1.0 / (d as f32).sqrt();
+        for s in 0..n {
+            let base = s * TOKENS * d;
+            let alpha = &mut tape.alpha[s * TOKENS * TOKENS..(s + 1) * TOKENS * TOKENS];
+            for i in 0..TOKENS {
+                let qi = &tape.q[base + i * d..base + (i + 1) * d];
+                let row = &mut alpha[i * TOKENS..(i + 1) * TOKENS];
+                for (j, slot) in row.iter_mut().enumerate() {
+                    let kj = &tape.k[base + j * d..base + (j + 1) * d];
+                    *slot = dot(qi, kj) * scale;
+                }
+                softmax(row);
+            }
+            for i in 0..TOKENS {
+                let ai = &mut tape.a[base + i * d..base + (i + 1) * d];
+                ai.copy_from_slice(&tape.e[base + i * d..base + (i + 1) * d]);
+                for j in 0..TOKENS {
+                    let w = alpha[i * TOKENS + j];
+                    let vj = &tape.v[base + j * d..base + (j + 1) * d];
+                    for (x, v) in ai.iter_mut().zip(vj) {
+                        *x += w * v;
+                    }
+                }
+            }
+        }
+        self.pool
+            .forward(p, &tape.a, n, &mut tape.out, false, None, th);
+    }
+
+    /// Backward over the first `n` states of the last forward pass from `dout[n, d]`; adds the
+    /// parameter gradients to `g` (the states are data: no input gradient).
+    pub fn backward(
+        &self,
+        p: &[f32],
+        g: &mut [f32],
+        states: &[f32],
+        n: usize,
+        dout: &[f32],
+        tape: &mut AttentionTape,
+        th: Threads,
+    ) {
+        let (d, rows) = (self.dim, n * TOKENS);
+        for buf in [
+            &mut tape.da,
+            &mut tape.dq,
+            &mut tape.dk,
+            &mut tape.dv,
+            &mut tape.de,
+            &mut tape.dh1,
+        ] {
+            ensure(buf, rows * d);
+        }
+        self.pool.backward(
+            p,
+            Some(g),
+            &tape.a,
+            n,
+            dout,
+            Some(&mut tape.da[..rows * d]),
+            false,
+            th,
+        );
+        let scale = 1.0 / (d as f32).sqrt();
+        for s in 0..n {
+            let base = s * TOKENS * d;
+            let alpha = &tape.alpha[s * TOKENS * TOKENS..(s + 1) * TOKENS * TOKENS];
+            let mut dscore = [[0.0f32; TOKENS]; TOKENS];
+            for (i, ds) in dscore.iter_mut().enumerate() {
+                let dai = &tape.da[base + i * d..base + (i + 1) * d];
+                let mut dalpha = [0.0f32; TOKENS];
+                for (j, da) in dalpha.iter_mut().enumerate() {
+                    *da = dot(dai, &tape.v[base + j * d..base + (j + 1) * d]);
+                }
+                let row = &alpha[i * TOKENS..(i + 1) * TOKENS];
+                let inner: f32 = row.iter().zip(&dalpha).map(|(a, g)| a * g).sum();
+                for j in 0..TOKENS {
+                    ds[j] = row[j] * (dalpha[j] - inner) * scale;
+                }
+            }
+            for j in 0..TOKENS {
+                let (dv, dk, dq) = (
+                    &mut tape.dv[base + j * d..base + (j + 1) * d],
+                    &mut tape.dk[base + j * d..base + (j + 1) * d],
+                    &mut tape.dq[base + j * d..base + (j + 1) * d],
+                );
+                dv.fill(0.0);
+                dk.fill(0.0);
+                dq.fill(0.0);
+                for i in 0..TOKENS {
+                    let w = alpha[i * TOKENS + j];
+                    let dai = &tape.da[base + i * d..base + (i + 1) * d];
+                    let qi = &tape.q[base + i * d..base + (i + 1) * d];
+                    let kj = &tape.k[base + i * d..base + (i + 1) * d];
+                    let (sij, sji) = (dscore[i][j], dscore[j][i]);
+                    for x in 0..d {
+                        dv[x] += w * dai[x];
+                        dk[x] += sij * qi[x];
+                        dq[x] += sji * kj[x];
+                    }
+                }
+            }
+        }
+        // de = da (the residual) + dq Wq + dk Wk + dv Wv.
+        tape.de[..rows * d].copy_from_slice(&tape.da[..rows * d]);
+        for (layer, dy) in [(&self.q, &tape.dq), (&self.k, &tape.dk), (&self.v, &tape.dv)] {
+            layer.backward(
+                p,
+                Some(&mut *g),
+                &tape.e,
+                rows,
+                dy,
+                Some(&mut tape.de[..rows * d]),
+                true,
+                th,
+            );
+        }
+        relu_back(&mut tape.de[..rows * d], &tape.e[..rows * d]);
+        self.embed_out.backward(
+            p,
+            Some(&mut *g),
+            &tape.h1,
+            rows,
+            &tape.de,
+            Some(&mut tape.dh1[..rows * d]),
+            false,
+            th,
+        );
+        relu_back(&mut tape.dh1[..rows * d], &tape.h1[..rows * d]);
+        self.embed_in
+            .backward(p, Some(&mut *g), states, rows, &tape.dh1, None, false, th);
+        let ge = &mut g[self.entity..self.entity + TOKENS * d];
+        for (r, row) in tape.dh1[..rows * d].chunks_exact(d).enumerate() {
+            let slot = &mut ge[(r % TOKENS) * d..(r % TOKENS + 1) * d];
+            for (s, v) in slot.iter_mut().zip(row) {
+                *s += v;
+            }
+        }
+    }
+}
+
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    // Eight partial sums: lets the compiler vectorise without reassociating by itself.
+    let mut acc = [0.0f32; 8];
+    let chunks = a.len() / 8;
+    for c in 0..chunks {
+        for l in 0..8 {
+            acc[l] += a[c * 8 + l] * b[c * 8 + l];
+        }
+    }
+    let mut s: f32 = acc.iter().sum();
+    for i in chunks * 8..a.len() {
+        s += a[i] * b[i];
+    }
+    s
+}
+
+fn softmax(row: &mut [f32]) {
+    let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let mut sum = 0.0;
+    for v in row.iter_mut() {
+        *v = (*v - max).exp();
+        sum += *v;
+    }
+    for v in row.iter_mut() {
+        *v /= sum;
+    }
+}

@@ -1,0 +1,611 @@
+//! The fused SAC learner: the same algorithm as [`crate::sac::Sac`] (which stays as the plain
+//! candle reference), computed by hand-written forward and backward passes over flat
+//! parameter storage, with an in-place Adam. It does only the work the update needs:
+//!
+//! - each encoder's per-state features (embedding or attention, and the LSTM input
+//!   projection) are computed once for the K + 1 states of a window, and serve the actor's
+//!   state and next-state windows;
+//! - target critics and the next-state policy run forward only, without tapes for a backward
+//!   pass;
+//! - the actor loss evaluates the critics' heads on the encodings the critic update already
+//!   computed (detached, as in the reference), and back-propagates into the action only;
+//! - no gradient of a parameter is computed that no optimiser uses, no buffer is allocated or
+//!   zero-filled after the first update, and activations stay in place between updates.
+//!
+//! Checkpoints and weights keep the reference's names and formats: the candle `VarMap`s of a
+//! [`Sac`] hold the names and shapes, and are written from the flat storage when the weights
+//! are broadcast or a checkpoint is taken.
+
+pub mod kernels;
+pub mod layout;
+pub mod nets;
+
+use std::cell::Cell;
+use std::collections::HashMap;
+
+use alsac_common::config::{LearnerConfig, NetsConfig};
+use alsac_common::nets::candle::{Device, Tensor};
+use alsac_common::nets::candle_nn::VarMap;
+use alsac_common::wire::{ACTION_DIM, OBS_DIM};
+
+use crate::algorithm::{
+    normal_values, Algorithm, AlgorithmError, AlgorithmState, TrainBatch, UpdateStats,
+};
+use crate::sac::Sac;
+use kernels::Threads;
+use layout::{Layout, LayoutError};
+use nets::{EncoderTape, Policy, PolicyTape, QNet, QTape};
+
+impl From<LayoutError> for AlgorithmError {
+    fn from(e: LayoutError) -> Self {
+        match e {
+            LayoutError::Candle(c) => AlgorithmError::Candle(c),
+            other => AlgorithmError::Candle(crate::algorithm::CandleError::Msg(other.to_string())),
+        }
+    }
+}
+
+/// Adam over one flat parameter vector, in place, with the reference's arithmetic.
+#[derive(Debug, Clone)]
+struct FlatAdam {
+    m: Vec<f32>,
+    v: Vec<f32>,
+    step: u64,
+    lr: f64,
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
+}
+
+impl FlatAdam {
+    fn new(n: usize, lr: f64) -> Self {
+        Self {
+            m: vec![0.0; n],
+            v: vec![0.0; n],
+            step: 0,
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+        }
+    }
+
+    fn step(&mut self, p: &mut [f32], g: &[f32]) {
+        self.step += 1;
+        let t = self.step as i32;
+        let inv1 = (1.0 / (1.0 - self.beta1.powi(t))) as f32;
+        let inv2 = (1.0 / (1.0 - self.beta2.powi(t))) as f32;
+        let (b1, c1) = (self.beta1 as f32, (1.0 - self.beta1) as f32);
+        let (b2, c2) = (self.beta2 as f32, (1.0 - self.beta2) as f32);
+        let (eps, lr) = (self.eps as f32, self.lr as f32);
+        for (((p, g), m), v) in p.iter_mut().zip(g).zip(&mut self.m).zip(&mut self.v) {
+            *m = *m * b1 + *g * c1;
+            *v = *v * b2 + (*g * *g) * c2;
+            let update = (*m * inv1) / ((*v * inv2).sqrt() + eps);
+            *p -= update * lr;
+        }
+    }
+
+    /// Loads `adam.m.*`, `adam.v.*`, `adam.step` as `common::nets::adam::Adam::state` writes them.
+    fn load(&mut self, layout: &Layout, t: &HashMap<String, Tensor>) -> Result<(), LayoutError> {
+        self.m = layout.pull_tensors(t, "adam.m.")?;
+        self.v = layout.pull_tensors(t, "adam.v.")?;
+        let halves = t
+            .get("adam.step")
+            .ok_or_else(|| LayoutError::Missing("adam.step".into()))?
+            .to_vec1::<u32>()?;
+        if let [hi, lo] = halves[..] {
+            self.step = ((hi as u64) << 32) | lo as u64;
+        }
+        Ok(())
+    }
+
+    fn save(
+        &self,
+        layout: &Layout,
+        prefix: &str,
+        out: &mut HashMap<String, Tensor>,
+    ) -> Result<(), LayoutError> {
+        layout.tensors(&self.m, &format!("{prefix}adam.m."), out)?;
+        layout.tensors(&self.v, &format!("{prefix}adam.v."), out)?;
+        let halves = [(self.step >> 32) as u32, self.step as u32];
+        out.insert(
+            format!("{prefix}adam.step"),
+            Tensor::new(&halves, &Device::Cpu)?,
+        );
+        Ok(())
+    }
+}
+
+/// Parameters, gradients and optimiser of one network group.
+struct Group {
+    layout: Layout,
+    p: Vec<f32>,
+    g: Vec<f32>,
+    adam: FlatAdam,
+}
+
+impl Group {
+    fn new(map: &VarMap, lr: f64) -> Result<Self, LayoutError> {
+        let layout = Layout::of(map)?;
+        let p = layout.pull(map)?;
+        let n = p.len();
+        Ok(Self {
+            layout,
+            p,
+            g: vec![0.0; n],
+            adam: FlatAdam::new(n, lr),
+        })
+    }
+}
+
+/// Buffers of one update, kept between updates.
+#[derive(Default)]
+struct Workspace {
+    states: Vec<f32>,
+    mask: Vec<f32>,
+    noise_next: Vec<f32>,
+    noise: Vec<f32>,
+    actor_enc: EncoderTape,
+    pi_next: PolicyTape,
+    pi: PolicyTape,
+    target_enc: [EncoderTape; 2],
+    target_q: [QTape; 2],
+    critic_enc: [EncoderTape; 2],
+    critic_q: [QTape; 2],
+    pi_q: [QTape; 2],
+    y: Vec<f32>,
+    dq: Vec<f32>,
+    denc: Vec<f32>,
+    daction: Vec<f32>,
+}
+
+/// SAC with the fused engine; the same results as [`Sac`] to float rounding.
+pub struct FusedSac {
+    plain: Sac,
+    actor: Policy,
+    critics: [QNet; 2],
+    actor_g: Group,
+    critic_g: Group,
+    target_p: Vec<f32>,
+    log_alpha: f32,
+    alpha_adam: FlatAdam,
+    ws: Workspace,
+    threads: Threads,
+    gamma: f32,
+    tau: f32,
+    target_entropy: f32,
+    updates: u64,
+    priorities: Vec<f32>,
+    /// The actor's `VarMap` is behind the flat parameters.
+    actor_stale: Cell<bool>,
+    batch: usize,
+    history: usize,
+}
+
+/// The FLOPs of one update, by part (multiply-adds count 2; element-wise work not counted).
+#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
+pub struct UpdateFlops {
+    /// Forward passes.
+    pub forward: f64,
+    /// Backward passes.
+    pub backward: f64,
+}
+
+impl UpdateFlops {
+    /// Both.
+    pub fn total(&self) -> f64 {
+        self.forward + self.backward
+    }
+}
+
+impl FusedSac {
+    /// Fresh networks, the same as `Sac::new(learner, nets, seed)` makes.
+    pub fn new(learner: &LearnerConfig, cfg: &NetsConfig, seed: u64) -> Result<Self, AlgorithmError> {
+        let plain = Sac::new(learner, cfg, seed)?;
+        let actor_g = Group::new(plain.actor_vars(), learner.actor_lr)?;
+        let critic_g = Group::new(plain.critic_vars(), learner.critic_lr)?;
+        let target_layout = Layout::of(plain.target_vars())?;
+        let target_p = target_layout.pull(plain.target_vars())?;
+        let actor = Policy::new(cfg, &actor_g.layout)?;
+        let critics = [
+            QNet::new(cfg, &critic_g.layout, "q1")?,
+            QNet::new(cfg, &critic_g.layout, "q2")?,
+        ];
+        let log_alpha = plain.log_alpha_value()?;
+        let target_entropy = plain.target_entropy() as f32;
+        Ok(Self {
+            actor,
+            critics,
+            actor_g,
+            critic_g,
+            target_p,
+            log_alpha,
+            alpha_adam: FlatAdam::new(1, learner.alpha_lr),
+            ws: Workspace::default(),
+            threads: Threads(learner.threads.max(1) as usize),
+            gamma: learner.gamma as f32,
+            tau: learner.tau as f32,
+            target_entropy,
+            updates: 0,
+            priorities: Vec::new(),
+            actor_stale: Cell::new(false),
+            batch: learner.batch_size as usize,
+            history: cfg.history_len as usize,
+            plain,
+        })
+    }
+
+    /// Sets the epsilon of all three optimisers (see [`Sac::set_adam_eps`]).
+    pub fn set_adam_eps(&mut self, eps: f64) {
+        for opt in [
+            &mut self.actor_g.adam,
+            &mut self.critic_g.adam,
+            &mut self.alpha_adam,
+        ] {
+            opt.eps = eps;
+        }
+        self.plain.set_adam_eps(eps);
+    }
+
+    /// The FLOPs of one update at the configured batch and history.
+    pub fn flops(&self) -> UpdateFlops {
+        let (b, k) = (self.batch, self.history);
+        let (feat_all, win) = self.actor.encoder.flops((k + 1) * b, b, k);
+        let (feat_k, _) = self.actor.encoder.flops(k * b, b, k);
+        let policy = self.actor.head_flops(b);
+        let qhead = self.critics[0].head_flops(b);
+        // Forward: actor features of K + 1 states and two windows, two policy heads; two target
+        // and two online critics (features of K states, one window, one head); two heads for the
+        // actor loss.
+        let forward =
+            feat_all + 2.0 * win + 2.0 * policy + 4.0 * (feat_k + win + qhead) + 2.0 * qhead;
+        // Backward (about twice the forward: input and weight gradients): the online critics,
+        // the actor's heads, state window and features of K states, and the input gradients
+        // (only) of the two heads in the actor loss.
+        let backward = 2.0 * (2.0 * (feat_k + win + qhead) + policy + win + feat_k) + 2.0 * qhead;
+        UpdateFlops { forward, backward }
+    }
+
+    /// Parameters and gradients by name, for tests: `(actor, critics)` gradients of the last
+    /// update.
+    pub fn last_gradients(&self) -> (HashMap<String, Vec<f32>>, HashMap<String, Vec<f32>>) {
+        let named = |g: &Group| {
+            g.layout
+                .entries()
+                .map(|(n, _, r)| (n.to_string(), g.g[r].to_vec()))
+                .collect()
+        };
+        (named(&self.actor_g), named(&self.critic_g))
+    }
+
+    /// The reference SAC whose variables this one mirrors (synchronised first).
+    pub fn synced_plain(&mut self) -> Result<&mut Sac, AlgorithmError> {
+        self.sync_all()?;
+        Ok(&mut self.plain)
+    }
+
+    fn sync_actor(&self) -> Result<(), AlgorithmError> {
+        if self.actor_stale.get() {
+            self.actor_g
+                .layout
+                .push(&self.actor_g.p, self.plain.actor_vars())?;
+            self.actor_stale.set(false);
+        }
+        Ok(())
+    }
+
+    fn sync_all(&mut self) -> Result<(), AlgorithmError> {
+        self.actor_stale.set(true);
+        self.sync_actor()?;
+        self.critic_g
+            .layout
+            .push(&self.critic_g.p, self.plain.critic_vars())?;
+        Layout::of(self.plain.target_vars())?.push(&self.target_p, self.plain.target_vars())?;
+        self.plain.set_log_alpha(self.log_alpha)?;
+        Ok(())
+    }
+
+    fn step(&mut self, batch: &TrainBatch) -> Result<UpdateStats, AlgorithmError> {
+        batch.check()?;
+        let (b, k) = (batch.batch_size, batch.history_len);
+        let th = self.threads;
+        let ws = &mut self.ws;
+        // Time-major states [K+1, B, 30] and mask [K+1, B].
+        let t_all = k + 1;
+        kernels::ensure(&mut ws.states, t_all * b * OBS_DIM);
+        kernels::ensure(&mut ws.mask, t_all * b);
+        for r in 0..b {
+            for t in 0..t_all {
+                let src = (r * t_all + t) * OBS_DIM;
+                let dst = (t * b + r) * OBS_DIM;
+                ws.states[dst..dst + OBS_DIM].copy_from_slice(&batch.states[src..src + OBS_DIM]);
+                ws.mask[t * b + r] = batch.mask[r * t_all + t];
+            }
+        }
+        // The reference draws the target noise, then the actor noise, from the same generator.
+        normal_values(self.plain.rng_mut(), b, 1.0, &mut ws.noise_next);
+        normal_values(self.plain.rng_mut(), b, 1.0, &mut ws.noise);
+        let alpha = self.log_alpha.exp();
+        let (st, mask) = (&ws.states, &ws.mask);
+
+        // The actor's features of all K + 1 states, its next-state and state windows.
+        let pa = &self.actor_g.p;
+        let enc = &self.actor.encoder;
+        enc.features(pa, st, 0, t_all, b, &mut ws.actor_enc, th);
+        enc.window(pa, st, mask, 1, k, 1, &mut ws.actor_enc, th);
+        enc.window(pa, st, mask, 0, k, 0, &mut ws.actor_enc, th);
+        self.actor.sample(
+            pa,
+            ws.actor_enc.out(1),
+            &ws.noise_next,
+            b,
+            &mut ws.pi_next,
+            th,
+        );
+
+        // Targets: y = r + gamma (1 - terminal) (min Q'(s', a') - alpha log pi(a'|s')).
+        for j in 0..2 {
+            let q = &self.critics[j];
+            q.encoder
+                .features(&self.target_p, st, 1, t_all, b, &mut ws.target_enc[j], th);
+            q.encoder
+                .window(&self.target_p, st, mask, 1, k, 0, &mut ws.target_enc[j], th);
+            q.q(
+                &self.target_p,
+                ws.target_enc[j].out(0),
+                &ws.pi_next.action,
+                b,
+                &mut ws.target_q[j],
+                th,
+            );
+        }
+        kernels::ensure(&mut ws.y, b);
+        for r in 0..b {
+            let soft = ws.target_q[0].q()[r].min(ws.target_q[1].q()[r])
+                - alpha * ws.pi_next.log_prob[r];
+            let not_done = 1.0 - batch.terminals[r];
+            ws.y[r] = batch.rewards[r] + (not_done * soft) * self.gamma;
+        }
+
+        // Critics, weighted by the importance weights.
+        self.critic_g.g.fill(0.0);
+        let pc = &self.critic_g.p;
+        let mut critic_loss = 0.0f64;
+        self.priorities.resize(b, 0.0);
+        kernels::ensure(&mut ws.dq, b);
+        let mut mean_q = 0.0f64;
+        for j in 0..2 {
+            let q = &self.critics[j];
+            q.encoder
+                .features(pc, st, 0, k, b, &mut ws.critic_enc[j], th);
+            q.encoder
+                .window(pc, st, mask, 0, k, 0, &mut ws.critic_enc[j], th);
+            q.q(
+                pc,
+                ws.critic_enc[j].out(0),
+                batch.actions,
+                b,
+                &mut ws.critic_q[j],
+                th,
+            );
+            for r in 0..b {
+                let e = ws.critic_q[j].q()[r] - ws.y[r];
+                critic_loss += (e * e * batch.weights[r]) as f64;
+                ws.dq[r] = 2.0 * e * batch.weights[r] / b as f32;
+                if j == 0 {
+                    self.priorities[r] = e.abs();
+                    mean_q += ws.critic_q[0].q()[r] as f64;
+                }
+            }
+            q.backward(
+                pc,
+                Some(&mut self.critic_g.g),
+                &ws.dq,
+                &mut ws.critic_q[j],
+                th,
+            );
+            q.denc(&ws.critic_q[j], &mut ws.denc);
+            q.encoder.backward(
+                pc,
+                &mut self.critic_g.g,
+                st,
+                mask,
+                0,
+                &ws.denc,
+                &mut ws.critic_enc[j],
+                th,
+            );
+        }
+        let critic_loss = (critic_loss / b as f64) as f32;
+        self.critic_g.adam.step(&mut self.critic_g.p, &self.critic_g.g);
+
+        // Actor: maximise min Q(s, a~pi) - alpha log pi, through the updated critics' heads on
+        // the critics' encodings of s (detached).
+        let pa = &self.actor_g.p;
+        let pc = &self.critic_g.p;
+        self.actor
+            .sample(pa, ws.actor_enc.out(0), &ws.noise, b, &mut ws.pi, th);
+        for j in 0..2 {
+            self.critics[j].q(
+                pc,
+                ws.critic_enc[j].out(0),
+                &ws.pi.action,
+                b,
+                &mut ws.pi_q[j],
+                th,
+            );
+        }
+        let mut actor_loss = 0.0f64;
+        let mut log_pi_sum = 0.0f64;
+        let inv_b = 1.0 / b as f32;
+        let mut dq = [vec![0.0f32; 0], vec![0.0f32; 0]];
+        for (j, d) in dq.iter_mut().enumerate() {
+            *d = std::mem::take(if j == 0 { &mut ws.dq } else { &mut ws.y });
+            kernels::ensure(d, b);
+        }
+        for r in 0..b {
+            let (q1, q2) = (ws.pi_q[0].q()[r], ws.pi_q[1].q()[r]);
+            let qmin = q1.min(q2);
+            let lp = ws.pi.log_prob[r];
+            actor_loss += (alpha * lp - qmin) as f64;
+            log_pi_sum += lp as f64;
+            // candle's minimum splits the gradient of a tie in halves.
+            let (m1, m2) = ((q1 == qmin) as u8 as f32, (q2 == qmin) as u8 as f32);
+            dq[0][r] = -inv_b * m1 / (m2 + 1.0);
+            dq[1][r] = -inv_b * m2 / (m1 + 1.0);
+        }
+        kernels::ensure(&mut ws.daction, b * ACTION_DIM);
+        ws.daction.fill(0.0);
+        for j in 0..2 {
+            self.critics[j].backward(pc, None, &dq[j], &mut ws.pi_q[j], th);
+            self.critics[j].add_daction(&ws.pi_q[j], &mut ws.daction);
+        }
+        let [dq0, dq1] = dq;
+        ws.dq = dq0;
+        ws.y = dq1;
+        self.actor_g.g.fill(0.0);
+        self.actor.backward(
+            pa,
+            &mut self.actor_g.g,
+            ws.actor_enc.out(0),
+            &ws.noise,
+            &ws.daction,
+            alpha * inv_b,
+            &mut ws.pi,
+            th,
+        );
+        let denc = std::mem::take(&mut ws.pi.denc);
+        self.actor.encoder.backward(
+            pa,
+            &mut self.actor_g.g,
+            st,
+            mask,
+            0,
+            &denc,
+            &mut ws.actor_enc,
+            th,
+        );
+        ws.pi.denc = denc;
+        self.actor_g.adam.step(&mut self.actor_g.p, &self.actor_g.g);
+        self.actor_stale.set(true);
+
+        // Temperature: d/d log_alpha of -mean(log_alpha (log pi + target)).
+        let mean_log_pi = (log_pi_sum / b as f64) as f32;
+        let grad = -(mean_log_pi + self.target_entropy);
+        let mut la = [self.log_alpha];
+        self.alpha_adam.step(&mut la, &[grad]);
+        self.log_alpha = la[0];
+
+        // Polyak: target <- tau online + (1 - tau) target.
+        let (tau, keep) = (self.tau, 1.0 - self.tau);
+        for (t, s) in self.target_p.iter_mut().zip(&self.critic_g.p) {
+            *t = *s * tau + *t * keep;
+        }
+        self.updates += 1;
+        let u = self.updates;
+        let finite = crate::algorithm::finite;
+        Ok(UpdateStats {
+            critic_loss: finite(critic_loss, "the critic loss", u)?,
+            actor_loss: finite((actor_loss / b as f64) as f32, "the actor loss", u)?,
+            alpha: finite(self.log_alpha.exp(), "the temperature", u)?,
+            entropy: -mean_log_pi,
+            mean_q: (mean_q / b as f64) as f32,
+        })
+    }
+}
+
+impl Algorithm for FusedSac {
+    fn name(&self) -> &'static str {
+        "sac"
+    }
+
+    fn update(&mut self, batch: &TrainBatch) -> Result<UpdateStats, AlgorithmError> {
+        self.step(batch)
+    }
+
+    fn priorities(&self) -> &[f32] {
+        &self.priorities
+    }
+
+    fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    fn policy_vars(&self) -> &VarMap {
+        if let Err(e) = self.sync_actor() {
+            // Only a poisoned lock or an out-of-memory tensor can fail here; the broadcast
+            // then carries the previous weights, and the next call tries again.
+            tracing::warn!("could not refresh the actor's weights: {e}");
+        }
+        self.plain.actor_vars()
+    }
+
+    fn act(&self, states: &Tensor, mask: &Tensor) -> Result<Tensor, AlgorithmError> {
+        self.sync_actor()?;
+        self.plain.act(states, mask)
+    }
+
+    fn explore(&mut self, states: &Tensor, mask: &Tensor) -> Result<Tensor, AlgorithmError> {
+        self.sync_actor()?;
+        self.plain.explore(states, mask)
+    }
+
+    fn state(&self) -> Result<AlgorithmState, AlgorithmError> {
+        let mut groups = std::collections::BTreeMap::new();
+        let mut actor = HashMap::new();
+        self.actor_g.layout.tensors(&self.actor_g.p, "", &mut actor)?;
+        let mut critics = HashMap::new();
+        self.critic_g
+            .layout
+            .tensors(&self.critic_g.p, "", &mut critics)?;
+        let mut targets = HashMap::new();
+        self.critic_g.layout.tensors(&self.target_p, "", &mut targets)?;
+        let mut opt = HashMap::new();
+        self.actor_g
+            .adam
+            .save(&self.actor_g.layout, "actor.", &mut opt)?;
+        self.critic_g
+            .adam
+            .save(&self.critic_g.layout, "critic.", &mut opt)?;
+        let alpha_layout = Layout::of(self.plain.alpha_vars())?;
+        self.alpha_adam.save(&alpha_layout, "alpha.", &mut opt)?;
+        groups.insert("actor".to_string(), actor);
+        groups.insert("critics".to_string(), critics);
+        groups.insert("targets".to_string(), targets);
+        groups.insert("optimizer".to_string(), opt);
+        Ok(AlgorithmState {
+            algorithm: self.name().into(),
+            groups,
+            updates: self.updates,
+            rng: self.plain.rng_state(),
+            log_alpha: Some(self.log_alpha),
+        })
+    }
+
+    fn restore(&mut self, state: &AlgorithmState) -> Result<(), AlgorithmError> {
+        // The reference checks every name and shape before it changes anything.
+        self.plain.restore(state)?;
+        let opt = crate::algorithm::group(state, "optimizer")?;
+        let strip = |prefix: &str| -> HashMap<String, Tensor> {
+            opt.iter()
+                .filter_map(|(k, t)| k.strip_prefix(prefix).map(|n| (n.to_string(), t.clone())))
+                .collect()
+        };
+        self.actor_g.p = self.actor_g.layout.pull(self.plain.actor_vars())?;
+        self.critic_g.p = self.critic_g.layout.pull(self.plain.critic_vars())?;
+        self.target_p = self.critic_g.layout.pull(self.plain.target_vars())?;
+        self.actor_g
+            .adam
+            .load(&self.actor_g.layout, &strip("actor."))?;
+        self.critic_g
+            .adam
+            .load(&self.critic_g.layout, &strip("critic."))?;
+        let alpha_layout = Layout::of(self.plain.alpha_vars())?;
+        self.alpha_adam.load(&alpha_layout, &strip("alpha."))?;
+        self.log_alpha = self.plain.log_alpha_value()?;
+        self.updates = state.updates;
+        self.actor_stale.set(false);
+        Ok(())
+    }
+}

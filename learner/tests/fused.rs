@@ -1,0 +1,260 @@
+//! The fused SAC engine against the plain candle reference: the same gradients, the same
+//! parameters after several updates, the same statistics and priorities, for every encoder, on
+//! batches with padded windows, terminals and importance weights; and checkpoints that move
+//! between the two.
+
+use std::collections::HashMap;
+
+use alsac_common::config::{EncoderKind, LearnerConfig, LearnerEngine, NetsConfig};
+use alsac_common::nets::candle::{Device, Tensor};
+use alsac_common::rng::Rng;
+use alsac_common::wire::{ACTION_DIM, OBS_DIM};
+use alsac_learner::algorithm::{Algorithm, AlgorithmState, TrainBatch};
+use alsac_learner::fused::FusedSac;
+use alsac_learner::sac::Sac;
+
+struct Data {
+    b: usize,
+    k: usize,
+    states: Vec<f32>,
+    mask: Vec<f32>,
+    actions: Vec<f32>,
+    rewards: Vec<f32>,
+    terminals: Vec<f32>,
+    weights: Vec<f32>,
+}
+
+impl Data {
+    fn new(b: usize, k: usize, seed: u64) -> Self {
+        let mut rng = Rng::new(seed);
+        let mut u = |lo: f32, hi: f32| lo + (hi - lo) * rng.next_f64() as f32;
+        let mut states = vec![0.0; b * (k + 1) * OBS_DIM];
+        let mut mask = vec![0.0; b * (k + 1)];
+        let (mut actions, mut rewards, mut terminals, mut weights) = (vec![], vec![], vec![], vec![]);
+        for r in 0..b {
+            // Item r has (r % (k + 1)) padded states at the start of its window.
+            let pad = r % (k + 1);
+            for t in 0..=k {
+                if t >= pad {
+                    mask[r * (k + 1) + t] = 1.0;
+                    for x in 0..OBS_DIM {
+                        states[(r * (k + 1) + t) * OBS_DIM + x] = u(-1.5, 1.5);
+                    }
+                }
+            }
+            for _ in 0..ACTION_DIM {
+                actions.push(u(-0.99, 0.99));
+            }
+            rewards.push(u(-2.0, 1.0));
+            terminals.push(if r % 5 == 3 { 1.0 } else { 0.0 });
+            weights.push(u(0.2, 1.0));
+        }
+        Self {
+            b,
+            k,
+            states,
+            mask,
+            actions,
+            rewards,
+            terminals,
+            weights,
+        }
+    }
+
+    fn batch(&self) -> TrainBatch<'_> {
+        TrainBatch {
+            batch_size: self.b,
+            history_len: self.k,
+            states: &self.states,
+            mask: &self.mask,
+            actions: &self.actions,
+            rewards: &self.rewards,
+            terminals: &self.terminals,
+            weights: &self.weights,
+        }
+    }
+}
+
+fn configs(encoder: EncoderKind, k: usize, lr: f64) -> (LearnerConfig, NetsConfig) {
+    let learner = LearnerConfig {
+        actor_lr: lr,
+        critic_lr: lr,
+        alpha_lr: lr,
+        batch_size: 24,
+        ..LearnerConfig::default()
+    };
+    let nets = NetsConfig {
+        encoder,
+        history_len: k as u32,
+        embed_dim: 16,
+        lstm_hidden: 12,
+        hidden: vec![20, 16],
+        ..NetsConfig::default()
+    };
+    (learner, nets)
+}
+
+fn flat(state: &AlgorithmState) -> HashMap<String, Vec<f32>> {
+    let mut out = HashMap::new();
+    for (group, tensors) in &state.groups {
+        for (name, t) in tensors {
+            if name.ends_with("adam.step") {
+                continue;
+            }
+            let v = t
+                .flatten_all()
+                .and_then(|t| t.to_vec1::<f32>())
+                .expect("f32 tensor");
+            out.insert(format!("{group}/{name}"), v);
+        }
+    }
+    out
+}
+
+/// Largest |a - b| over every tensor, relative to the tensor's largest |b| (plus `floor`).
+fn worst(a: &HashMap<String, Vec<f32>>, b: &HashMap<String, Vec<f32>>, floor: f32) -> (f32, String) {
+    assert_eq!(a.len(), b.len(), "the same tensors");
+    let mut worst = (0.0f32, String::new());
+    for (name, va) in a {
+        let vb = &b[name];
+        assert_eq!(va.len(), vb.len(), "{name}");
+        let scale = vb.iter().fold(0.0f32, |m, x| m.max(x.abs())) + floor;
+        for (x, y) in va.iter().zip(vb) {
+            let e = (x - y).abs() / scale;
+            if e > worst.0 || e.is_nan() {
+                worst = (e, name.clone());
+            }
+        }
+    }
+    worst
+}
+
+fn diff(after: &HashMap<String, Vec<f32>>, before: &HashMap<String, Vec<f32>>) -> HashMap<String, Vec<f32>> {
+    after
+        .iter()
+        .filter(|(n, _)| !n.starts_with("optimizer/"))
+        .map(|(n, v)| (n.clone(), v.iter().zip(&before[n]).map(|(a, b)| a - b).collect()))
+        .collect()
+}
+
+const ENCODERS: [EncoderKind; 3] = [EncoderKind::Mlp, EncoderKind::Lstm, EncoderKind::AttnLstm];
+
+/// With Adam's epsilon far above the gradients, a step is `lr * g / eps`: the parameter
+/// change of one update is the gradient, so this compares every gradient of both losses.
+#[test]
+fn one_update_moves_every_parameter_as_the_reference_does() {
+    for encoder in ENCODERS {
+        let k = 3;
+        let (mut learner, nets) = configs(encoder, k, 1.0);
+        learner.engine = LearnerEngine::Candle;
+        let data = Data::new(24, k, 7);
+        let mut plain = Sac::new(&learner, &nets, 11).expect("plain");
+        let mut fused = FusedSac::new(&learner, &nets, 11).expect("fused");
+        plain.set_adam_eps(1e3);
+        fused.set_adam_eps(1e3);
+        let before = flat(&plain.state().expect("state"));
+        assert_eq!(
+            worst(&flat(&fused.state().expect("state")), &before, 1e-12).0,
+            0.0,
+            "{encoder:?}: both start from the same parameters"
+        );
+        let sp = plain.update(&data.batch()).expect("plain update");
+        let sf = fused.update(&data.batch()).expect("fused update");
+        let dp = diff(&flat(&plain.state().expect("state")), &before);
+        let df = diff(&flat(&fused.state().expect("state")), &before);
+        // The key bias shifts every score of a row by the same amount, which the softmax
+        // ignores: its gradient is zero up to rounding in both engines, so it is checked to be
+        // tiny and left out of the relative comparison.
+        let key_bias = |n: &str| n.ends_with("attention.k.bias");
+        for (name, d) in dp.iter().chain(df.iter()).filter(|(n, _)| key_bias(n)) {
+            assert!(d.iter().all(|x| x.abs() < 1e-7), "{encoder:?}: {name} moved: {d:?}");
+        }
+        let dp: HashMap<_, _> = dp.into_iter().filter(|(n, _)| !key_bias(n)).collect();
+        let df: HashMap<_, _> = df.into_iter().filter(|(n, _)| !key_bias(n)).collect();
+        // Every other actor and critic parameter moved (each received a gradient).
+        for (name, d) in &dp {
+            if name.starts_with("actor/") || name.starts_with("critics/") {
+                assert!(d.iter().any(|x| *x != 0.0), "{encoder:?}: {name} got no gradient");
+            }
+        }
+        let (e, name) = worst(&df, &dp, 1e-12);
+        assert!(e < 2e-3, "{encoder:?}: step of {name} differs by {e} (relative)");
+        for (what, a, b) in [
+            ("critic loss", sf.critic_loss, sp.critic_loss),
+            ("actor loss", sf.actor_loss, sp.actor_loss),
+            ("entropy", sf.entropy, sp.entropy),
+            ("mean q", sf.mean_q, sp.mean_q),
+            ("alpha", sf.alpha, sp.alpha),
+        ] {
+            assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{encoder:?}: {what} {a} vs {b}");
+        }
+        for (a, b) in fused.priorities().iter().zip(plain.priorities()) {
+            assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{encoder:?}: priority {a} vs {b}");
+        }
+    }
+}
+
+/// Ten updates with the paper's learning rates and Adam: the same parameters, optimiser
+/// moments, temperature and update count; the broadcast weights act like the reference's.
+#[test]
+fn ten_updates_give_the_reference_parameters_and_actions() {
+    for encoder in ENCODERS {
+        let k = 4;
+        let (learner, nets) = configs(encoder, k, 5e-4);
+        let mut plain = Sac::new(&learner, &nets, 3).expect("plain");
+        let mut fused = FusedSac::new(&learner, &nets, 3).expect("fused");
+        for i in 0..10 {
+            let data = Data::new(24, k, 100 + i);
+            plain.update(&data.batch()).expect("plain update");
+            fused.update(&data.batch()).expect("fused update");
+        }
+        let (sp, sf) = (plain.state().expect("state"), fused.state().expect("state"));
+        assert_eq!(sf.updates, 10);
+        assert_eq!(sf.rng, sp.rng, "{encoder:?}: the same noise was drawn");
+        let la = (sf.log_alpha.unwrap_or(0.0) - sp.log_alpha.unwrap_or(1.0)).abs();
+        assert!(la < 1e-6, "{encoder:?}: log alpha differs by {la}");
+        let (e, name) = worst(&flat(&sf), &flat(&sp), 1e-6);
+        assert!(e < 1e-4, "{encoder:?}: {name} differs by {e} (relative)");
+        // The weights the actors get act as the reference's do.
+        let data = Data::new(24, k, 999);
+        let states = Tensor::from_slice(&data.states, (24, k + 1, OBS_DIM), &Device::Cpu)
+            .and_then(|t| t.narrow(1, 1, k))
+            .expect("states");
+        let mask = Tensor::from_slice(&data.mask, (24, k + 1), &Device::Cpu)
+            .and_then(|t| t.narrow(1, 1, k))
+            .expect("mask");
+        let a = fused.act(&states, &mask).expect("act").flatten_all().and_then(|t| t.to_vec1::<f32>());
+        let b = plain.act(&states, &mask).expect("act").flatten_all().and_then(|t| t.to_vec1::<f32>());
+        for (x, y) in a.expect("a").iter().zip(b.expect("b").iter()) {
+            assert!((x - y).abs() < 1e-4, "{encoder:?}: action {x} vs {y}");
+        }
+    }
+}
+
+/// A checkpoint state of either engine restores into the other and training continues the same.
+#[test]
+fn states_move_between_the_engines() {
+    let k = 2;
+    let (learner, nets) = configs(EncoderKind::AttnLstm, k, 5e-4);
+    let mut fused = FusedSac::new(&learner, &nets, 5).expect("fused");
+    for i in 0..3 {
+        fused.update(&Data::new(24, k, i).batch()).expect("update");
+    }
+    let saved = fused.state().expect("state");
+    let mut plain = Sac::new(&learner, &nets, 99).expect("plain");
+    plain.restore(&saved).expect("the reference reads the fused state");
+    assert_eq!(worst(&flat(&plain.state().expect("state")), &flat(&saved), 1e-12).0, 0.0);
+    let mut again = FusedSac::new(&learner, &nets, 123).expect("fused");
+    again.restore(&plain.state().expect("state")).expect("and back");
+    assert_eq!(again.updates(), 3);
+    let data = Data::new(24, k, 50);
+    plain.update(&data.batch()).expect("plain");
+    again.update(&data.batch()).expect("fused");
+    let (e, name) = worst(&flat(&again.state().expect("s")), &flat(&plain.state().expect("s")), 1e-6);
+    assert!(e < 1e-4, "{name} differs by {e} after the resumed update");
+    // A batch of the wrong shape is refused by name.
+    let mut bad = Data::new(24, k, 1);
+    bad.rewards.pop();
+    let err = again.update(&bad.batch()).expect_err("short column");
+    assert!(err.to_string().contains("rewards"), "{err}");
+}
