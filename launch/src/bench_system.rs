@@ -5,12 +5,15 @@ use std::path::{Path, PathBuf};
 use std::process::Child;
 use std::time::{Duration, Instant};
 
-use alsac_common::config::RunConfig;
+use std::collections::BTreeMap;
+
+use alsac_common::config::{AlgorithmKind, EncoderKind, LearnerEngine, RunConfig};
 use alsac_common::rng::Rng;
 use alsac_common::transport::topology::Topology;
 use alsac_common::transport::Transport;
 use alsac_common::wire::{ACTION_DIM, OBS_DIM};
-use alsac_learner::algorithm::{build, TrainBatch};
+use alsac_learner::algorithm::{build, Algorithm, TrainBatch};
+use alsac_learner::fused::FusedSac;
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 
@@ -33,13 +36,27 @@ pub struct LearnerBench {
     pub ms_per_update: f64,
     /// Updates timed.
     pub updates: u64,
+    /// `fused` or `candle`.
+    pub engine: String,
+    /// FLOPs of one update (matrix products; the fused engine counts them).
+    pub flops_per_update: Option<f64>,
+    /// Achieved GFLOP/s of the matrix work.
+    pub gflops: Option<f64>,
 }
 
 /// The learner's update rate on synthetic batches of the config's shape, in this process.
 pub fn learner(config: &RunConfig, seconds: f64) -> Result<LearnerBench> {
     let b = config.learner.batch_size as usize;
     let k = config.nets.history_len as usize;
-    let mut algo = build(&config.learner, &config.nets, config.run.seed)?;
+    let fused = config.learner.algorithm == AlgorithmKind::Sac
+        && config.learner.engine == LearnerEngine::Fused;
+    let (mut algo, flops): (Box<dyn Algorithm>, Option<f64>) = if fused {
+        let f = FusedSac::new(&config.learner, &config.nets, config.run.seed)?;
+        let flops = f.flops().total();
+        (Box::new(f), Some(flops))
+    } else {
+        (build(&config.learner, &config.nets, config.run.seed)?, None)
+    };
     let mut rng = Rng::new(1);
     let mut u = |n: usize, lo: f32, hi: f32| -> Vec<f32> {
         (0..n)
@@ -89,14 +106,159 @@ pub fn learner(config: &RunConfig, seconds: f64) -> Result<LearnerBench> {
             .to_lowercase(),
         batch_size: config.learner.batch_size,
         history_len: config.nets.history_len,
-        threads: std::env::var("RAYON_NUM_THREADS")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+        threads: if fused {
+            config.learner.threads.max(1) as usize
+        } else {
+            std::env::var("RAYON_NUM_THREADS")
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+        },
         updates_per_sec: median,
         ms_per_update: 1000.0 / median,
         updates: total,
+        engine: if fused { "fused" } else { "candle" }.into(),
+        flops_per_update: flops,
+        gflops: flops.map(|f| f * median / 1e9),
     })
+}
+
+/// The encoders `alsac bench learner` sweeps, by their JSON names.
+pub const ENCODERS: [(&str, EncoderKind); 3] = [
+    ("mlp", EncoderKind::Mlp),
+    ("lstm", EncoderKind::Lstm),
+    ("attn-lstm", EncoderKind::AttnLstm),
+];
+
+/// What `alsac bench learner` reports without `--single`: SAC's update rate for every encoder
+/// and thread count, and the actors' inference latency.
+#[derive(Debug, Clone, Serialize)]
+pub struct LearnerSuite {
+    /// encoder -> threads -> updates/s.
+    pub updates_per_sec: BTreeMap<String, BTreeMap<String, f64>>,
+    /// encoder -> batch -> microseconds per exploratory action batch (the actor's policy).
+    pub inference_us: BTreeMap<String, BTreeMap<String, f64>>,
+    /// encoder -> FLOPs of one update.
+    pub flops_per_update: BTreeMap<String, f64>,
+    /// encoder -> threads -> achieved GFLOP/s.
+    pub gflops: BTreeMap<String, BTreeMap<String, f64>>,
+    /// The single measurements.
+    pub runs: Vec<LearnerBench>,
+}
+
+/// Median microseconds of one exploratory action of the actor's policy for `batch` windows.
+pub fn inference(config: &RunConfig, batch: usize, seconds: f64) -> Result<f64> {
+    use alsac_common::nets::candle::{Device, Tensor};
+    let varmap = alsac_common::nets::candle_nn::VarMap::new();
+    let policy = alsac_common::nets::ActingPolicy::new(
+        config.learner.algorithm,
+        config.learner.td3_exploration_noise,
+        &config.nets,
+        &varmap,
+    )?;
+    let k = config.nets.history_len as usize;
+    let mut rng = Rng::new(2);
+    let states: Vec<f32> = (0..batch * k * OBS_DIM)
+        .map(|_| rng.next_f64() as f32 * 2.0 - 1.0)
+        .collect();
+    let states = Tensor::from_slice(&states, (batch, k, OBS_DIM), &Device::Cpu)?;
+    let mask = Tensor::ones((batch, k), alsac_common::nets::candle::DType::F32, &Device::Cpu)?;
+    let noise = Tensor::zeros((batch, ACTION_DIM), alsac_common::nets::candle::DType::F32, &Device::Cpu)?;
+    let mut times = Vec::new();
+    let start = Instant::now();
+    while start.elapsed().as_secs_f64() < seconds || times.len() < 20 {
+        let t = Instant::now();
+        let a = policy.explore(&states, &mask, &noise)?;
+        let _ = a.to_vec2::<f32>()?;
+        times.push(t.elapsed().as_secs_f64() * 1e6);
+    }
+    times.sort_by(f64::total_cmp);
+    Ok(times[times.len() / 2])
+}
+
+/// SAC with every encoder at the config's batch and K, with each thread count, and the actor's
+/// inference latency at batch 1 and 8.
+pub fn learner_suite(config: &RunConfig, seconds: f64, threads: &[usize]) -> Result<LearnerSuite> {
+    let mut suite = LearnerSuite {
+        updates_per_sec: BTreeMap::new(),
+        inference_us: BTreeMap::new(),
+        flops_per_update: BTreeMap::new(),
+        gflops: BTreeMap::new(),
+        runs: Vec::new(),
+    };
+    for (name, encoder) in ENCODERS {
+        let mut c = config.clone();
+        c.learner.algorithm = AlgorithmKind::Sac;
+        c.nets.encoder = encoder;
+        for &t in threads {
+            c.learner.threads = t as u32;
+            let r = learner(&c, seconds)?;
+            eprintln!(
+                "{name}, {t} thread(s): {:.2} updates/s ({:.1} ms){}",
+                r.updates_per_sec,
+                r.ms_per_update,
+                r.gflops
+                    .map(|g| format!(", {g:.1} GFLOP/s"))
+                    .unwrap_or_default()
+            );
+            suite
+                .updates_per_sec
+                .entry(name.into())
+                .or_default()
+                .insert(t.to_string(), r.updates_per_sec);
+            if let (Some(f), Some(g)) = (r.flops_per_update, r.gflops) {
+                suite.flops_per_update.insert(name.into(), f);
+                suite
+                    .gflops
+                    .entry(name.into())
+                    .or_default()
+                    .insert(t.to_string(), g);
+            }
+            suite.runs.push(r);
+        }
+        for batch in [1usize, 8] {
+            let us = inference(&c, batch, seconds.min(2.0))?;
+            suite
+                .inference_us
+                .entry(name.into())
+                .or_default()
+                .insert(batch.to_string(), us);
+        }
+    }
+    Ok(suite)
+}
+
+/// Prints the suite's table and writes its JSON.
+pub fn report_suite(s: &LearnerSuite, json: Option<&PathBuf>) -> Result<()> {
+    println!(
+        "{:<10} {:>8} {:>14} {:>10} {:>12} {:>14} {:>14}",
+        "encoder", "threads", "updates/s", "ms", "GFLOP/s", "infer b=1 us", "infer b=8 us"
+    );
+    for r in &s.runs {
+        let enc = ENCODERS
+            .iter()
+            .find(|(_, e)| r.algorithm.ends_with(&format!("{e:?}").to_lowercase()))
+            .map_or("?", |(n, _)| *n);
+        let inf = |b: &str| s.inference_us.get(enc).and_then(|m| m.get(b)).copied();
+        println!(
+            "{:<10} {:>8} {:>14.2} {:>10.1} {:>12} {:>14.0} {:>14.0}",
+            enc,
+            r.threads,
+            r.updates_per_sec,
+            r.ms_per_update,
+            r.gflops.map_or("-".into(), |g| format!("{g:.1}")),
+            inf("1").unwrap_or(f64::NAN),
+            inf("8").unwrap_or(f64::NAN),
+        );
+    }
+    for (enc, f) in &s.flops_per_update {
+        println!("{enc}: {:.2} GFLOP per update", f / 1e9);
+    }
+    if let Some(path) = json {
+        std::fs::write(path, serde_json::to_string_pretty(s)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
 }
 
 /// One phase of `alsac bench system`.
@@ -339,6 +501,7 @@ pub fn system(config: &RunConfig, seconds: f64) -> Result<SystemBench> {
         exe.into_os_string(),
         "bench".into(),
         "learner".into(),
+        "--single".into(),
         "--config".into(),
         config_path.clone().into_os_string(),
         "--seconds".into(),

@@ -210,15 +210,26 @@ enum BenchCommand {
         #[arg(long)]
         json: Option<PathBuf>,
     },
-    /// The learner's updates per second on synthetic batches of the config's shape.
+    /// The learner's updates per second on synthetic batches of the config's shape: SAC with
+    /// each encoder (mlp, lstm, attn-lstm) and each thread count, the FLOPs of an update, and
+    /// the actors' inference latency at batch 1 and 8.
     Learner {
         /// Config file (TOML); default: the embedded paper defaults.
         #[arg(long)]
         config: Option<PathBuf>,
-        /// The algorithm (sets `learner.algorithm` and `nets.encoder`).
+        /// Only this algorithm, as configured (implies --single).
         #[arg(long, value_enum)]
         algo: Option<alsac_launch::train::Algo>,
-        /// Seconds to run.
+        /// Measure the config as it is, once (what `bench system` runs), instead of the sweep.
+        #[arg(long)]
+        single: bool,
+        /// Thread counts of the sweep.
+        #[arg(long, value_delimiter = ',', default_values_t = vec![1usize, 2])]
+        threads: Vec<usize>,
+        /// `fused` or `candle` (default: the config's `learner.engine`).
+        #[arg(long)]
+        engine: Option<String>,
+        /// Seconds per measurement.
         #[arg(long, default_value_t = 10.0)]
         seconds: f64,
         /// Also write the results as JSON here.
@@ -352,15 +363,31 @@ fn main() -> Result<()> {
                 BenchCommand::Learner {
                     config,
                     algo,
+                    single,
+                    threads,
+                    engine,
                     seconds,
                     json,
                 },
         } => {
-            let config = alsac_launch::train::resolve_config(&alsac_launch::train::TrainOptions {
-                config,
-                algo,
-                ..Default::default()
-            })?;
+            let single = single || algo.is_some();
+            let mut config =
+                alsac_launch::train::resolve_config(&alsac_launch::train::TrainOptions {
+                    config,
+                    algo,
+                    ..Default::default()
+                })?;
+            if let Some(engine) = engine {
+                config.learner.engine = match engine.as_str() {
+                    "fused" => alsac_common::config::LearnerEngine::Fused,
+                    "candle" => alsac_common::config::LearnerEngine::Candle,
+                    other => bail!("--engine {other:?}: expected fused or candle"),
+                };
+            }
+            if !single {
+                let suite = alsac_launch::bench_system::learner_suite(&config, seconds, &threads)?;
+                return alsac_launch::bench_system::report_suite(&suite, json.as_ref());
+            }
             let r = alsac_launch::bench_system::learner(&config, seconds)?;
             println!(
                 "{}: {:.2} updates/s ({:.1} ms per update, batch {}, K {}, {} threads, {} updates)",

@@ -325,8 +325,33 @@ impl Mlp {
     }
 }
 
-fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
+/// `e^x` for f32 without a library call, so that loops over slices vectorise: `x = n ln 2 + r`
+/// with `|r| <= ln 2 / 2`, a degree-6 Taylor polynomial for `e^r` (relative error below 2e-7,
+/// about one rounding step), and `2^n` built in the exponent bits.
+#[inline(always)]
+pub fn exp(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 88.0);
+    // Round to nearest through the 1.5 * 2^23 trick (no branch, no library call).
+    let n = (x * std::f32::consts::LOG2_E + 12_582_912.0) - 12_582_912.0;
+    let r = (x - n * 0.693_145_75) - n * 1.428_606_8e-6;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    let bits = ((n as i32 + 127) as u32) << 23;
+    p * f32::from_bits(bits)
+}
+
+/// `1 / (1 + e^-x)`.
+#[inline(always)]
+pub fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + exp(-x))
+}
+
+/// `tanh x = 1 - 2 / (e^(2x) + 1)`: absolute error about 1e-7.
+#[inline(always)]
+pub fn tanh(x: f32) -> f32 {
+    1.0 - 2.0 / (exp(2.0 * x) + 1.0)
 }
 
 /// `common::nets::MaskedLstm`: candle's LSTM (PyTorch gate order i, f, g, o; both biases),
@@ -455,23 +480,31 @@ impl Lstm {
             for r in 0..b {
                 let m = mask[(t0 + t) * b + r];
                 let gr = &mut gates[r * g4..(r + 1) * g4];
-                for j in 0..h {
-                    let i = sigmoid(gr[j]);
-                    let f = sigmoid(gr[h + j]);
-                    let gg = gr[2 * h + j].tanh();
-                    let o = sigmoid(gr[3 * h + j]);
-                    gr[j] = i;
-                    gr[h + j] = f;
-                    gr[2 * h + j] = gg;
-                    gr[3 * h + j] = o;
-                    let cp = c_prev[r * h + j];
+                let (ifg, o) = gr.split_at_mut(3 * h);
+                let (if_, gg) = ifg.split_at_mut(2 * h);
+                for v in if_.iter_mut().chain(o.iter_mut()) {
+                    *v = sigmoid(*v);
+                }
+                for v in gg.iter_mut() {
+                    *v = tanh(*v);
+                }
+                let (i, f) = if_.split_at(h);
+                let rows = i
+                    .iter()
+                    .zip(f)
+                    .zip(gg.iter())
+                    .zip(o.iter())
+                    .zip(&c_prev[r * h..(r + 1) * h])
+                    .zip(&h_prev[r * h..(r + 1) * h])
+                    .zip(&mut tanh_c[r * h..(r + 1) * h])
+                    .zip(&mut hn[r * h..(r + 1) * h])
+                    .zip(&mut cn[r * h..(r + 1) * h]);
+                for ((((((((i, f), gg), o), cp), hp), tc), hn), cn) in rows {
                     let c_next = f * cp + i * gg;
-                    let th_c = c_next.tanh();
-                    tanh_c[r * h + j] = th_c;
-                    let h_next = o * th_c;
-                    let hp = h_prev[r * h + j];
-                    hn[r * h + j] = h_next * m + hp * (1.0 - m);
-                    cn[r * h + j] = c_next * m + cp * (1.0 - m);
+                    let th_c = tanh(c_next);
+                    *tc = th_c;
+                    *hn = o * th_c * m + hp * (1.0 - m);
+                    *cn = c_next * m + cp * (1.0 - m);
                 }
             }
         }
@@ -764,12 +797,19 @@ impl Attention {
                     let w = alpha[i * TOKENS + j];
                     let dai = &tape.da[base + i * d..base + (i + 1) * d];
                     let qi = &tape.q[base + i * d..base + (i + 1) * d];
-                    let kj = &tape.k[base + i * d..base + (i + 1) * d];
+                    let ki = &tape.k[base + i * d..base + (i + 1) * d];
                     let (sij, sji) = (dscore[i][j], dscore[j][i]);
-                    for x in 0..d {
-                        dv[x] += w * dai[x];
-                        dk[x] += sij * qi[x];
-                        dq[x] += sji * kj[x];
+                    let lanes = dv
+                        .iter_mut()
+                        .zip(dk.iter_mut())
+                        .zip(dq.iter_mut())
+                        .zip(dai)
+                        .zip(qi)
+                        .zip(ki);
+                    for (((((dv, dk), dq), da), q), k) in lanes {
+                        *dv += w * da;
+                        *dk += sij * q;
+                        *dq += sji * k;
                     }
                 }
             }
@@ -813,19 +853,21 @@ impl Attention {
 }
 
 fn dot(a: &[f32], b: &[f32]) -> f32 {
-    // Eight partial sums: lets the compiler vectorise without reassociating by itself.
-    let mut acc = [0.0f32; 8];
-    let chunks = a.len() / 8;
-    for c in 0..chunks {
-        for l in 0..8 {
-            acc[l] += a[c * 8 + l] * b[c * 8 + l];
+    // Sixteen partial sums: lets the compiler vectorise without reassociating by itself.
+    let mut acc = [0.0f32; 16];
+    let (ca, cb) = (a.chunks_exact(16), b.chunks_exact(16));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for l in 0..16 {
+            acc[l] += x[l] * y[l];
         }
     }
-    let mut s: f32 = acc.iter().sum();
-    for i in chunks * 8..a.len() {
-        s += a[i] * b[i];
-    }
-    s
+    acc.iter().sum::<f32>() + tail
 }
 
 fn softmax(row: &mut [f32]) {
@@ -837,5 +879,46 @@ fn softmax(row: &mut [f32]) {
     }
     for v in row.iter_mut() {
         *v /= sum;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_sigmoid_and_tanh_match_the_library_to_rounding() {
+        let mut worst = (0.0f32, 0.0f32, 0.0f32);
+        for i in -20_000..=20_000 {
+            let x = i as f32 * 0.004; // -80 .. 80
+            let e = (exp(x) - x.exp()).abs() / x.exp();
+            worst.0 = worst.0.max(e);
+            worst.1 = worst.1.max((sigmoid(x) - 1.0 / (1.0 + (-x).exp())).abs());
+            worst.2 = worst.2.max((tanh(x) - x.tanh()).abs());
+        }
+        assert!(worst.0 < 5e-7, "exp relative error {}", worst.0);
+        assert!(worst.1 < 2e-7, "sigmoid error {}", worst.1);
+        assert!(worst.2 < 3e-7, "tanh error {}", worst.2);
+        assert_eq!(exp(-1000.0), exp(-87.0));
+        assert!(tanh(1000.0) == 1.0 && tanh(-1000.0) == -1.0);
+    }
+
+    #[test]
+    fn mm_handles_every_transpose() {
+        // a [2, 3], b [3, 2].
+        let a = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0];
+        let b = [1.0, 0.5, -1.0, 2.0, 0.0, 1.0];
+        let want = [-1.0, 7.5, -1.0, 18.0];
+        let at = [1.0, 4.0, 2.0, 5.0, 3.0, 6.0];
+        let bt = [1.0, -1.0, 0.0, 0.5, 2.0, 1.0];
+        for (a, ta) in [(&a, false), (&at, true)] {
+            for (b, tb) in [(&b, false), (&bt, true)] {
+                let mut c = [100.0f32; 4];
+                mm(2, 2, 3, a, ta, b, tb, &mut c, false, Threads(1));
+                assert_eq!(c, want, "ta {ta} tb {tb}");
+                mm(2, 2, 3, a, ta, b, tb, &mut c, true, Threads(1));
+                assert_eq!(c, want.map(|x| 2.0 * x), "accumulate, ta {ta} tb {tb}");
+            }
+        }
     }
 }
