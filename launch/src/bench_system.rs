@@ -237,7 +237,7 @@ pub fn report_suite(s: &LearnerSuite, json: Option<&PathBuf>) -> Result<()> {
     for r in &s.runs {
         let enc = ENCODERS
             .iter()
-            .find(|(_, e)| r.algorithm.ends_with(&format!("{e:?}").to_lowercase()))
+            .find(|(_, e)| r.algorithm.rsplit('/').next() == Some(&format!("{e:?}").to_lowercase()))
             .map_or("?", |(n, _)| *n);
         let inf = |b: &str| s.inference_us.get(enc).and_then(|m| m.get(b)).copied();
         println!(

@@ -11,6 +11,44 @@
 
 use super::layout::{Layout, LayoutError};
 
+/// Compiles `fn name(args) body` three times: for AVX-512, for AVX2, and for the baseline
+/// x86-64 (or any other target), and picks the best the CPU has at run time. The bodies are
+/// plain loops over slices that the compiler vectorises for each; no floating-point
+/// contraction is enabled, so all three give the same bits.
+macro_rules! multiversion {
+    ($(#[$m:meta])* $vis:vis fn $name:ident($($arg:ident : $ty:ty),* $(,)?) $body:block) => {
+        $(#[$m])*
+        #[allow(clippy::too_many_arguments)]
+        $vis fn $name($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+                #[allow(clippy::too_many_arguments)]
+                unsafe fn v4($($arg: $ty),*) $body
+                #[target_feature(enable = "avx2,fma")]
+                #[allow(clippy::too_many_arguments)]
+                unsafe fn v3($($arg: $ty),*) $body
+                if std::arch::is_x86_feature_detected!("avx512f")
+                    && std::arch::is_x86_feature_detected!("avx512vl")
+                {
+                    // SAFETY: the CPU has the features `v4` was compiled for.
+                    return unsafe { v4($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+                {
+                    // SAFETY: the CPU has the features `v3` was compiled for.
+                    return unsafe { v3($($arg),*) };
+                }
+            }
+            #[allow(clippy::too_many_arguments)]
+            fn base($($arg: $ty),*) $body
+            base($($arg),*)
+        }
+    };
+}
+
+
 /// Matrix-product threads: 1 runs on the calling thread, more use rayon.
 #[derive(Debug, Clone, Copy)]
 pub struct Threads(pub usize);
@@ -87,18 +125,86 @@ pub fn ensure(v: &mut Vec<f32>, n: usize) {
     }
 }
 
-/// `dy *= (y > 0)`: the ReLU's backward pass from its output.
-pub fn relu_back(dy: &mut [f32], y: &[f32]) {
-    for (d, &y) in dy.iter_mut().zip(y) {
-        if y <= 0.0 {
-            *d = 0.0;
+multiversion! {
+    /// Adam's update of `p` from `g` with moments `m`, `v` in place, the reference's
+    /// arithmetic: `m = b1 m + c1 g`, `v = b2 v + c2 g^2`, `p -= lr (m inv1) / (sqrt(v inv2) + eps)`.
+    pub fn adam_update(
+        p: &mut [f32],
+        g: &[f32],
+        m: &mut [f32],
+        v: &mut [f32],
+        b1: f32,
+        c1: f32,
+        b2: f32,
+        c2: f32,
+        inv1: f32,
+        inv2: f32,
+        eps: f32,
+        lr: f32,
+    ) {
+        for (((p, g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+            *m = *m * b1 + *g * c1;
+            *v = *v * b2 + (*g * *g) * c2;
+            let update = (*m * inv1) / ((*v * inv2).sqrt() + eps);
+            *p -= update * lr;
         }
     }
 }
 
-fn relu(y: &mut [f32]) {
-    for v in y {
-        *v = v.max(0.0);
+multiversion! {
+    /// `target = tau online + keep target`.
+    pub fn polyak(target: &mut [f32], online: &[f32], tau: f32, keep: f32) {
+        for (t, s) in target.iter_mut().zip(online) {
+            *t = *s * tau + *t * keep;
+        }
+    }
+}
+
+multiversion! {
+    /// `dy *= (y > 0)`: the ReLU's backward pass from its output.
+    pub fn relu_back(dy: &mut [f32], y: &[f32]) {
+        for (d, &y) in dy.iter_mut().zip(y) {
+            *d = if y > 0.0 { *d } else { 0.0 };
+        }
+    }
+}
+
+multiversion! {
+    /// `y = max(y, 0)`.
+    fn relu(y: &mut [f32]) {
+        for v in y {
+            *v = v.max(0.0);
+        }
+    }
+}
+
+multiversion! {
+    /// Row `r` of `y[rows, w]` = `bias` (+ row `r % period` of `extra`, when given).
+    fn broadcast_rows(y: &mut [f32], bias: &[f32], extra: Option<(&[f32], usize)>) {
+        let w = bias.len();
+        for (r, row) in y.chunks_exact_mut(w).enumerate() {
+            match extra {
+                Some((e, period)) => {
+                    let e = &e[(r % period) * w..(r % period + 1) * w];
+                    for ((v, b), e) in row.iter_mut().zip(bias).zip(e) {
+                        *v = b + e;
+                    }
+                }
+                None => row.copy_from_slice(bias),
+            }
+        }
+    }
+}
+
+multiversion! {
+    /// `sum[r % period] += row r` of `x[rows, w]` (period 1: the column sums, a bias gradient).
+    pub fn add_rows(sum: &mut [f32], x: &[f32], w: usize, period: usize) {
+        for (r, row) in x.chunks_exact(w).enumerate() {
+            let s = &mut sum[(r % period) * w..(r % period + 1) * w];
+            for (s, v) in s.iter_mut().zip(row) {
+                *s += v;
+            }
+        }
     }
 }
 
@@ -144,15 +250,7 @@ impl Dense {
         th: Threads,
     ) {
         let bias = &p[self.b..self.b + self.out];
-        for (r, row) in y[..n * self.out].chunks_exact_mut(self.out).enumerate() {
-            row.copy_from_slice(bias);
-            if let Some((e, period)) = extra {
-                let e = &e[(r % period) * self.out..(r % period + 1) * self.out];
-                for (v, e) in row.iter_mut().zip(e) {
-                    *v += e;
-                }
-            }
-        }
+        broadcast_rows(&mut y[..n * self.out], bias, extra);
         mm(
             n,
             self.out,
@@ -198,12 +296,7 @@ impl Dense {
                 true,
                 th,
             );
-            let gb = &mut g[gb..gb + self.out];
-            for row in dy[..n * self.out].chunks_exact(self.out) {
-                for (s, d) in gb.iter_mut().zip(row) {
-                    *s += d;
-                }
-            }
+            add_rows(&mut g[gb..gb + self.out], &dy[..n * self.out], self.out, 1);
         }
         if let Some(dx) = dx {
             mm(
@@ -342,6 +435,90 @@ pub fn exp(x: f32) -> f32 {
     p * f32::from_bits(bits)
 }
 
+multiversion! {
+    /// One LSTM step's element-wise part over `B` rows: activates the gates in place, writes
+    /// `tanh(c')` and the masked next hidden and cell states.
+    fn lstm_cell_forward(
+        gates: &mut [f32],
+        c_prev: &[f32],
+        h_prev: &[f32],
+        tanh_c: &mut [f32],
+        hn: &mut [f32],
+        cn: &mut [f32],
+        mask: &[f32],
+        h: usize,
+    ) {
+        for (r, &m) in mask.iter().enumerate() {
+            let gr = &mut gates[r * 4 * h..(r + 1) * 4 * h];
+            let (ifg, o) = gr.split_at_mut(3 * h);
+            let (if_, gg) = ifg.split_at_mut(2 * h);
+            for v in if_.iter_mut() {
+                *v = sigmoid(*v);
+            }
+            for v in o.iter_mut() {
+                *v = sigmoid(*v);
+            }
+            for v in gg.iter_mut() {
+                *v = tanh(*v);
+            }
+            let (i, f) = if_.split_at(h);
+            let cp = &c_prev[r * h..(r + 1) * h];
+            let hp = &h_prev[r * h..(r + 1) * h];
+            let cn = &mut cn[r * h..(r + 1) * h];
+            let tc = &mut tanh_c[r * h..(r + 1) * h];
+            let hn = &mut hn[r * h..(r + 1) * h];
+            for j in 0..h {
+                let c_next = f[j] * cp[j] + i[j] * gg[j];
+                let t = tanh(c_next);
+                tc[j] = t;
+                hn[j] = o[j] * t * m + hp[j] * (1.0 - m);
+                cn[j] = c_next * m + cp[j] * (1.0 - m);
+            }
+        }
+    }
+}
+
+multiversion! {
+    /// One LSTM step's element-wise backward over `B` rows: the gate pre-activation gradients
+    /// into `dpre`, and `dh`, `dc` carried to the previous step (before the `W_hh` term).
+    fn lstm_cell_backward(
+        gates: &[f32],
+        tanh_c: &[f32],
+        c_prev: &[f32],
+        dpre: &mut [f32],
+        dh: &mut [f32],
+        dc: &mut [f32],
+        mask: &[f32],
+        h: usize,
+    ) {
+        for (r, &m) in mask.iter().enumerate() {
+            let gr = &gates[r * 4 * h..(r + 1) * 4 * h];
+            let (i, rest) = gr.split_at(h);
+            let (f, rest) = rest.split_at(h);
+            let (gg, o) = rest.split_at(h);
+            let dr = &mut dpre[r * 4 * h..(r + 1) * 4 * h];
+            let (di, rest) = dr.split_at_mut(h);
+            let (df, rest) = rest.split_at_mut(h);
+            let (dg, do_) = rest.split_at_mut(h);
+            let tc = &tanh_c[r * h..(r + 1) * h];
+            let cp = &c_prev[r * h..(r + 1) * h];
+            let dh = &mut dh[r * h..(r + 1) * h];
+            let dc = &mut dc[r * h..(r + 1) * h];
+            for j in 0..h {
+                let dh_n = dh[j] * m;
+                let t = tc[j];
+                let dc_n = dc[j] * m + dh_n * o[j] * (1.0 - t * t);
+                di[j] = dc_n * gg[j] * i[j] * (1.0 - i[j]);
+                df[j] = dc_n * cp[j] * f[j] * (1.0 - f[j]);
+                dg[j] = dc_n * i[j] * (1.0 - gg[j] * gg[j]);
+                do_[j] = dh_n * t * o[j] * (1.0 - o[j]);
+                dh[j] *= 1.0 - m;
+                dc[j] = dc[j] * (1.0 - m) + dc_n * f[j];
+            }
+        }
+    }
+}
+
 /// `1 / (1 + e^-x)`.
 #[inline(always)]
 pub fn sigmoid(x: f32) -> f32 {
@@ -477,36 +654,16 @@ impl Lstm {
             let (cs, cn) = tape.c.split_at_mut((t + 1) * b * h);
             let c_prev = &cs[t * b * h..];
             let tanh_c = &mut tape.tanh_c[t * b * h..(t + 1) * b * h];
-            for r in 0..b {
-                let m = mask[(t0 + t) * b + r];
-                let gr = &mut gates[r * g4..(r + 1) * g4];
-                let (ifg, o) = gr.split_at_mut(3 * h);
-                let (if_, gg) = ifg.split_at_mut(2 * h);
-                for v in if_.iter_mut().chain(o.iter_mut()) {
-                    *v = sigmoid(*v);
-                }
-                for v in gg.iter_mut() {
-                    *v = tanh(*v);
-                }
-                let (i, f) = if_.split_at(h);
-                let rows = i
-                    .iter()
-                    .zip(f)
-                    .zip(gg.iter())
-                    .zip(o.iter())
-                    .zip(&c_prev[r * h..(r + 1) * h])
-                    .zip(&h_prev[r * h..(r + 1) * h])
-                    .zip(&mut tanh_c[r * h..(r + 1) * h])
-                    .zip(&mut hn[r * h..(r + 1) * h])
-                    .zip(&mut cn[r * h..(r + 1) * h]);
-                for ((((((((i, f), gg), o), cp), hp), tc), hn), cn) in rows {
-                    let c_next = f * cp + i * gg;
-                    let th_c = tanh(c_next);
-                    *tc = th_c;
-                    *hn = o * th_c * m + hp * (1.0 - m);
-                    *cn = c_next * m + cp * (1.0 - m);
-                }
-            }
+            lstm_cell_forward(
+                gates,
+                c_prev,
+                h_prev,
+                tanh_c,
+                &mut hn[..b * h],
+                &mut cn[..b * h],
+                &mask[(t0 + t) * b..(t0 + t + 1) * b],
+                h,
+            );
         }
     }
 
@@ -539,24 +696,16 @@ impl Lstm {
             let tanh_c = &tape.tanh_c[t * b * h..(t + 1) * b * h];
             let c_prev = &tape.c[t * b * h..(t + 1) * b * h];
             let dpre = &mut tape.dpre[t * b * g4..(t + 1) * b * g4];
-            for r in 0..b {
-                let m = mask[(t0 + t) * b + r];
-                let gr = &gates[r * g4..(r + 1) * g4];
-                let dr = &mut dpre[r * g4..(r + 1) * g4];
-                for j in 0..h {
-                    let idx = r * h + j;
-                    let (i, f, gg, o) = (gr[j], gr[h + j], gr[2 * h + j], gr[3 * h + j]);
-                    let dh_n = tape.dh[idx] * m;
-                    let th_c = tanh_c[idx];
-                    let dc_n = tape.dc[idx] * m + dh_n * o * (1.0 - th_c * th_c);
-                    dr[j] = dc_n * gg * i * (1.0 - i);
-                    dr[h + j] = dc_n * c_prev[idx] * f * (1.0 - f);
-                    dr[2 * h + j] = dc_n * i * (1.0 - gg * gg);
-                    dr[3 * h + j] = dh_n * th_c * o * (1.0 - o);
-                    tape.dh[idx] *= 1.0 - m;
-                    tape.dc[idx] = tape.dc[idx] * (1.0 - m) + dc_n * f;
-                }
-            }
+            lstm_cell_backward(
+                gates,
+                tanh_c,
+                c_prev,
+                dpre,
+                &mut tape.dh,
+                &mut tape.dc,
+                &mask[(t0 + t) * b..(t0 + t + 1) * b],
+                h,
+            );
             if t > 0 {
                 // dh_{t-1} += dpre W_hh.
                 mm(b, h, g4, dpre, false, w_hh, false, &mut tape.dh, true, th);
@@ -588,12 +737,8 @@ impl Lstm {
             true,
             th,
         );
-        for row in tape.dpre.chunks_exact(g4) {
-            for j in 0..g4 {
-                g[self.b_ih + j] += row[j];
-                g[self.b_hh + j] += row[j];
-            }
-        }
+        add_rows(&mut g[self.b_ih..self.b_ih + g4], &tape.dpre, g4, 1);
+        g.copy_within(self.b_ih..self.b_ih + g4, self.b_hh);
         if let Some(dx) = dx {
             let w_ih = &p[self.w_ih..self.w_ih + g4 * self.inp];
             mm(
@@ -705,31 +850,7 @@ impl Attention {
         self.q.forward(p, &tape.e, rows, &mut tape.q, false, None, th);
         self.k.forward(p, &tape.e, rows, &mut tape.k, false, None, th);
         self.v.forward(p, &tape.e, rows, &mut tape.v, false, None, th);
-        let scale = 1.0 / (d as f32).sqrt();
-        for s in 0..n {
-            let base = s * TOKENS * d;
-            let alpha = &mut tape.alpha[s * TOKENS * TOKENS..(s + 1) * TOKENS * TOKENS];
-            for i in 0..TOKENS {
-                let qi = &tape.q[base + i * d..base + (i + 1) * d];
-                let row = &mut alpha[i * TOKENS..(i + 1) * TOKENS];
-                for (j, slot) in row.iter_mut().enumerate() {
-                    let kj = &tape.k[base + j * d..base + (j + 1) * d];
-                    *slot = dot(qi, kj) * scale;
-                }
-                softmax(row);
-            }
-            for i in 0..TOKENS {
-                let ai = &mut tape.a[base + i * d..base + (i + 1) * d];
-                ai.copy_from_slice(&tape.e[base + i * d..base + (i + 1) * d]);
-                for j in 0..TOKENS {
-                    let w = alpha[i * TOKENS + j];
-                    let vj = &tape.v[base + j * d..base + (j + 1) * d];
-                    for (x, v) in ai.iter_mut().zip(vj) {
-                        *x += w * v;
-                    }
-                }
-            }
-        }
+        attention_mix_forward(&tape.q, &tape.k, &tape.v, &tape.e, &mut tape.alpha, &mut tape.a, n, d);
         self.pool
             .forward(p, &tape.a, n, &mut tape.out, false, None, th);
     }
@@ -767,53 +888,18 @@ impl Attention {
             false,
             th,
         );
-        let scale = 1.0 / (d as f32).sqrt();
-        for s in 0..n {
-            let base = s * TOKENS * d;
-            let alpha = &tape.alpha[s * TOKENS * TOKENS..(s + 1) * TOKENS * TOKENS];
-            let mut dscore = [[0.0f32; TOKENS]; TOKENS];
-            for (i, ds) in dscore.iter_mut().enumerate() {
-                let dai = &tape.da[base + i * d..base + (i + 1) * d];
-                let mut dalpha = [0.0f32; TOKENS];
-                for (j, da) in dalpha.iter_mut().enumerate() {
-                    *da = dot(dai, &tape.v[base + j * d..base + (j + 1) * d]);
-                }
-                let row = &alpha[i * TOKENS..(i + 1) * TOKENS];
-                let inner: f32 = row.iter().zip(&dalpha).map(|(a, g)| a * g).sum();
-                for j in 0..TOKENS {
-                    ds[j] = row[j] * (dalpha[j] - inner) * scale;
-                }
-            }
-            for j in 0..TOKENS {
-                let (dv, dk, dq) = (
-                    &mut tape.dv[base + j * d..base + (j + 1) * d],
-                    &mut tape.dk[base + j * d..base + (j + 1) * d],
-                    &mut tape.dq[base + j * d..base + (j + 1) * d],
-                );
-                dv.fill(0.0);
-                dk.fill(0.0);
-                dq.fill(0.0);
-                for i in 0..TOKENS {
-                    let w = alpha[i * TOKENS + j];
-                    let dai = &tape.da[base + i * d..base + (i + 1) * d];
-                    let qi = &tape.q[base + i * d..base + (i + 1) * d];
-                    let ki = &tape.k[base + i * d..base + (i + 1) * d];
-                    let (sij, sji) = (dscore[i][j], dscore[j][i]);
-                    let lanes = dv
-                        .iter_mut()
-                        .zip(dk.iter_mut())
-                        .zip(dq.iter_mut())
-                        .zip(dai)
-                        .zip(qi)
-                        .zip(ki);
-                    for (((((dv, dk), dq), da), q), k) in lanes {
-                        *dv += w * da;
-                        *dk += sij * q;
-                        *dq += sji * k;
-                    }
-                }
-            }
-        }
+        attention_mix_backward(
+            &tape.alpha,
+            &tape.da,
+            &tape.q,
+            &tape.k,
+            &tape.v,
+            &mut tape.dq,
+            &mut tape.dk,
+            &mut tape.dv,
+            n,
+            d,
+        );
         // de = da (the residual) + dq Wq + dk Wk + dv Wv.
         tape.de[..rows * d].copy_from_slice(&tape.da[..rows * d]);
         for (layer, dy) in [(&self.q, &tape.dq), (&self.k, &tape.dk), (&self.v, &tape.dv)] {
@@ -842,16 +928,123 @@ impl Attention {
         relu_back(&mut tape.dh1[..rows * d], &tape.h1[..rows * d]);
         self.embed_in
             .backward(p, Some(&mut *g), states, rows, &tape.dh1, None, false, th);
-        let ge = &mut g[self.entity..self.entity + TOKENS * d];
-        for (r, row) in tape.dh1[..rows * d].chunks_exact(d).enumerate() {
-            let slot = &mut ge[(r % TOKENS) * d..(r % TOKENS + 1) * d];
-            for (s, v) in slot.iter_mut().zip(row) {
-                *s += v;
+        add_rows(
+            &mut g[self.entity..self.entity + TOKENS * d],
+            &tape.dh1[..rows * d],
+            d,
+            TOKENS,
+        );
+    }
+}
+
+/// `y += a x`.
+#[inline(always)]
+fn axpy(y: &mut [f32], a: f32, x: &[f32]) {
+    for (y, x) in y.iter_mut().zip(x) {
+        *y += a * x;
+    }
+}
+
+multiversion! {
+    /// Per state: `alpha = softmax(q k^T / sqrt d)` over its tokens and `a = alpha v + e`.
+    fn attention_mix_forward(
+        q: &[f32],
+        k: &[f32],
+        v: &[f32],
+        e: &[f32],
+        alpha: &mut [f32],
+        a: &mut [f32],
+        n: usize,
+        d: usize,
+    ) {
+        let all_alpha = alpha;
+        let scale = 1.0 / (d as f32).sqrt();
+        for s in 0..n {
+            let base = s * TOKENS * d;
+            let alpha = &mut all_alpha[s * TOKENS * TOKENS..(s + 1) * TOKENS * TOKENS];
+            for i in 0..TOKENS {
+                let qi = &q[base + i * d..base + (i + 1) * d];
+                let row = &mut alpha[i * TOKENS..(i + 1) * TOKENS];
+                for (j, slot) in row.iter_mut().enumerate() {
+                    let kj = &k[base + j * d..base + (j + 1) * d];
+                    *slot = dot(qi, kj) * scale;
+                }
+                softmax(row);
+            }
+            for i in 0..TOKENS {
+                let ai = &mut a[base + i * d..base + (i + 1) * d];
+                ai.copy_from_slice(&e[base + i * d..base + (i + 1) * d]);
+                for j in 0..TOKENS {
+                    let w = alpha[i * TOKENS + j];
+                    let vj = &v[base + j * d..base + (j + 1) * d];
+                    for (x, v) in ai.iter_mut().zip(vj) {
+                        *x += w * v;
+                    }
+                }
             }
         }
     }
 }
 
+multiversion! {
+    /// Per state: the gradients of `q`, `k`, `v` from the gradient `da` of `alpha v + e` (the
+    /// residual's share of `de` is added by the caller).
+    fn attention_mix_backward(
+        alpha: &[f32],
+        da: &[f32],
+        q: &[f32],
+        k: &[f32],
+        v: &[f32],
+        dq: &mut [f32],
+        dk: &mut [f32],
+        dv: &mut [f32],
+        n: usize,
+        d: usize,
+    ) {
+        let all_alpha = alpha;
+        let (all_dq, all_dk, all_dv) = (dq, dk, dv);
+        let scale = 1.0 / (d as f32).sqrt();
+        for s in 0..n {
+            let base = s * TOKENS * d;
+            let alpha = &all_alpha[s * TOKENS * TOKENS..(s + 1) * TOKENS * TOKENS];
+            let mut dscore = [[0.0f32; TOKENS]; TOKENS];
+            for (i, ds) in dscore.iter_mut().enumerate() {
+                let dai = &da[base + i * d..base + (i + 1) * d];
+                let mut dalpha = [0.0f32; TOKENS];
+                for (j, da) in dalpha.iter_mut().enumerate() {
+                    *da = dot(dai, &v[base + j * d..base + (j + 1) * d]);
+                }
+                let row = &alpha[i * TOKENS..(i + 1) * TOKENS];
+                let inner: f32 = row.iter().zip(&dalpha).map(|(a, g)| a * g).sum();
+                for j in 0..TOKENS {
+                    ds[j] = row[j] * (dalpha[j] - inner) * scale;
+                }
+            }
+            for j in 0..TOKENS {
+                let (dv, dk, dq) = (
+                    &mut all_dv[base + j * d..base + (j + 1) * d],
+                    &mut all_dk[base + j * d..base + (j + 1) * d],
+                    &mut all_dq[base + j * d..base + (j + 1) * d],
+                );
+                dv.fill(0.0);
+                dk.fill(0.0);
+                dq.fill(0.0);
+                for i in 0..TOKENS {
+                    let w = alpha[i * TOKENS + j];
+                    let dai = &da[base + i * d..base + (i + 1) * d];
+                    let qi = &q[base + i * d..base + (i + 1) * d];
+                    let ki = &k[base + i * d..base + (i + 1) * d];
+                    let (sij, sji) = (dscore[i][j], dscore[j][i]);
+                    axpy(dv, w, dai);
+                    axpy(dk, sij, qi);
+                    axpy(dq, sji, ki);
+                }
+            }
+        }
+    }
+}
+
+#[inline(always)]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     // Sixteen partial sums: lets the compiler vectorise without reassociating by itself.
     let mut acc = [0.0f32; 16];
@@ -870,6 +1063,7 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + tail
 }
 
+#[inline(always)]
 fn softmax(row: &mut [f32]) {
     let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     let mut sum = 0.0;

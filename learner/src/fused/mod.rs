@@ -78,12 +78,20 @@ impl FlatAdam {
         let (b1, c1) = (self.beta1 as f32, (1.0 - self.beta1) as f32);
         let (b2, c2) = (self.beta2 as f32, (1.0 - self.beta2) as f32);
         let (eps, lr) = (self.eps as f32, self.lr as f32);
-        for (((p, g), m), v) in p.iter_mut().zip(g).zip(&mut self.m).zip(&mut self.v) {
-            *m = *m * b1 + *g * c1;
-            *v = *v * b2 + (*g * *g) * c2;
-            let update = (*m * inv1) / ((*v * inv2).sqrt() + eps);
-            *p -= update * lr;
-        }
+        kernels::adam_update(
+            p,
+            g,
+            &mut self.m,
+            &mut self.v,
+            b1,
+            c1,
+            b2,
+            c2,
+            inv1,
+            inv2,
+            eps,
+            lr,
+        );
     }
 
     /// Loads `adam.m.*`, `adam.v.*`, `adam.step` as `common::nets::adam::Adam::state` writes them.
@@ -499,9 +507,7 @@ impl FusedSac {
 
         // Polyak: target <- tau online + (1 - tau) target.
         let (tau, keep) = (self.tau, 1.0 - self.tau);
-        for (t, s) in self.target_p.iter_mut().zip(&self.critic_g.p) {
-            *t = *s * tau + *t * keep;
-        }
+        kernels::polyak(&mut self.target_p, &self.critic_g.p, tau, keep);
         self.updates += 1;
         let u = self.updates;
         let finite = crate::algorithm::finite;
