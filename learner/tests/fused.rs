@@ -203,12 +203,21 @@ fn ten_updates_give_the_reference_parameters_and_actions() {
         let (learner, nets) = configs(encoder, k, 5e-4);
         let mut plain = Sac::new(&learner, &nets, 3).expect("plain");
         let mut fused = FusedSac::new(&learner, &nets, 3).expect("fused");
+        // Two threads: the critics run side by side; the same numbers.
+        let two = LearnerConfig {
+            threads: 2,
+            ..learner.clone()
+        };
+        let mut fused2 = FusedSac::new(&two, &nets, 3).expect("fused, 2 threads");
         for i in 0..10 {
             let data = Data::new(24, k, 100 + i);
             plain.update(&data.batch()).expect("plain update");
             fused.update(&data.batch()).expect("fused update");
+            fused2.update(&data.batch()).expect("fused update, 2 threads");
         }
         let (sp, sf) = (plain.state().expect("state"), fused.state().expect("state"));
+        let (e, name) = worst(&flat(&fused2.state().expect("state")), &flat(&sf), 1e-6);
+        assert!(e < 1e-5, "{encoder:?}: with 2 threads {name} differs by {e}");
         assert_eq!(sf.updates, 10);
         assert_eq!(sf.rng, sp.rng, "{encoder:?}: the same noise was drawn");
         let la = (sf.log_alpha.unwrap_or(0.0) - sp.log_alpha.unwrap_or(1.0)).abs();

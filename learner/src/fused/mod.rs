@@ -157,15 +157,93 @@ struct Workspace {
     actor_enc: EncoderTape,
     pi_next: PolicyTape,
     pi: PolicyTape,
-    target_enc: [EncoderTape; 2],
-    target_q: [QTape; 2],
-    critic_enc: [EncoderTape; 2],
-    critic_q: [QTape; 2],
-    pi_q: [QTape; 2],
+    critics: [CriticWork; 2],
     y: Vec<f32>,
+    dq: [Vec<f32>; 2],
+    daction: Vec<f32>,
+}
+
+/// One critic's share of an update: its target and online passes, independent of the other
+/// critic's, so that with two threads the two run side by side.
+#[derive(Default)]
+struct CriticWork {
+    target_enc: EncoderTape,
+    target_q: QTape,
+    enc: EncoderTape,
+    q: QTape,
+    pi_q: QTape,
     dq: Vec<f32>,
     denc: Vec<f32>,
-    daction: Vec<f32>,
+    /// A whole-layout gradient buffer of which this critic writes only its own range.
+    g: Vec<f32>,
+}
+
+/// The inputs every critic pass reads.
+struct CriticInputs<'a> {
+    states: &'a [f32],
+    mask: &'a [f32],
+    b: usize,
+    k: usize,
+    th: Threads,
+}
+
+impl CriticWork {
+    /// Q'(s', a') of the target network.
+    fn target(&mut self, q: &QNet, pt: &[f32], next_action: &[f32], x: &CriticInputs) {
+        let (st, mask, b, k, th) = (x.states, x.mask, x.b, x.k, x.th);
+        q.encoder
+            .features(pt, st, 1, k + 1, b, &mut self.target_enc, th);
+        q.encoder
+            .window(pt, st, mask, 1, k, 0, &mut self.target_enc, th);
+        q.q(pt, self.target_enc.out(0), next_action, b, &mut self.target_q, th);
+    }
+
+    /// The online critic's weighted squared TD error, its gradients into `self.g` (its range
+    /// zeroed first); returns the sum of `w e^2`.
+    #[allow(clippy::too_many_arguments)]
+    fn online(
+        &mut self,
+        q: &QNet,
+        pc: &[f32],
+        range: std::ops::Range<usize>,
+        batch: &TrainBatch,
+        y: &[f32],
+        x: &CriticInputs,
+    ) -> f64 {
+        let (st, mask, b, k, th) = (x.states, x.mask, x.b, x.k, x.th);
+        kernels::ensure(&mut self.g, pc.len());
+        self.g[range].fill(0.0);
+        q.encoder.features(pc, st, 0, k, b, &mut self.enc, th);
+        q.encoder.window(pc, st, mask, 0, k, 0, &mut self.enc, th);
+        q.q(pc, self.enc.out(0), batch.actions, b, &mut self.q, th);
+        kernels::ensure(&mut self.dq, b);
+        let mut loss = 0.0f64;
+        for r in 0..b {
+            let e = self.q.q()[r] - y[r];
+            loss += (e * e * batch.weights[r]) as f64;
+            self.dq[r] = 2.0 * e * batch.weights[r] / b as f32;
+        }
+        q.backward(pc, Some(&mut self.g), &self.dq, &mut self.q, th);
+        q.denc(&self.q, &mut self.denc);
+        q.encoder
+            .backward(pc, &mut self.g, st, mask, 0, &self.denc, &mut self.enc, th);
+        loss
+    }
+}
+
+/// Runs `f` for both critics, side by side on two rayon threads when `par`.
+fn both<A: Send>(
+    par: bool,
+    work: &mut [CriticWork; 2],
+    f: impl Fn(usize, &mut CriticWork) -> A + Sync,
+) -> [A; 2] {
+    let [w0, w1] = work;
+    if par {
+        let (a, b) = rayon::join(|| f(0, w0), || f(1, w1));
+        [a, b]
+    } else {
+        [f(0, w0), f(1, w1)]
+    }
 }
 
 /// SAC with the fused engine; the same results as [`Sac`] to float rounding.
@@ -187,6 +265,8 @@ pub struct FusedSac {
     priorities: Vec<f32>,
     /// The actor's `VarMap` is behind the flat parameters.
     actor_stale: Cell<bool>,
+    /// Where `q2.*` starts in the critics' flat layout (`q1.*` sorts before it).
+    split: usize,
     batch: usize,
     history: usize,
 }
@@ -220,6 +300,11 @@ impl FusedSac {
             QNet::new(cfg, &critic_g.layout, "q1")?,
             QNet::new(cfg, &critic_g.layout, "q2")?,
         ];
+        let split = critic_g
+            .layout
+            .entries()
+            .find(|(n, _, _)| n.starts_with("q2."))
+            .map_or(critic_g.layout.len(), |(_, _, r)| r.start);
         let log_alpha = plain.log_alpha_value()?;
         let target_entropy = plain.target_entropy() as f32;
         Ok(Self {
@@ -238,6 +323,7 @@ impl FusedSac {
             updates: 0,
             priorities: Vec::new(),
             actor_stale: Cell::new(false),
+            split,
             batch: learner.batch_size as usize,
             history: cfg.history_len as usize,
             plain,
@@ -352,80 +438,47 @@ impl FusedSac {
             th,
         );
 
-        // Targets: y = r + gamma (1 - terminal) (min Q'(s', a') - alpha log pi(a'|s')).
-        for j in 0..2 {
-            let q = &self.critics[j];
-            q.encoder
-                .features(&self.target_p, st, 1, t_all, b, &mut ws.target_enc[j], th);
-            q.encoder
-                .window(&self.target_p, st, mask, 1, k, 0, &mut ws.target_enc[j], th);
-            q.q(
-                &self.target_p,
-                ws.target_enc[j].out(0),
-                &ws.pi_next.action,
-                b,
-                &mut ws.target_q[j],
-                th,
-            );
-        }
+        // Targets: y = r + gamma (1 - terminal) (min Q'(s', a') - alpha log pi(a'|s')). With
+        // two threads the two critics run side by side, each on one.
+        let par = th.0 > 1;
+        let inputs = CriticInputs {
+            states: st,
+            mask,
+            b,
+            k,
+            th: if par { Threads(1) } else { th },
+        };
+        let (critics, target_p) = (&self.critics, &self.target_p);
+        let next_action = &ws.pi_next.action;
+        both(par, &mut ws.critics, |j, w| {
+            w.target(&critics[j], target_p, next_action, &inputs)
+        });
         kernels::ensure(&mut ws.y, b);
         for r in 0..b {
-            let soft = ws.target_q[0].q()[r].min(ws.target_q[1].q()[r])
+            let soft = ws.critics[0].target_q.q()[r].min(ws.critics[1].target_q.q()[r])
                 - alpha * ws.pi_next.log_prob[r];
             let not_done = 1.0 - batch.terminals[r];
             ws.y[r] = batch.rewards[r] + (not_done * soft) * self.gamma;
         }
 
         // Critics, weighted by the importance weights.
-        self.critic_g.g.fill(0.0);
         let pc = &self.critic_g.p;
-        let mut critic_loss = 0.0f64;
+        let split = self.split;
+        let y = &ws.y;
+        let losses = both(par, &mut ws.critics, |j, w| {
+            let range = if j == 0 { 0..split } else { split..pc.len() };
+            w.online(&critics[j], pc, range, batch, y, &inputs)
+        });
+        let critic_loss = ((losses[0] + losses[1]) / b as f64) as f32;
+        self.critic_g.g[..split].copy_from_slice(&ws.critics[0].g[..split]);
+        self.critic_g.g[split..].copy_from_slice(&ws.critics[1].g[split..]);
         self.priorities.resize(b, 0.0);
-        kernels::ensure(&mut ws.dq, b);
         let mut mean_q = 0.0f64;
-        for j in 0..2 {
-            let q = &self.critics[j];
-            q.encoder
-                .features(pc, st, 0, k, b, &mut ws.critic_enc[j], th);
-            q.encoder
-                .window(pc, st, mask, 0, k, 0, &mut ws.critic_enc[j], th);
-            q.q(
-                pc,
-                ws.critic_enc[j].out(0),
-                batch.actions,
-                b,
-                &mut ws.critic_q[j],
-                th,
-            );
-            for r in 0..b {
-                let e = ws.critic_q[j].q()[r] - ws.y[r];
-                critic_loss += (e * e * batch.weights[r]) as f64;
-                ws.dq[r] = 2.0 * e * batch.weights[r] / b as f32;
-                if j == 0 {
-                    self.priorities[r] = e.abs();
-                    mean_q += ws.critic_q[0].q()[r] as f64;
-                }
-            }
-            q.backward(
-                pc,
-                Some(&mut self.critic_g.g),
-                &ws.dq,
-                &mut ws.critic_q[j],
-                th,
-            );
-            q.denc(&ws.critic_q[j], &mut ws.denc);
-            q.encoder.backward(
-                pc,
-                &mut self.critic_g.g,
-                st,
-                mask,
-                0,
-                &ws.denc,
-                &mut ws.critic_enc[j],
-                th,
-            );
+        for r in 0..b {
+            let q = ws.critics[0].q.q()[r];
+            self.priorities[r] = (q - ws.y[r]).abs();
+            mean_q += q as f64;
         }
-        let critic_loss = (critic_loss / b as f64) as f32;
         self.critic_g.adam.step(&mut self.critic_g.p, &self.critic_g.g);
 
         // Actor: maximise min Q(s, a~pi) - alpha log pi, through the updated critics' heads on
@@ -435,25 +488,17 @@ impl FusedSac {
         self.actor
             .sample(pa, ws.actor_enc.out(0), &ws.noise, b, &mut ws.pi, th);
         for j in 0..2 {
-            self.critics[j].q(
-                pc,
-                ws.critic_enc[j].out(0),
-                &ws.pi.action,
-                b,
-                &mut ws.pi_q[j],
-                th,
-            );
+            let w = &mut ws.critics[j];
+            self.critics[j].q(pc, w.enc.out(0), &ws.pi.action, b, &mut w.pi_q, th);
         }
         let mut actor_loss = 0.0f64;
         let mut log_pi_sum = 0.0f64;
         let inv_b = 1.0 / b as f32;
-        let mut dq = [vec![0.0f32; 0], vec![0.0f32; 0]];
-        for (j, d) in dq.iter_mut().enumerate() {
-            *d = std::mem::take(if j == 0 { &mut ws.dq } else { &mut ws.y });
-            kernels::ensure(d, b);
-        }
+        let dq = &mut ws.dq;
+        kernels::ensure(&mut dq[0], b);
+        kernels::ensure(&mut dq[1], b);
         for r in 0..b {
-            let (q1, q2) = (ws.pi_q[0].q()[r], ws.pi_q[1].q()[r]);
+            let (q1, q2) = (ws.critics[0].pi_q.q()[r], ws.critics[1].pi_q.q()[r]);
             let qmin = q1.min(q2);
             let lp = ws.pi.log_prob[r];
             actor_loss += (alpha * lp - qmin) as f64;
@@ -466,12 +511,10 @@ impl FusedSac {
         kernels::ensure(&mut ws.daction, b * ACTION_DIM);
         ws.daction.fill(0.0);
         for j in 0..2 {
-            self.critics[j].backward(pc, None, &dq[j], &mut ws.pi_q[j], th);
-            self.critics[j].add_daction(&ws.pi_q[j], &mut ws.daction);
+            let w = &mut ws.critics[j];
+            self.critics[j].backward(pc, None, &dq[j], &mut w.pi_q, th);
+            self.critics[j].add_daction(&w.pi_q, &mut ws.daction);
         }
-        let [dq0, dq1] = dq;
-        ws.dq = dq0;
-        ws.y = dq1;
         self.actor_g.g.fill(0.0);
         self.actor.backward(
             pa,
