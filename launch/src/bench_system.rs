@@ -162,8 +162,16 @@ pub fn inference(config: &RunConfig, batch: usize, seconds: f64) -> Result<f64> 
         .map(|_| rng.next_f64() as f32 * 2.0 - 1.0)
         .collect();
     let states = Tensor::from_slice(&states, (batch, k, OBS_DIM), &Device::Cpu)?;
-    let mask = Tensor::ones((batch, k), alsac_common::nets::candle::DType::F32, &Device::Cpu)?;
-    let noise = Tensor::zeros((batch, ACTION_DIM), alsac_common::nets::candle::DType::F32, &Device::Cpu)?;
+    let mask = Tensor::ones(
+        (batch, k),
+        alsac_common::nets::candle::DType::F32,
+        &Device::Cpu,
+    )?;
+    let noise = Tensor::zeros(
+        (batch, ACTION_DIM),
+        alsac_common::nets::candle::DType::F32,
+        &Device::Cpu,
+    )?;
     let mut times = Vec::new();
     let start = Instant::now();
     while start.elapsed().as_secs_f64() < seconds || times.len() < 20 {

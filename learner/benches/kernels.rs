@@ -43,7 +43,20 @@ fn products(c: &mut Criterion) {
     let mut gates = vec![0.0f32; 256 * 1024];
     g.throughput(Throughput::Elements((2 * 256 * 1024 * 256) as u64));
     g.bench_function("lstm_step_256x1024x256", |b| {
-        b.iter(|| mm(256, 1024, 256, &h_prev, false, &w_hh, true, &mut gates, true, Threads(1)))
+        b.iter(|| {
+            mm(
+                256,
+                1024,
+                256,
+                &h_prev,
+                false,
+                &w_hh,
+                true,
+                &mut gates,
+                true,
+                Threads(1),
+            )
+        })
     });
     g.finish();
 }
@@ -81,6 +94,8 @@ fn layers(c: &mut Criterion) {
         bch.iter(|| att.forward(&p, &states, n, &mut tape, Threads(1)))
     });
     let dout = random(n * att.dim, 8);
+    // The backward pass reads the forward's tape (a filtered run skips the bench above).
+    att.forward(&p, &states, n, &mut tape, Threads(1));
     g.bench_function("attention_backward_1024_states", |bch| {
         bch.iter(|| att.backward(&p, &mut grads, &states, n, &dout, &mut tape, Threads(1)))
     });
@@ -92,6 +107,7 @@ fn layers(c: &mut Criterion) {
         bch.iter(|| lstm.forward(&p, &input, 0, k, b, &mask, &mut lt, Threads(1)))
     });
     let dh = random(b * lstm.hidden, 9);
+    lstm.forward(&p, &input, 0, k, b, &mask, &mut lt, Threads(1));
     let mut dx = vec![0.0f32; n * lstm.inp];
     g.bench_function("lstm_window_backward_256x4", |bch| {
         bch.iter(|| {

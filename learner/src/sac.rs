@@ -160,7 +160,11 @@ impl Sac {
     /// Sets the epsilon of all three optimisers. Tests use a large one: Adam's step is then
     /// proportional to the gradient, so comparing steps compares gradients.
     pub fn set_adam_eps(&mut self, eps: f64) {
-        for opt in [&mut self.actor_opt, &mut self.critic_opt, &mut self.alpha_opt] {
+        for opt in [
+            &mut self.actor_opt,
+            &mut self.critic_opt,
+            &mut self.alpha_opt,
+        ] {
             opt.eps = eps;
         }
     }

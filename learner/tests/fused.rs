@@ -30,7 +30,8 @@ impl Data {
         let mut u = |lo: f32, hi: f32| lo + (hi - lo) * rng.next_f64() as f32;
         let mut states = vec![0.0; b * (k + 1) * OBS_DIM];
         let mut mask = vec![0.0; b * (k + 1)];
-        let (mut actions, mut rewards, mut terminals, mut weights) = (vec![], vec![], vec![], vec![]);
+        let (mut actions, mut rewards, mut terminals, mut weights) =
+            (vec![], vec![], vec![], vec![]);
         for r in 0..b {
             // Item r has (r % (k + 1)) padded states at the start of its window.
             let pad = r % (k + 1);
@@ -112,7 +113,11 @@ fn flat(state: &AlgorithmState) -> HashMap<String, Vec<f32>> {
 }
 
 /// Largest |a - b| over every tensor, relative to the tensor's largest |b| (plus `floor`).
-fn worst(a: &HashMap<String, Vec<f32>>, b: &HashMap<String, Vec<f32>>, floor: f32) -> (f32, String) {
+fn worst(
+    a: &HashMap<String, Vec<f32>>,
+    b: &HashMap<String, Vec<f32>>,
+    floor: f32,
+) -> (f32, String) {
     assert_eq!(a.len(), b.len(), "the same tensors");
     let mut worst = (0.0f32, String::new());
     for (name, va) in a {
@@ -129,11 +134,19 @@ fn worst(a: &HashMap<String, Vec<f32>>, b: &HashMap<String, Vec<f32>>, floor: f3
     worst
 }
 
-fn diff(after: &HashMap<String, Vec<f32>>, before: &HashMap<String, Vec<f32>>) -> HashMap<String, Vec<f32>> {
+fn diff(
+    after: &HashMap<String, Vec<f32>>,
+    before: &HashMap<String, Vec<f32>>,
+) -> HashMap<String, Vec<f32>> {
     after
         .iter()
         .filter(|(n, _)| !n.starts_with("optimizer/"))
-        .map(|(n, v)| (n.clone(), v.iter().zip(&before[n]).map(|(a, b)| a - b).collect()))
+        .map(|(n, v)| {
+            (
+                n.clone(),
+                v.iter().zip(&before[n]).map(|(a, b)| a - b).collect(),
+            )
+        })
         .collect()
 }
 
@@ -167,18 +180,27 @@ fn one_update_moves_every_parameter_as_the_reference_does() {
         // tiny and left out of the relative comparison.
         let key_bias = |n: &str| n.ends_with("attention.k.bias");
         for (name, d) in dp.iter().chain(df.iter()).filter(|(n, _)| key_bias(n)) {
-            assert!(d.iter().all(|x| x.abs() < 1e-7), "{encoder:?}: {name} moved: {d:?}");
+            assert!(
+                d.iter().all(|x| x.abs() < 1e-7),
+                "{encoder:?}: {name} moved: {d:?}"
+            );
         }
         let dp: HashMap<_, _> = dp.into_iter().filter(|(n, _)| !key_bias(n)).collect();
         let df: HashMap<_, _> = df.into_iter().filter(|(n, _)| !key_bias(n)).collect();
         // Every other actor and critic parameter moved (each received a gradient).
         for (name, d) in &dp {
             if name.starts_with("actor/") || name.starts_with("critics/") {
-                assert!(d.iter().any(|x| *x != 0.0), "{encoder:?}: {name} got no gradient");
+                assert!(
+                    d.iter().any(|x| *x != 0.0),
+                    "{encoder:?}: {name} got no gradient"
+                );
             }
         }
         let (e, name) = worst(&df, &dp, 1e-12);
-        assert!(e < 2e-3, "{encoder:?}: step of {name} differs by {e} (relative)");
+        assert!(
+            e < 2e-3,
+            "{encoder:?}: step of {name} differs by {e} (relative)"
+        );
         for (what, a, b) in [
             ("critic loss", sf.critic_loss, sp.critic_loss),
             ("actor loss", sf.actor_loss, sp.actor_loss),
@@ -186,10 +208,16 @@ fn one_update_moves_every_parameter_as_the_reference_does() {
             ("mean q", sf.mean_q, sp.mean_q),
             ("alpha", sf.alpha, sp.alpha),
         ] {
-            assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{encoder:?}: {what} {a} vs {b}");
+            assert!(
+                (a - b).abs() <= 1e-4 * (1.0 + b.abs()),
+                "{encoder:?}: {what} {a} vs {b}"
+            );
         }
         for (a, b) in fused.priorities().iter().zip(plain.priorities()) {
-            assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{encoder:?}: priority {a} vs {b}");
+            assert!(
+                (a - b).abs() <= 1e-4 * (1.0 + b.abs()),
+                "{encoder:?}: priority {a} vs {b}"
+            );
         }
     }
 }
@@ -213,11 +241,16 @@ fn ten_updates_give_the_reference_parameters_and_actions() {
             let data = Data::new(24, k, 100 + i);
             plain.update(&data.batch()).expect("plain update");
             fused.update(&data.batch()).expect("fused update");
-            fused2.update(&data.batch()).expect("fused update, 2 threads");
+            fused2
+                .update(&data.batch())
+                .expect("fused update, 2 threads");
         }
         let (sp, sf) = (plain.state().expect("state"), fused.state().expect("state"));
         let (e, name) = worst(&flat(&fused2.state().expect("state")), &flat(&sf), 1e-6);
-        assert!(e < 1e-5, "{encoder:?}: with 2 threads {name} differs by {e}");
+        assert!(
+            e < 1e-5,
+            "{encoder:?}: with 2 threads {name} differs by {e}"
+        );
         assert_eq!(sf.updates, 10);
         assert_eq!(sf.rng, sp.rng, "{encoder:?}: the same noise was drawn");
         let la = (sf.log_alpha.unwrap_or(0.0) - sp.log_alpha.unwrap_or(1.0)).abs();
@@ -232,8 +265,16 @@ fn ten_updates_give_the_reference_parameters_and_actions() {
         let mask = Tensor::from_slice(&data.mask, (24, k + 1), &Device::Cpu)
             .and_then(|t| t.narrow(1, 1, k))
             .expect("mask");
-        let a = fused.act(&states, &mask).expect("act").flatten_all().and_then(|t| t.to_vec1::<f32>());
-        let b = plain.act(&states, &mask).expect("act").flatten_all().and_then(|t| t.to_vec1::<f32>());
+        let a = fused
+            .act(&states, &mask)
+            .expect("act")
+            .flatten_all()
+            .and_then(|t| t.to_vec1::<f32>());
+        let b = plain
+            .act(&states, &mask)
+            .expect("act")
+            .flatten_all()
+            .and_then(|t| t.to_vec1::<f32>());
         for (x, y) in a.expect("a").iter().zip(b.expect("b").iter()) {
             assert!((x - y).abs() < 1e-4, "{encoder:?}: action {x} vs {y}");
         }
@@ -251,15 +292,26 @@ fn states_move_between_the_engines() {
     }
     let saved = fused.state().expect("state");
     let mut plain = Sac::new(&learner, &nets, 99).expect("plain");
-    plain.restore(&saved).expect("the reference reads the fused state");
-    assert_eq!(worst(&flat(&plain.state().expect("state")), &flat(&saved), 1e-12).0, 0.0);
+    plain
+        .restore(&saved)
+        .expect("the reference reads the fused state");
+    assert_eq!(
+        worst(&flat(&plain.state().expect("state")), &flat(&saved), 1e-12).0,
+        0.0
+    );
     let mut again = FusedSac::new(&learner, &nets, 123).expect("fused");
-    again.restore(&plain.state().expect("state")).expect("and back");
+    again
+        .restore(&plain.state().expect("state"))
+        .expect("and back");
     assert_eq!(again.updates(), 3);
     let data = Data::new(24, k, 50);
     plain.update(&data.batch()).expect("plain");
     again.update(&data.batch()).expect("fused");
-    let (e, name) = worst(&flat(&again.state().expect("s")), &flat(&plain.state().expect("s")), 1e-6);
+    let (e, name) = worst(
+        &flat(&again.state().expect("s")),
+        &flat(&plain.state().expect("s")),
+        1e-6,
+    );
     assert!(e < 1e-4, "{name} differs by {e} after the resumed update");
     // A batch of the wrong shape is refused by name.
     let mut bad = Data::new(24, k, 1);

@@ -48,7 +48,6 @@ macro_rules! multiversion {
     };
 }
 
-
 /// Matrix-product threads: 1 runs on the calling thread, more use rayon.
 #[derive(Debug, Clone, Copy)]
 pub struct Threads(pub usize);
@@ -843,14 +842,33 @@ impl Attention {
         ensure(&mut tape.alpha, rows * TOKENS);
         ensure(&mut tape.out, n * d);
         let entity = &p[self.entity..self.entity + TOKENS * d];
-        self.embed_in
-            .forward(p, states, rows, &mut tape.h1, true, Some((entity, TOKENS)), th);
+        self.embed_in.forward(
+            p,
+            states,
+            rows,
+            &mut tape.h1,
+            true,
+            Some((entity, TOKENS)),
+            th,
+        );
         self.embed_out
             .forward(p, &tape.h1, rows, &mut tape.e, true, None, th);
-        self.q.forward(p, &tape.e, rows, &mut tape.q, false, None, th);
-        self.k.forward(p, &tape.e, rows, &mut tape.k, false, None, th);
-        self.v.forward(p, &tape.e, rows, &mut tape.v, false, None, th);
-        attention_mix_forward(&tape.q, &tape.k, &tape.v, &tape.e, &mut tape.alpha, &mut tape.a, n, d);
+        self.q
+            .forward(p, &tape.e, rows, &mut tape.q, false, None, th);
+        self.k
+            .forward(p, &tape.e, rows, &mut tape.k, false, None, th);
+        self.v
+            .forward(p, &tape.e, rows, &mut tape.v, false, None, th);
+        attention_mix_forward(
+            &tape.q,
+            &tape.k,
+            &tape.v,
+            &tape.e,
+            &mut tape.alpha,
+            &mut tape.a,
+            n,
+            d,
+        );
         self.pool
             .forward(p, &tape.a, n, &mut tape.out, false, None, th);
     }
@@ -902,7 +920,11 @@ impl Attention {
         );
         // de = da (the residual) + dq Wq + dk Wk + dv Wv.
         tape.de[..rows * d].copy_from_slice(&tape.da[..rows * d]);
-        for (layer, dy) in [(&self.q, &tape.dq), (&self.k, &tape.dk), (&self.v, &tape.dv)] {
+        for (layer, dy) in [
+            (&self.q, &tape.dq),
+            (&self.k, &tape.dk),
+            (&self.v, &tape.dv),
+        ] {
             layer.backward(
                 p,
                 Some(&mut *g),

@@ -16,6 +16,10 @@
 //! [`Sac`] hold the names and shapes, and are written from the flat storage when the weights
 //! are broadcast or a checkpoint is taken.
 
+// Numeric kernels: index loops over several equal-length slices read more plainly than
+// zipped iterators, and layer passes take their tensors as arguments.
+#![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
+
 pub mod kernels;
 pub mod layout;
 pub mod nets;
@@ -195,7 +199,14 @@ impl CriticWork {
             .features(pt, st, 1, k + 1, b, &mut self.target_enc, th);
         q.encoder
             .window(pt, st, mask, 1, k, 0, &mut self.target_enc, th);
-        q.q(pt, self.target_enc.out(0), next_action, b, &mut self.target_q, th);
+        q.q(
+            pt,
+            self.target_enc.out(0),
+            next_action,
+            b,
+            &mut self.target_q,
+            th,
+        );
     }
 
     /// The online critic's weighted squared TD error, its gradients into `self.g` (its range
@@ -289,7 +300,11 @@ impl UpdateFlops {
 
 impl FusedSac {
     /// Fresh networks, the same as `Sac::new(learner, nets, seed)` makes.
-    pub fn new(learner: &LearnerConfig, cfg: &NetsConfig, seed: u64) -> Result<Self, AlgorithmError> {
+    pub fn new(
+        learner: &LearnerConfig,
+        cfg: &NetsConfig,
+        seed: u64,
+    ) -> Result<Self, AlgorithmError> {
         let plain = Sac::new(learner, cfg, seed)?;
         let actor_g = Group::new(plain.actor_vars(), learner.actor_lr)?;
         let critic_g = Group::new(plain.critic_vars(), learner.critic_lr)?;
@@ -479,7 +494,9 @@ impl FusedSac {
             self.priorities[r] = (q - ws.y[r]).abs();
             mean_q += q as f64;
         }
-        self.critic_g.adam.step(&mut self.critic_g.p, &self.critic_g.g);
+        self.critic_g
+            .adam
+            .step(&mut self.critic_g.p, &self.critic_g.g);
 
         // Actor: maximise min Q(s, a~pi) - alpha log pi, through the updated critics' heads on
         // the critics' encodings of s (detached).
@@ -603,13 +620,17 @@ impl Algorithm for FusedSac {
     fn state(&self) -> Result<AlgorithmState, AlgorithmError> {
         let mut groups = std::collections::BTreeMap::new();
         let mut actor = HashMap::new();
-        self.actor_g.layout.tensors(&self.actor_g.p, "", &mut actor)?;
+        self.actor_g
+            .layout
+            .tensors(&self.actor_g.p, "", &mut actor)?;
         let mut critics = HashMap::new();
         self.critic_g
             .layout
             .tensors(&self.critic_g.p, "", &mut critics)?;
         let mut targets = HashMap::new();
-        self.critic_g.layout.tensors(&self.target_p, "", &mut targets)?;
+        self.critic_g
+            .layout
+            .tensors(&self.target_p, "", &mut targets)?;
         let mut opt = HashMap::new();
         self.actor_g
             .adam

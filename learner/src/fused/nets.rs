@@ -241,8 +241,8 @@ pub struct PolicyTape {
 /// `log(1 - tanh(u)^2)` as `common::nets::log_one_minus_tanh_sq` computes it.
 fn log_one_minus_tanh_sq(u: f32) -> f32 {
     let m2u = u * -2.0;
-    let softplus = m2u.max(0.0) + ((m2u.abs() * -1.0).exp() + 1.0).ln();
-    ((u * -1.0) - softplus) * 2.0 + 2.0 * std::f32::consts::LN_2
+    let softplus = m2u.max(0.0) + ((-m2u.abs()).exp() + 1.0).ln();
+    ((-u) - softplus) * 2.0 + 2.0 * std::f32::consts::LN_2
 }
 
 impl Policy {
@@ -253,8 +253,8 @@ impl Policy {
             trunk: Mlp::new(layout, "trunk", true)?,
             mean: Dense::new(layout, "mean")?,
             log_std: Dense::new(layout, "log_std")?,
-            lo: cfg.log_std_min as f32,
-            hi: cfg.log_std_max as f32,
+            lo: cfg.log_std_min,
+            hi: cfg.log_std_max,
         })
     }
 
@@ -288,7 +288,8 @@ impl Policy {
         ensure(&mut tape.log_prob, b);
         let z = tape.trunk.output();
         self.mean.forward(p, z, b, &mut tape.mean, false, None, th);
-        self.log_std.forward(p, z, b, &mut tape.lsz, false, None, th);
+        self.log_std
+            .forward(p, z, b, &mut tape.lsz, false, None, th);
         let (scale, shift) = ((self.hi - self.lo) / 2.0, (self.hi + self.lo) / 2.0);
         let half_ln_2pi = (0.5 * (2.0 * std::f64::consts::PI).ln()) as f32;
         for r in 0..b {
@@ -339,10 +340,26 @@ impl Policy {
         let z = tape.trunk.output();
         let zw = self.mean.inp;
         ensure(&mut tape.dz, b * zw);
-        self.mean
-            .backward(p, Some(&mut *g), z, b, &tape.dmean, Some(&mut tape.dz), false, th);
-        self.log_std
-            .backward(p, Some(&mut *g), z, b, &tape.dlsz, Some(&mut tape.dz), true, th);
+        self.mean.backward(
+            p,
+            Some(&mut *g),
+            z,
+            b,
+            &tape.dmean,
+            Some(&mut tape.dz),
+            false,
+            th,
+        );
+        self.log_std.backward(
+            p,
+            Some(&mut *g),
+            z,
+            b,
+            &tape.dlsz,
+            Some(&mut tape.dz),
+            true,
+            th,
+        );
         ensure(&mut tape.denc, b * self.trunk.inp());
         let (trunk, dz, denc) = (&mut tape.trunk, &tape.dz, &mut tape.denc);
         self.trunk
