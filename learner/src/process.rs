@@ -172,6 +172,35 @@ impl Metrics {
     }
 }
 
+/// A sampled batch copied out of shared memory (168 kB at the paper's sizes), so that the
+/// response can be released and the next request sent before the update runs.
+#[derive(Default)]
+struct LocalBatch {
+    keys: Vec<u64>,
+    states: Vec<f32>,
+    mask: Vec<f32>,
+    actions: Vec<f32>,
+    rewards: Vec<f32>,
+    terminals: Vec<f32>,
+    weights: Vec<f32>,
+}
+
+impl LocalBatch {
+    fn fill(&mut self, b: &alsac_common::wire::SampledBatch) {
+        fn copy<T: Copy>(dst: &mut Vec<T>, src: &[T]) {
+            dst.clear();
+            dst.extend_from_slice(src);
+        }
+        copy(&mut self.keys, b.keys);
+        copy(&mut self.states, b.states);
+        copy(&mut self.mask, b.mask);
+        copy(&mut self.actions, b.actions);
+        copy(&mut self.rewards, b.rewards);
+        copy(&mut self.terminals, b.terminals);
+        copy(&mut self.weights, b.weights);
+    }
+}
+
 /// Trains until `shutdown` is triggered (or `max_updates`), then writes a final checkpoint.
 pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerReport, LearnerError> {
     let config = &settings.config;
@@ -255,15 +284,24 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
         )?)
     };
 
+    // The request for the next batch goes out before an update starts, so that the replay
+    // server draws it while the learner computes: the sample round trip leaves the critical
+    // path. (Priorities of a batch therefore reach the sampler one batch later.)
+    let mut pending: Option<alsac_common::transport::PendingSample> = None;
+    let mut local = LocalBatch::default();
     while !shutdown.is_triggered() && settings.max_updates.is_none_or(|m| algorithm.updates() < m) {
         let beta = config.replay.importance_beta(algorithm.updates());
-        let response = match client.sample(
-            b,
-            beta,
-            Duration::from_millis(100),
-            PolicyVersion(algorithm.updates()),
-            Duration::from_millis(500),
-        ) {
+        let policy = PolicyVersion(algorithm.updates());
+        let (max_wait, timeout) = (Duration::from_millis(100), Duration::from_millis(500));
+        let answer = match pending.take() {
+            Some(p) => match client.wait(&p, Instant::now(), timeout) {
+                Ok(Some(r)) => Ok(r),
+                Ok(None) => client.sample(b, beta, max_wait, policy, timeout),
+                Err(e) => Err(e),
+            },
+            None => client.sample(b, beta, max_wait, policy, timeout),
+        };
+        let response = match answer {
             Ok(r) => r,
             Err(TransportError::Timeout { .. }) => {
                 if waiting_since.is_none() {
@@ -294,15 +332,18 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
                 found: batch.layout.history_len as u32,
             });
         }
+        local.fill(&batch);
+        drop(response);
+        pending = Some(client.request(b, beta, max_wait, PolicyVersion(algorithm.updates()))?);
         let train = TrainBatch {
-            batch_size: batch.layout.batch_size as usize,
+            batch_size: local.keys.len(),
             history_len: k as usize,
-            states: batch.states,
-            mask: batch.mask,
-            actions: batch.actions,
-            rewards: batch.rewards,
-            terminals: batch.terminals,
-            weights: batch.weights,
+            states: &local.states,
+            mask: &local.mask,
+            actions: &local.actions,
+            rewards: &local.rewards,
+            terminals: &local.terminals,
+            weights: &local.weights,
         };
         let stats = algorithm.update(&train)?;
         sampled_here += train.batch_size as u64;
@@ -310,7 +351,7 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
         if let Some(p) = priorities.as_mut() {
             prio_buf.clear();
             prio_buf.extend(
-                batch
+                local
                     .keys
                     .iter()
                     .zip(algorithm.priorities())
@@ -320,10 +361,7 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
                         reserved: 0,
                     }),
             );
-            drop(response);
             p.publish(&prio_buf, PolicyVersion(algorithm.updates()))?;
-        } else {
-            drop(response);
         }
         let updates = algorithm.updates();
 

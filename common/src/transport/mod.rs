@@ -1079,22 +1079,43 @@ impl SampleClient {
                 std::thread::sleep(Duration::from_millis(1));
                 continue;
             }
-            let mut spins = 0u32;
-            loop {
-                if let Some(response) = pending.try_receive()? {
-                    return Ok(response);
-                }
-                spins = spins.wrapping_add(1);
-                if spins.is_multiple_of(1024) {
-                    if self.servers() == 0 {
-                        break; // the server went away; ask its successor
-                    }
-                    if start.elapsed() > timeout {
-                        return Err(timed_out(&self.service));
-                    }
-                }
-                std::hint::spin_loop();
+            if let Some(response) = self.wait(&pending, start, timeout)? {
+                return Ok(response);
             }
+            // The server went away; ask its successor.
+        }
+    }
+
+    /// Waits for the answer to `pending` until `timeout` after `start`. `None` when the
+    /// request reached no server or its server went away (send it again).
+    pub fn wait(
+        &self,
+        pending: &PendingSample,
+        start: Instant,
+        timeout: Duration,
+    ) -> Result<Option<SampleResponse>, TransportError> {
+        if pending.inner.number_of_server_connections() == 0 {
+            return Ok(None);
+        }
+        let mut spins = 0u32;
+        loop {
+            if let Some(response) = pending.try_receive()? {
+                return Ok(Some(response));
+            }
+            spins = spins.wrapping_add(1);
+            if spins.is_multiple_of(1024) {
+                if self.servers() == 0 {
+                    return Ok(None);
+                }
+                if start.elapsed() > timeout {
+                    return Err(TransportError::Timeout {
+                        service: self.service.clone(),
+                        what: "a sample response",
+                        waited: start.elapsed(),
+                    });
+                }
+            }
+            std::hint::spin_loop();
         }
     }
 }
