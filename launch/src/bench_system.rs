@@ -303,6 +303,9 @@ pub struct SystemBench {
     pub standalone_learner_updates_per_sec: f64,
     /// Seconds each phase was measured.
     pub seconds: f64,
+    /// Every (standalone updates/s, full updates/s, efficiency) pair, measured back to back;
+    /// `full` and the efficiency above are the pair of median efficiency.
+    pub pairs: Vec<(f64, f64, f64)>,
 }
 
 fn cpu_ticks(pid: u32) -> Option<u64> {
@@ -434,18 +437,32 @@ fn phase(
         }
         episodes.drain(usize::MAX, |_, _| {})?;
     }
-    let t0 = Instant::now();
+    // The window starts and ends on a fresh replay-stats message (the server sends one every
+    // 250 ms), so that its counters and the clock agree to about a millisecond.
+    let fresh = |sub: &mut alsac_common::transport::ReplayStatsSubscriber| {
+        let _ = sub.latest()?;
+        let start = Instant::now();
+        while start.elapsed() < Duration::from_secs(1) {
+            if let Some((_, s)) = sub.latest()? {
+                return Ok::<_, anyhow::Error>((Instant::now(), Some(s)));
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        Ok((Instant::now(), None))
+    };
+    let (t0, r0) = fresh(&mut replay_stats)?;
+    let r0 = r0.or(last_replay);
     let cpu0: Vec<Option<u64>> = kids.0.iter().map(|(_, c)| cpu_ticks(c.id())).collect();
-    let r0 = replay_stats.latest()?.map(|(_, s)| s).or(last_replay);
     let l0 = learner_stats.latest()?.map(|(_, s)| s).or(last_learner);
     let mut env_steps = 0u64;
     while t0.elapsed().as_secs_f64() < seconds {
         std::thread::sleep(Duration::from_millis(100));
         episodes.drain(usize::MAX, |_, s| env_steps += u64::from(s.length_steps))?;
     }
-    let r1 = replay_stats.latest()?.map(|(_, s)| s).or(r0);
+    let (t1, r1) = fresh(&mut replay_stats)?;
+    let r1 = r1.or(r0);
     let l1 = learner_stats.latest()?.map(|(_, s)| s).or(l0);
-    let dt = t0.elapsed().as_secs_f64();
+    let dt = (t1 - t0).as_secs_f64();
     let cpu1: Vec<Option<u64>> = kids.0.iter().map(|(_, c)| cpu_ticks(c.id())).collect();
     // SAFETY: sysconf is always safe to call.
     let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
@@ -465,11 +482,16 @@ fn phase(
         ),
         _ => (0.0, 0.0),
     };
-    // The learner's stats come once a second; a learner slower than that is measured by the
-    // batches it took instead.
-    let updates = match (l0, l1) {
-        (Some(a), Some(b)) if b.updates - a.updates >= 5 => (b.updates - a.updates) as f64 / dt,
-        _ => sampled / f64::from(config.learner.batch_size.max(1)),
+    // One batch per update: the replay's exact count of sampled transitions gives the
+    // learner's rate (its own stats come only every 100 updates or once a second, too coarse
+    // for a 10-second window).
+    let updates = if sampled > 0.0 {
+        sampled / f64::from(config.learner.batch_size.max(1))
+    } else {
+        match (l0, l1) {
+            (Some(a), Some(b)) => b.updates.saturating_sub(a.updates) as f64 / dt,
+            _ => 0.0,
+        }
     };
     drop(kids);
     Ok(Phase {
@@ -489,7 +511,7 @@ fn phase(
 }
 
 /// Collection alone, the standalone learner, then the full system.
-pub fn system(config: &RunConfig, seconds: f64) -> Result<SystemBench> {
+pub fn system(config: &RunConfig, seconds: f64, repeats: usize) -> Result<SystemBench> {
     let dir = std::env::temp_dir().join(format!("alsac-bench-system-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     let config_path = dir.join("config.toml");
@@ -502,50 +524,66 @@ pub fn system(config: &RunConfig, seconds: f64) -> Result<SystemBench> {
     std::fs::write(&config_path, config.to_toml_string()?)?;
     let collection = phase(&config_path, &config, &dir, false, seconds)?;
 
-    // The standalone learner as its own process with the same threads.
-    let exe = std::env::current_exe()?;
-    let json = dir.join("learner.json");
-    let cmd: Vec<std::ffi::OsString> = vec![
-        exe.into_os_string(),
-        "bench".into(),
-        "learner".into(),
-        "--single".into(),
-        "--config".into(),
-        config_path.clone().into_os_string(),
-        "--seconds".into(),
-        seconds.to_string().into(),
-        "--json".into(),
-        json.clone().into_os_string(),
-    ];
-    let mut child = spawn_child(
-        "bench learner",
-        "alsac",
-        &cmd,
-        config.learner.threads.max(1),
-        &dir.join("bench-learner.log"),
-        true,
-    )?;
-    let status = child.wait()?;
-    if !status.success() {
-        anyhow::bail!(
-            "the standalone learner failed ({status}); see {}",
-            dir.join("bench-learner.log").display()
-        );
+    // The standalone learner as its own process with the same threads, then the full system,
+    // back to back and `repeats` times: this VM's speed drifts by tens of percent within
+    // minutes, so each efficiency compares two neighbouring measurements, and the report is the
+    // median pair.
+    let standalone = || -> Result<LearnerBench> {
+        let exe = std::env::current_exe()?;
+        let json = dir.join("learner.json");
+        let cmd: Vec<std::ffi::OsString> = vec![
+            exe.into_os_string(),
+            "bench".into(),
+            "learner".into(),
+            "--single".into(),
+            "--config".into(),
+            config_path.clone().into_os_string(),
+            "--seconds".into(),
+            seconds.to_string().into(),
+            "--json".into(),
+            json.clone().into_os_string(),
+        ];
+        let mut child = spawn_child(
+            "bench learner",
+            "alsac",
+            &cmd,
+            config.learner.threads.max(1),
+            &dir.join("bench-learner.log"),
+            true,
+        )?;
+        let status = child.wait()?;
+        if !status.success() {
+            anyhow::bail!(
+                "the standalone learner failed ({status}); see {}",
+                dir.join("bench-learner.log").display()
+            );
+        }
+        serde_json::from_str(&std::fs::read_to_string(&json)?)
+            .context("the standalone learner's report")
+    };
+    let mut runs = Vec::new();
+    for _ in 0..repeats.max(1) {
+        let alone = standalone()?;
+        let mut full = phase(&config_path, &config, &dir, true, seconds)?;
+        full.efficiency = full.updates_per_sec / alone.updates_per_sec.max(1e-9);
+        runs.push((alone, full));
     }
-    let standalone: LearnerBench = serde_json::from_str(&std::fs::read_to_string(&json)?)
-        .context("the standalone learner's report")?;
-
-    let mut full = phase(&config_path, &config, &dir, true, seconds)?;
-    full.efficiency = full.updates_per_sec / standalone.updates_per_sec.max(1e-9);
+    let pairs: Vec<(f64, f64, f64)> = runs
+        .iter()
+        .map(|(a, f)| (a.updates_per_sec, f.updates_per_sec, f.efficiency))
+        .collect();
+    runs.sort_by(|a, b| a.1.efficiency.total_cmp(&b.1.efficiency));
+    let (alone, full) = runs.swap_remove(runs.len() / 2);
     let _ = std::fs::remove_dir_all(&dir);
     Ok(SystemBench {
         actors: config.run.actors,
         envs_per_actor: config.actor.envs_per_actor,
-        algorithm: standalone.algorithm.clone(),
+        algorithm: alone.algorithm.clone(),
         collection,
         full,
-        standalone_learner_updates_per_sec: standalone.updates_per_sec,
+        standalone_learner_updates_per_sec: alone.updates_per_sec,
         seconds,
+        pairs,
     })
 }
 
@@ -575,10 +613,17 @@ pub fn report_system(r: &SystemBench, json: Option<&PathBuf>) -> Result<()> {
             .collect();
         println!("{:<12} cpu: {}", "", cpu.join(", "));
     }
+    for (alone, full, eff) in &r.pairs {
+        println!(
+            "pair: standalone learner {alone:.2} updates/s, full system {full:.2}: {:.1}%",
+            100.0 * eff
+        );
+    }
     println!(
-        "standalone learner {:.2} updates/s; efficiency {:.1}%",
+        "standalone learner {:.2} updates/s; efficiency {:.1}% (median of {} pairs)",
         r.standalone_learner_updates_per_sec,
-        100.0 * r.full.efficiency
+        100.0 * r.full.efficiency,
+        r.pairs.len()
     );
     if let Some(path) = json {
         let v = serde_json::json!({

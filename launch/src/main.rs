@@ -253,6 +253,10 @@ enum BenchCommand {
         /// Seconds each phase is measured (after 5 s of warm-up).
         #[arg(long, default_value_t = 10.0)]
         seconds: f64,
+        /// Standalone-learner / full-system pairs, measured back to back (the median
+        /// efficiency is reported).
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
         /// Also write the results as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
@@ -413,6 +417,7 @@ fn main() -> Result<()> {
                     actors,
                     envs_per_actor,
                     seconds,
+                    repeats,
                     json,
                 },
         } => {
@@ -423,7 +428,7 @@ fn main() -> Result<()> {
                 envs_per_actor,
                 ..Default::default()
             })?;
-            let r = alsac_launch::bench_system::system(&config, seconds)?;
+            let r = alsac_launch::bench_system::system(&config, seconds, repeats)?;
             alsac_launch::bench_system::report_system(&r, json.as_ref())
         }
         Command::Bench {
