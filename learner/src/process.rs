@@ -384,6 +384,11 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
                 updates_per_sec,
                 sampled_total,
             )?;
+            // Actors that joined since the last publication get the newest weights now (the
+            // service keeps one sample of history), not only at the next publication, which
+            // is 100 updates away: a minute and more for AL-SAC.
+            weights.update_connections()?;
+            stats_out.update_connections()?;
             stats_out.publish(
                 LearnerStats {
                     updates,
