@@ -376,24 +376,6 @@ impl FusedSac {
         UpdateFlops { forward, backward }
     }
 
-    /// Parameters and gradients by name, for tests: `(actor, critics)` gradients of the last
-    /// update.
-    pub fn last_gradients(&self) -> (HashMap<String, Vec<f32>>, HashMap<String, Vec<f32>>) {
-        let named = |g: &Group| {
-            g.layout
-                .entries()
-                .map(|(n, _, r)| (n.to_string(), g.g[r].to_vec()))
-                .collect()
-        };
-        (named(&self.actor_g), named(&self.critic_g))
-    }
-
-    /// The reference SAC whose variables this one mirrors (synchronised first).
-    pub fn synced_plain(&mut self) -> Result<&mut Sac, AlgorithmError> {
-        self.sync_all()?;
-        Ok(&mut self.plain)
-    }
-
     fn sync_actor(&self) -> Result<(), AlgorithmError> {
         if self.actor_stale.get() {
             self.actor_g
@@ -401,17 +383,6 @@ impl FusedSac {
                 .push(&self.actor_g.p, self.plain.actor_vars())?;
             self.actor_stale.set(false);
         }
-        Ok(())
-    }
-
-    fn sync_all(&mut self) -> Result<(), AlgorithmError> {
-        self.actor_stale.set(true);
-        self.sync_actor()?;
-        self.critic_g
-            .layout
-            .push(&self.critic_g.p, self.plain.critic_vars())?;
-        Layout::of(self.plain.target_vars())?.push(&self.target_p, self.plain.target_vars())?;
-        self.plain.set_log_alpha(self.log_alpha)?;
         Ok(())
     }
 
