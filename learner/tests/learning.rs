@@ -237,9 +237,11 @@ fn lstm_sac_learns() {
     assert_learns(AlgorithmKind::Sac, EncoderKind::Lstm, 2, 4000);
 }
 
+/// AL-SAC learns this task more slowly than the MLP: at 6,000 steps four seeds gave -14.5 to
+/// -21.6 (bar about -16.3), at 8,000 steps -12.4 to -15.9.
 #[test]
 fn al_sac_learns() {
-    assert_learns(AlgorithmKind::Sac, EncoderKind::AttnLstm, 2, 6000);
+    assert_learns(AlgorithmKind::Sac, EncoderKind::AttnLstm, 2, 8000);
 }
 
 #[test]

@@ -169,27 +169,28 @@ multiversion! {
 }
 
 multiversion! {
-    /// `y = max(y, 0)`.
-    fn relu(y: &mut [f32]) {
-        for v in y {
-            *v = v.max(0.0);
-        }
-    }
-}
-
-multiversion! {
-    /// Row `r` of `y[rows, w]` = `bias` (+ row `r % period` of `extra`, when given).
-    fn broadcast_rows(y: &mut [f32], bias: &[f32], extra: Option<(&[f32], usize)>) {
+    /// `y += bias` (plus row `r % period` of `extra` on row `r`), then `max(y, 0)` when `relu`:
+    /// the tail of a linear layer, in one pass.
+    fn bias_act(y: &mut [f32], bias: &[f32], extra: Option<(&[f32], usize)>, relu: bool) {
         let w = bias.len();
         for (r, row) in y.chunks_exact_mut(w).enumerate() {
             match extra {
                 Some((e, period)) => {
                     let e = &e[(r % period) * w..(r % period + 1) * w];
                     for ((v, b), e) in row.iter_mut().zip(bias).zip(e) {
-                        *v = b + e;
+                        *v = *v + b + e;
                     }
                 }
-                None => row.copy_from_slice(bias),
+                None => {
+                    for (v, b) in row.iter_mut().zip(bias) {
+                        *v += b;
+                    }
+                }
+            }
+            if relu {
+                for v in row.iter_mut() {
+                    *v = v.max(0.0);
+                }
             }
         }
     }
@@ -249,7 +250,6 @@ impl Dense {
         th: Threads,
     ) {
         let bias = &p[self.b..self.b + self.out];
-        broadcast_rows(&mut y[..n * self.out], bias, extra);
         mm(
             n,
             self.out,
@@ -259,12 +259,10 @@ impl Dense {
             self.weight(p),
             true,
             y,
-            true,
+            false,
             th,
         );
-        if relu_out {
-            relu(&mut y[..n * self.out]);
-        }
+        bias_act(&mut y[..n * self.out], bias, extra, relu_out);
     }
 
     /// From `dy[n, out]` (already through any ReLU): adds `dW`, `db` to `g` when given, and
@@ -774,23 +772,35 @@ pub struct Attention {
 pub const TOKENS: usize = alsac_common::wire::ENTITIES;
 
 /// What an attention forward pass keeps.
+///
+/// The queries and keys are never formed. With `q = Wq e + bq` and `k = Wk e + bk`,
+/// `q_i . k_j = e_i^T Wq^T Wk e_j + bq^T Wk e_j + (terms that do not depend on j)`, and the
+/// softmax over j ignores the last ones. So one product `kk = e N` with `N = Wk^T Wq` (`[d, d]`,
+/// formed once per pass) and the per-token offset `c_j = e_j . (Wk^T bq)` give the same scores
+/// as the two projections, for one token-sized matrix product instead of two forward and two
+/// instead of four backward. The key bias gets no gradient, exactly as in the reference, whose
+/// softmax removes it.
 #[derive(Debug, Default)]
 pub struct AttentionTape {
     h1: Vec<f32>,
     e: Vec<f32>,
-    q: Vec<f32>,
-    k: Vec<f32>,
+    /// `N = Wk^T Wq`.
+    n: Vec<f32>,
+    /// `Wk^T bq`.
+    u: Vec<f32>,
+    kk: Vec<f32>,
     v: Vec<f32>,
     alpha: Vec<f32>,
     a: Vec<f32>,
     /// `[N, d]` pooled outputs.
     pub out: Vec<f32>,
     da: Vec<f32>,
-    dq: Vec<f32>,
-    dk: Vec<f32>,
+    dkk: Vec<f32>,
     dv: Vec<f32>,
     de: Vec<f32>,
     dh1: Vec<f32>,
+    dn: Vec<f32>,
+    du: Vec<f32>,
 }
 
 impl Attention {
@@ -798,7 +808,8 @@ impl Attention {
     pub fn new(layout: &Layout, prefix: &str) -> Result<Self, LayoutError> {
         let embed_in = Dense::new(layout, &format!("{prefix}.embed.0"))?;
         let (entity, _) = layout.find(&format!("{prefix}.entity"), 2)?;
-        Ok(Self {
+        let dim = embed_in.out;
+        let attention = Self {
             embed_in,
             entity,
             embed_out: Dense::new(layout, &format!("{prefix}.embed.1"))?,
@@ -806,17 +817,34 @@ impl Attention {
             k: Dense::new(layout, &format!("{prefix}.k"))?,
             v: Dense::new(layout, &format!("{prefix}.v"))?,
             pool: Dense::new(layout, &format!("{prefix}.pool"))?,
-            dim: embed_in.out,
-        })
+            dim,
+        };
+        for (layer, name) in [
+            (&attention.embed_out, "embed.1"),
+            (&attention.q, "q"),
+            (&attention.k, "k"),
+            (&attention.v, "v"),
+        ] {
+            if layer.inp != dim || layer.out != dim {
+                return Err(LayoutError::Shape {
+                    name: format!("{prefix}.{name}.weight"),
+                    want: format!("[{dim}, {dim}]"),
+                    got: format!("[{}, {}]", layer.out, layer.inp),
+                });
+            }
+        }
+        Ok(attention)
     }
 
-    /// FLOPs of a forward pass over `n` states.
+    /// FLOPs of a forward pass over `n` states (matrix products: the embedding, `kk`, the
+    /// values, the pool, `N`, and the scores and mixing of each state).
     pub fn flops(&self, n: usize) -> f64 {
         let (t, d) = ((n * TOKENS) as f64, self.dim as f64);
         let dense = |l: &Dense| 2.0 * (l.inp * l.out) as f64;
-        t * (dense(&self.embed_in) + 4.0 * dense(&self.embed_out))
+        t * (dense(&self.embed_in) + 3.0 * dense(&self.embed_out))
             + n as f64 * dense(&self.pool)
             + 2.0 * 2.0 * (n * TOKENS * TOKENS) as f64 * d
+            + 2.0 * d * d * d
     }
 
     /// `states[n, 30]` -> `tape.out[n, d]`.
@@ -832,13 +860,14 @@ impl Attention {
         for buf in [
             &mut tape.h1,
             &mut tape.e,
-            &mut tape.q,
-            &mut tape.k,
+            &mut tape.kk,
             &mut tape.v,
             &mut tape.a,
         ] {
             ensure(buf, rows * d);
         }
+        ensure(&mut tape.n, d * d);
+        ensure(&mut tape.u, d);
         ensure(&mut tape.alpha, rows * TOKENS);
         ensure(&mut tape.out, n * d);
         let entity = &p[self.entity..self.entity + TOKENS * d];
@@ -853,17 +882,31 @@ impl Attention {
         );
         self.embed_out
             .forward(p, &tape.h1, rows, &mut tape.e, true, None, th);
-        self.q
-            .forward(p, &tape.e, rows, &mut tape.q, false, None, th);
-        self.k
-            .forward(p, &tape.e, rows, &mut tape.k, false, None, th);
+        let (wq, wk) = (self.q.weight(p), self.k.weight(p));
+        mm(d, d, d, wk, true, wq, false, &mut tape.n, false, th);
+        tape.u.fill(0.0);
+        for (o, &b) in p[self.q.b..self.q.b + d].iter().enumerate() {
+            axpy(&mut tape.u, b, &wk[o * d..(o + 1) * d]);
+        }
+        mm(
+            rows,
+            d,
+            d,
+            &tape.e,
+            false,
+            &tape.n,
+            false,
+            &mut tape.kk,
+            false,
+            th,
+        );
         self.v
             .forward(p, &tape.e, rows, &mut tape.v, false, None, th);
         attention_mix_forward(
-            &tape.q,
-            &tape.k,
-            &tape.v,
             &tape.e,
+            &tape.kk,
+            &tape.u,
+            &tape.v,
             &mut tape.alpha,
             &mut tape.a,
             n,
@@ -888,14 +931,15 @@ impl Attention {
         let (d, rows) = (self.dim, n * TOKENS);
         for buf in [
             &mut tape.da,
-            &mut tape.dq,
-            &mut tape.dk,
+            &mut tape.dkk,
             &mut tape.dv,
             &mut tape.de,
             &mut tape.dh1,
         ] {
             ensure(buf, rows * d);
         }
+        ensure(&mut tape.dn, d * d);
+        ensure(&mut tape.du, d);
         self.pool.backward(
             p,
             Some(g),
@@ -906,35 +950,88 @@ impl Attention {
             false,
             th,
         );
+        // de = da (the residual) + the scores' share; then + dv Wv + dkk N^T.
+        tape.du.fill(0.0);
         attention_mix_backward(
             &tape.alpha,
             &tape.da,
-            &tape.q,
-            &tape.k,
+            &tape.e,
+            &tape.kk,
+            &tape.u,
             &tape.v,
-            &mut tape.dq,
-            &mut tape.dk,
+            &mut tape.de,
+            &mut tape.dkk,
             &mut tape.dv,
+            &mut tape.du,
             n,
             d,
         );
-        // de = da (the residual) + dq Wq + dk Wk + dv Wv.
-        tape.de[..rows * d].copy_from_slice(&tape.da[..rows * d]);
-        for (layer, dy) in [
-            (&self.q, &tape.dq),
-            (&self.k, &tape.dk),
-            (&self.v, &tape.dv),
-        ] {
-            layer.backward(
-                p,
-                Some(&mut *g),
-                &tape.e,
-                rows,
-                dy,
-                Some(&mut tape.de[..rows * d]),
-                true,
-                th,
-            );
+        self.v.backward(
+            p,
+            Some(&mut *g),
+            &tape.e,
+            rows,
+            &tape.dv,
+            Some(&mut tape.de[..rows * d]),
+            true,
+            th,
+        );
+        mm(
+            rows,
+            d,
+            d,
+            &tape.dkk,
+            false,
+            &tape.n,
+            true,
+            &mut tape.de,
+            true,
+            th,
+        );
+        // dN = e^T dkk; with N = Wk^T Wq: dWq += Wk dN, dWk += Wq dN^T; with u = Wk^T bq:
+        // dbq += Wk du, dWk += bq du^T.
+        mm(
+            d,
+            d,
+            rows,
+            &tape.e,
+            true,
+            &tape.dkk,
+            false,
+            &mut tape.dn,
+            false,
+            th,
+        );
+        let (wq, wk) = (self.q.weight(p), self.k.weight(p));
+        let (gq, gk) = (self.q.w, self.k.w);
+        mm(
+            d,
+            d,
+            d,
+            wk,
+            false,
+            &tape.dn,
+            false,
+            &mut g[gq..gq + d * d],
+            true,
+            th,
+        );
+        mm(
+            d,
+            d,
+            d,
+            wq,
+            false,
+            &tape.dn,
+            true,
+            &mut g[gk..gk + d * d],
+            true,
+            th,
+        );
+        for o in 0..d {
+            let bq = p[self.q.b + o];
+            g[self.q.b + o] += dot(&wk[o * d..(o + 1) * d], &tape.du);
+            axpy(&mut g[gk + o * d..gk + (o + 1) * d], bq, &tape.du);
         }
         relu_back(&mut tape.de[..rows * d], &tape.e[..rows * d]);
         self.embed_out.backward(
@@ -968,12 +1065,13 @@ fn axpy(y: &mut [f32], a: f32, x: &[f32]) {
 }
 
 multiversion! {
-    /// Per state: `alpha = softmax(q k^T / sqrt d)` over its tokens and `a = alpha v + e`.
+    /// Per state: `alpha = softmax((e kk^T + c) / sqrt d)` over its tokens, with
+    /// `c_j = e_j . u`, and `a = alpha v + e`.
     fn attention_mix_forward(
-        q: &[f32],
-        k: &[f32],
-        v: &[f32],
         e: &[f32],
+        kk: &[f32],
+        u: &[f32],
+        v: &[f32],
         alpha: &mut [f32],
         a: &mut [f32],
         n: usize,
@@ -983,25 +1081,25 @@ multiversion! {
         let scale = 1.0 / (d as f32).sqrt();
         for s in 0..n {
             let base = s * TOKENS * d;
+            let tok = |i: usize| base + i * d..base + (i + 1) * d;
             let alpha = &mut all_alpha[s * TOKENS * TOKENS..(s + 1) * TOKENS * TOKENS];
+            let mut c = [0.0f32; TOKENS];
+            for (j, c) in c.iter_mut().enumerate() {
+                *c = dot(&e[tok(j)], u);
+            }
             for i in 0..TOKENS {
-                let qi = &q[base + i * d..base + (i + 1) * d];
+                let ei = &e[tok(i)];
                 let row = &mut alpha[i * TOKENS..(i + 1) * TOKENS];
                 for (j, slot) in row.iter_mut().enumerate() {
-                    let kj = &k[base + j * d..base + (j + 1) * d];
-                    *slot = dot(qi, kj) * scale;
+                    *slot = (dot(ei, &kk[tok(j)]) + c[j]) * scale;
                 }
                 softmax(row);
             }
             for i in 0..TOKENS {
-                let ai = &mut a[base + i * d..base + (i + 1) * d];
-                ai.copy_from_slice(&e[base + i * d..base + (i + 1) * d]);
+                let ai = &mut a[tok(i)];
+                ai.copy_from_slice(&e[tok(i)]);
                 for j in 0..TOKENS {
-                    let w = alpha[i * TOKENS + j];
-                    let vj = &v[base + j * d..base + (j + 1) * d];
-                    for (x, v) in ai.iter_mut().zip(vj) {
-                        *x += w * v;
-                    }
+                    axpy(ai, alpha[i * TOKENS + j], &v[tok(j)]);
                 }
             }
         }
@@ -1009,32 +1107,35 @@ multiversion! {
 }
 
 multiversion! {
-    /// Per state: the gradients of `q`, `k`, `v` from the gradient `da` of `alpha v + e` (the
-    /// residual's share of `de` is added by the caller).
+    /// Per state, from the gradient `da` of `alpha v + e`: `de = da + (the scores' share)`,
+    /// `dkk`, `dv`, and `du += ` the offsets' share.
     fn attention_mix_backward(
         alpha: &[f32],
         da: &[f32],
-        q: &[f32],
-        k: &[f32],
+        e: &[f32],
+        kk: &[f32],
+        u: &[f32],
         v: &[f32],
-        dq: &mut [f32],
-        dk: &mut [f32],
+        de: &mut [f32],
+        dkk: &mut [f32],
         dv: &mut [f32],
+        du: &mut [f32],
         n: usize,
         d: usize,
     ) {
         let all_alpha = alpha;
-        let (all_dq, all_dk, all_dv) = (dq, dk, dv);
+        let (all_de, all_dkk, all_dv) = (de, dkk, dv);
         let scale = 1.0 / (d as f32).sqrt();
         for s in 0..n {
             let base = s * TOKENS * d;
+            let tok = |i: usize| base + i * d..base + (i + 1) * d;
             let alpha = &all_alpha[s * TOKENS * TOKENS..(s + 1) * TOKENS * TOKENS];
             let mut dscore = [[0.0f32; TOKENS]; TOKENS];
             for (i, ds) in dscore.iter_mut().enumerate() {
-                let dai = &da[base + i * d..base + (i + 1) * d];
+                let dai = &da[tok(i)];
                 let mut dalpha = [0.0f32; TOKENS];
-                for (j, da) in dalpha.iter_mut().enumerate() {
-                    *da = dot(dai, &v[base + j * d..base + (j + 1) * d]);
+                for (j, g) in dalpha.iter_mut().enumerate() {
+                    *g = dot(dai, &v[tok(j)]);
                 }
                 let row = &alpha[i * TOKENS..(i + 1) * TOKENS];
                 let inner: f32 = row.iter().zip(&dalpha).map(|(a, g)| a * g).sum();
@@ -1042,25 +1143,25 @@ multiversion! {
                     ds[j] = row[j] * (dalpha[j] - inner) * scale;
                 }
             }
-            for j in 0..TOKENS {
-                let (dv, dk, dq) = (
-                    &mut all_dv[base + j * d..base + (j + 1) * d],
-                    &mut all_dk[base + j * d..base + (j + 1) * d],
-                    &mut all_dq[base + j * d..base + (j + 1) * d],
+            for t in 0..TOKENS {
+                let (de, dkk, dv) = (
+                    &mut all_de[tok(t)],
+                    &mut all_dkk[tok(t)],
+                    &mut all_dv[tok(t)],
                 );
+                de.copy_from_slice(&da[tok(t)]);
+                dkk.fill(0.0);
                 dv.fill(0.0);
-                dk.fill(0.0);
-                dq.fill(0.0);
+                let mut dc = 0.0f32;
                 for i in 0..TOKENS {
-                    let w = alpha[i * TOKENS + j];
-                    let dai = &da[base + i * d..base + (i + 1) * d];
-                    let qi = &q[base + i * d..base + (i + 1) * d];
-                    let ki = &k[base + i * d..base + (i + 1) * d];
-                    let (sij, sji) = (dscore[i][j], dscore[j][i]);
-                    axpy(dv, w, dai);
-                    axpy(dk, sij, qi);
-                    axpy(dq, sji, ki);
+                    let sit = dscore[i][t];
+                    dc += sit;
+                    axpy(dv, alpha[i * TOKENS + t], &da[tok(i)]);
+                    axpy(dkk, sit, &e[tok(i)]);
+                    axpy(de, dscore[t][i], &kk[tok(i)]);
                 }
+                axpy(de, dc, u);
+                axpy(du, dc, &e[tok(t)]);
             }
         }
     }

@@ -24,6 +24,16 @@ pub enum LayoutError {
         /// The rank expected.
         rank: usize,
     },
+    /// A variable of another shape than the kernel needs.
+    #[error("parameter {name:?} has shape {got}, expected {want}")]
+    Shape {
+        /// Its name.
+        name: String,
+        /// The shape expected.
+        want: String,
+        /// Its shape.
+        got: String,
+    },
     /// candle failed while copying.
     #[error(transparent)]
     Candle(#[from] CandleError),
