@@ -194,6 +194,24 @@ pub fn learner_suite(config: &RunConfig, seconds: f64, threads: &[usize]) -> Res
         gflops: BTreeMap::new(),
         runs: Vec::new(),
     };
+    if config.learner.engine == LearnerEngine::Fused {
+        // The fused engine's threads come from rayon's global pool: build it for the sweep's
+        // largest thread count before anything else does. Then candle runs on one thread, as
+        // in an actor (the launcher gives actors RAYON_NUM_THREADS=1): the inference measured
+        // here, and the fused engine's candle side. Without this, inference at batch 1 ran
+        // 4 to 6 times slower on candle's two threads than in an actor.
+        let pool = threads.iter().copied().max().unwrap_or(1).max(1);
+        if let Err(e) = rayon::ThreadPoolBuilder::new()
+            .num_threads(pool)
+            .build_global()
+        {
+            eprintln!(
+                "bench learner: rayon's pool was already built ({e}); thread counts may be off"
+            );
+        }
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
     for (name, encoder) in ENCODERS {
         let mut c = config.clone();
         c.learner.algorithm = AlgorithmKind::Sac;
