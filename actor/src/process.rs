@@ -54,6 +54,9 @@ pub struct ActorReport {
     pub policy_version: Option<u64>,
     /// Weights messages refused (wrong network, NaN).
     pub refused_weights: u64,
+    /// Transitions dropped at the stop because the replay server's rate limiter was holding
+    /// inserts back and the queue stayed full (never stored, never learned from).
+    pub held_back: u64,
 }
 
 /// Why an actor stopped with an error.
@@ -156,7 +159,8 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
         Duration::from_secs(config.transport.send_timeout_secs),
         &format!("actor-{}", actor.0),
     )?;
-    let mut transitions = transport.transitions_publisher(SenderId::actor(actor))?;
+    let mut transitions =
+        transport.transitions_publisher_until(SenderId::actor(actor), &shutdown)?;
     let mut episodes = transport.episodes_publisher(SenderId::actor(actor))?;
     let mut weights = transport.weights_subscriber()?;
 
@@ -191,6 +195,7 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
         episodes: 0,
         policy_version: None,
         refused_weights: 0,
+        held_back: 0,
     };
     let mut last_log = Instant::now();
     let mut vec_steps = 0u64;
@@ -276,8 +281,16 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
             }
         }
         if batch.len() >= batch_len {
-            transitions.publish(&batch)?;
-            report.published += batch.len() as u64;
+            match transitions.publish(&batch) {
+                Ok(_) => report.published += batch.len() as u64,
+                // Stopping while the rate limiter holds the queue full: nothing more goes in.
+                Err(TransportError::GaveUp { .. }) => {
+                    report.held_back += batch.len() as u64;
+                    batch.clear();
+                    break;
+                }
+                Err(e) => return Err(e.into()),
+            }
             batch.clear();
         }
         if last_log.elapsed() > Duration::from_secs(30) {
@@ -289,8 +302,11 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
         }
     }
     if !batch.is_empty() {
-        transitions.publish(&batch)?;
-        report.published += batch.len() as u64;
+        match transitions.publish(&batch) {
+            Ok(_) => report.published += batch.len() as u64,
+            Err(TransportError::GaveUp { .. }) => report.held_back += batch.len() as u64,
+            Err(e) => return Err(e.into()),
+        }
     }
     // Let the replay server take what was just sent before the publisher goes away.
     transitions.close(Duration::from_millis(500))?;

@@ -302,7 +302,11 @@ pub struct ReplayConfig {
     /// Learner updates over which beta reaches 1. Default 100_000.
     pub importance_beta_anneal_updates: u64,
     /// Sampled transitions per inserted transition the rate limiter holds to; 0 turns it off.
-    /// Default 0 (off: SAC's usual asynchronous form).
+    /// Default 256: with batches of 256, one update per stored transition, SAC's ratio
+    /// (Algorithm 1: one gradient step per environment step). Actors that get ahead wait,
+    /// blocked on a full transitions queue, and use no CPU. Off, the actors collect as fast as
+    /// they can and each transition is sampled only as often as the learner keeps up (under
+    /// once with AL-SAC on 2 cores), which does not learn the task (RESULTS.md).
     pub samples_per_insert: f64,
     /// How far (in sampled transitions) the ratio may drift before one side waits. Default
     /// 25_600 (100 batches of 256).
@@ -322,7 +326,7 @@ impl Default for ReplayConfig {
             priority_exponent: 0.6,
             importance_beta_start: 0.4,
             importance_beta_anneal_updates: 100_000,
-            samples_per_insert: 0.0,
+            samples_per_insert: 256.0,
             samples_per_insert_error_buffer: 25_600.0,
             snapshot_interval_secs: 300,
             append_log: false,
@@ -476,7 +480,11 @@ pub struct TransportConfig {
     /// Publisher slots beyond the actors, for restarted actors whose dead predecessor is not
     /// yet cleaned up. Default 4.
     pub spare_publishers: u32,
-    /// Batches a transitions subscriber buffers before publishers wait. Default 256.
+    /// Batches a transitions subscriber buffers per actor before the actor waits. Default 8
+    /// (512 transitions at the default batch): with the rate limiter on, this queue is how far
+    /// an actor runs ahead of what the replay server admits, so a long one fills the replay
+    /// with stale transitions; 8 costs the free-running collection nothing measurable
+    /// (BENCHMARKS.md).
     pub transitions_buffer: u32,
     /// Episode summaries a subscriber buffers. Default 1024.
     pub episodes_buffer: u32,
@@ -495,7 +503,7 @@ impl Default for TransportConfig {
     fn default() -> Self {
         Self {
             spare_publishers: 4,
-            transitions_buffer: 256,
+            transitions_buffer: 8,
             episodes_buffer: 1024,
             weights_initial_bytes: 4 << 20,
             max_batch: 4096,

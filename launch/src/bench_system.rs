@@ -321,6 +321,9 @@ pub struct SystemBench {
     pub standalone_learner_updates_per_sec: f64,
     /// Seconds each phase was measured.
     pub seconds: f64,
+    /// The replay's samples per insert in the full system (0: rate limiter off); collection
+    /// alone always runs with the limiter off.
+    pub samples_per_insert: f64,
     /// Every (standalone updates/s, full updates/s, efficiency) pair, measured back to back;
     /// `full` and the efficiency above are the pair of median efficiency.
     pub pairs: Vec<(f64, f64, f64)>,
@@ -540,7 +543,13 @@ pub fn system(config: &RunConfig, seconds: f64, repeats: usize) -> Result<System
     config.learner.checkpoint_every_secs = 1_000_000;
     config.learner.checkpoint_every_updates = u64::MAX / 2;
     std::fs::write(&config_path, config.to_toml_string()?)?;
-    let collection = phase(&config_path, &config, &dir, false, seconds)?;
+    // Collection alone has no learner to sample, so a rate limiter would hold every insert
+    // after the first ones: it measures what the actors and the replay can move, limiter off.
+    let mut unlimited = config.clone();
+    unlimited.replay.samples_per_insert = 0.0;
+    let unlimited_path = dir.join("collection.toml");
+    std::fs::write(&unlimited_path, unlimited.to_toml_string()?)?;
+    let collection = phase(&unlimited_path, &unlimited, &dir, false, seconds)?;
 
     // The standalone learner as its own process with the same threads, then the full system,
     // back to back and `repeats` times: this VM's speed drifts by tens of percent within
@@ -601,6 +610,7 @@ pub fn system(config: &RunConfig, seconds: f64, repeats: usize) -> Result<System
         full,
         standalone_learner_updates_per_sec: alone.updates_per_sec,
         seconds,
+        samples_per_insert: config.replay.samples_per_insert,
         pairs,
     })
 }
@@ -608,8 +618,9 @@ pub fn system(config: &RunConfig, seconds: f64, repeats: usize) -> Result<System
 /// Prints the table and writes the JSON the issue specifies.
 pub fn report_system(r: &SystemBench, json: Option<&PathBuf>) -> Result<()> {
     println!(
-        "{} actors x {} envs, {} ({} s per phase)",
-        r.actors, r.envs_per_actor, r.algorithm, r.seconds
+        "{} actors x {} envs, {} ({} s per phase); full system at samples_per_insert = {} \
+         (0: rate limiter off), collection with the limiter off",
+        r.actors, r.envs_per_actor, r.algorithm, r.seconds, r.samples_per_insert
     );
     println!(
         "{:<12} {:>14} {:>14} {:>12} {:>14}",

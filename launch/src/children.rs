@@ -118,6 +118,7 @@ pub fn actor(
             "episodes": r.episodes,
             "policy_version": r.policy_version,
             "refused_weights": r.refused_weights,
+            "held_back": r.held_back,
         })
     );
     Ok(())

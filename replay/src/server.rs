@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use alsac_common::config::RunConfig;
 use alsac_common::transport::topology::Topology;
-use alsac_common::transport::{ActiveSample, Transport};
+use alsac_common::transport::{ActiveSample, TransitionsSubscriber, Transport};
 use alsac_common::wire::{
     BatchLayout, PolicyVersion, ReplayStats, SampleStatus, ACTION_DIM, OBS_DIM,
 };
@@ -174,21 +174,7 @@ pub fn run(settings: ReplaySettings, shutdown: Shutdown) -> Result<ReplayReport,
         // queues and the actors block (backpressure, nothing dropped).
         let mut batches = 0;
         while batches < 64 && replay.limiter.can_insert() {
-            let mut log_error = None;
-            let got = transitions.drain(1, |_, batch| {
-                for t in batch {
-                    if replay.insert(t).is_some() {
-                        if let Some(log) = log.as_mut() {
-                            if let Err(e) = log.append(t) {
-                                log_error.get_or_insert(e);
-                            }
-                        }
-                    }
-                }
-            })?;
-            if let Some(e) = log_error {
-                return Err(e);
-            }
+            let got = take_batch(&mut transitions, &mut replay, &mut log)?;
             if got == 0 {
                 break;
             }
@@ -238,6 +224,12 @@ pub fn run(settings: ReplaySettings, shutdown: Shutdown) -> Result<ReplayReport,
         }
     }
 
+    // Stopping (the launcher stops the actors first): store what they left queued, which the
+    // rate limiter was holding back, so that nothing delivered is lost with the process.
+    while take_batch(&mut transitions, &mut replay, &mut log)? > 0 {}
+    if let Some(log) = log.as_mut() {
+        log.flush()?;
+    }
     let final_snapshot = Some(snapshot::write(&settings.snapshot_dir, &replay)?);
     rotate(&mut log, &settings.snapshot_dir, &replay)?;
     Ok(ReplayReport {
@@ -249,6 +241,31 @@ pub fn run(settings: ReplaySettings, shutdown: Shutdown) -> Result<ReplayReport,
         restored_from,
         final_snapshot,
     })
+}
+
+/// Takes one queued batch of transitions into the table (and the append log); returns the
+/// batches taken, 0 when the queue is empty.
+fn take_batch(
+    transitions: &mut TransitionsSubscriber,
+    replay: &mut ReplayTable,
+    log: &mut Option<log::TransitionLog>,
+) -> Result<usize, ReplayError> {
+    let mut log_error = None;
+    let got = transitions.drain(1, |_, batch| {
+        for t in batch {
+            if replay.insert(t).is_some() {
+                if let Some(log) = log.as_mut() {
+                    if let Err(e) = log.append(t) {
+                        log_error.get_or_insert(e);
+                    }
+                }
+            }
+        }
+    })?;
+    match log_error {
+        Some(e) => Err(e),
+        None => Ok(got),
+    }
 }
 
 /// After a snapshot: a new log from the snapshot's key; logs older than every kept snapshot go.

@@ -26,6 +26,8 @@ fn small_config() -> RunConfig {
     c.replay.capacity = 5_000;
     c.replay.min_size = 500;
     c.replay.snapshot_interval_secs = 0;
+    // Inserts without a learner: the limiter (its own tests) would hold them at min_size.
+    c.replay.samples_per_insert = 0.0;
     c.nets.history_len = 3;
     c.transport.send_timeout_secs = 10;
     c

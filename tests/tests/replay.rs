@@ -49,6 +49,7 @@ fn a_sigkilled_server_loses_nothing_with_the_append_log() {
     config.replay.capacity = 50_000;
     config.replay.min_size = 100;
     config.replay.snapshot_interval_secs = 0;
+    config.replay.samples_per_insert = 0.0; // inserts first, samples after: no limiter
     config.replay.append_log = true;
     let config_path = dir.join("config.toml");
     std::fs::write(&config_path, config.to_toml_string().expect("toml")).expect("write config");
@@ -126,6 +127,7 @@ fn two_actor_processes_insert_a_client_samples_and_the_counts_add_up() {
     config.replay.capacity = 50_000;
     config.replay.min_size = 1_000;
     config.replay.snapshot_interval_secs = 0;
+    config.replay.samples_per_insert = 0.0; // inserts first, samples after: no limiter
     let config_path = dir.join("config.toml");
     std::fs::write(&config_path, config.to_toml_string().expect("toml")).expect("write config");
 

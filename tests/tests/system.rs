@@ -209,6 +209,72 @@ fn a_short_run_writes_checkpoints_metrics_and_plots_and_its_counters_add_up() ->
 }
 
 #[test]
+fn a_rate_limited_run_stops_cleanly_with_its_actors_blocked() -> Result<()> {
+    // The smoke config with the limiter holding the actors back hard: 100 updates of 32 per
+    // stored transition and a queue of 4 batches per actor, so after the first few hundred
+    // inserts the actors wait on a full queue almost all the time.
+    let root = scratch("limited");
+    let run = root.join("run");
+    let smoke = read(&smoke());
+    let limited = smoke
+        .replace("samples_per_insert = 0.0", "samples_per_insert = 3200.0")
+        .replace("transitions_buffer = 64", "transitions_buffer = 4");
+    assert_eq!(
+        limited.matches("3200.0").count() + limited.matches("transitions_buffer = 4").count(),
+        2,
+        "smoke.toml names samples_per_insert and transitions_buffer"
+    );
+    let config = root.join("limited.toml");
+    std::fs::write(&config, limited)?;
+    let mut cmd = Command::new(alsac()?);
+    cmd.args(["train", "--config"])
+        .arg(&config)
+        .arg("--run-dir")
+        .arg(&run)
+        .args(["--episodes", "100000"]);
+    let mut p = Proc::spawn(cmd)?;
+    // The learner is well past its first updates, the actors blocked behind the limiter.
+    wait_for(
+        "a checkpoint past 100 updates",
+        Duration::from_secs(120),
+        || checkpoints(&run).first().copied().filter(|u| *u >= 100),
+    )?;
+    std::thread::sleep(Duration::from_secs(1));
+    sigint(p.pid() as i32);
+    let out = outcome(&mut p, Duration::from_secs(120))?;
+    assert_eq!(out["interrupted"], true, "{out}");
+    // Every actor stopped by itself (a SIGKILLed one prints no report): the blocked send gave
+    // up on the stop signal, and at least one actor was blocked when it came.
+    let actors = out["actors"].as_array().context("actors")?;
+    assert_eq!(actors.len(), 2, "{out}");
+    for r in out["restarts"].as_array().context("restarts")? {
+        assert_eq!(r[1].as_u64(), Some(0), "a child died in a clean run: {out}");
+    }
+    let mut held_back = 0;
+    let mut published = 0;
+    for a in actors {
+        held_back += a["held_back"]
+            .as_u64()
+            .with_context(|| format!("an actor without its report: {out}"))?;
+        published += a["published"].as_u64().context("published")?;
+    }
+    assert!(held_back > 0, "no actor was waiting on the limiter: {out}");
+    // The limiter held: inserts are far below what the actors stepped, and every
+    // transition that was delivered was stored.
+    assert_eq!(u(&out, &["replay", "inserted"]), published, "{out}");
+    let steps: u64 = actors.iter().map(|a| u(a, &["env_steps"])).sum();
+    assert!(published < steps, "{out}");
+    let updates = u(&out, &["learner", "updates"]);
+    assert!(
+        (u(&out, &["replay", "sampled"]) as f64) <= 3200.0 * published as f64 + 25_600.0,
+        "the limiter let the learner run ahead: {out}"
+    );
+    assert!(updates >= 100, "{out}");
+    let _ = std::fs::remove_dir_all(&root);
+    Ok(())
+}
+
+#[test]
 fn killed_children_are_restarted_and_continue_from_their_state() -> Result<()> {
     let root = scratch("kill");
     let run = root.join("run");

@@ -50,12 +50,13 @@ fn main() -> Result<()> {
         shutdown,
     )?;
     println!(
-        "{{\"env_steps\":{},\"published\":{},\"episodes\":{},\"policy_version\":{},\"refused_weights\":{}}}",
+        "{{\"env_steps\":{},\"published\":{},\"episodes\":{},\"policy_version\":{},\"refused_weights\":{},\"held_back\":{}}}",
         report.env_steps,
         report.published,
         report.episodes,
         report.policy_version.map_or("null".to_string(), |v| v.to_string()),
-        report.refused_weights
+        report.refused_weights,
+        report.held_back
     );
     Ok(())
 }

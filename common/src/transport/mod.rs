@@ -27,6 +27,7 @@ use iceoryx2::port::client::Client;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::server::Server;
 use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use iceoryx2::prelude::{
     ipc, Alignment, AllocationStrategy, BackpressureStrategy, NodeName, PortFactory,
     SemanticString, ServiceName,
@@ -42,7 +43,7 @@ use crate::wire::{
     PolicyWeightsHeader, PriorityUpdate, ReplayStats, SampleRequest, SampleStatus, SampledBatch,
     SampledBatchHeader, SampledBatchMut, SenderId, Transition, WireError, WireHeader,
 };
-use crate::RunId;
+use crate::{RunId, Shutdown};
 use topology::{Overflow, Pattern, ServiceSpec, Topology};
 
 /// Why a transport operation failed; every variant names the service or the run.
@@ -85,6 +86,13 @@ pub enum TransportError {
         what: &'static str,
         /// How long was waited.
         waited: Duration,
+    },
+    /// A send blocked by a full queue gave up because the process is stopping; the message
+    /// was not delivered.
+    #[error("service {service}: the send gave up waiting for room (the process is stopping)")]
+    GaveUp {
+        /// Full service name.
+        service: String,
     },
     /// A received message failed validation.
     #[error("service {service}: {source}")]
@@ -212,7 +220,9 @@ impl Transport {
             .max_subscribers(spec.max_subscribers)
             .max_nodes(spec.max_nodes)
             .subscriber_max_buffer_size(spec.subscriber_buffer)
-            .subscriber_max_borrowed_samples(spec.subscriber_buffer.clamp(1, 4))
+            // At least 2: `latest_weights` holds the newest sample while it receives the
+            // next, which can arrive meanwhile even with a buffer of 1.
+            .subscriber_max_borrowed_samples(spec.subscriber_buffer.clamp(2, 4))
             .history_size(spec.history)
             .enable_safe_overflow(spec.overflow == Overflow::ReplaceOldest);
         Ok((full, builder))
@@ -258,6 +268,7 @@ impl Transport {
         spec: &ServiceSpec,
         kind: MessageKind,
         sender: SenderId,
+        give_up: Option<Shutdown>,
     ) -> Result<Outlet<[T], H>, TransportError>
     where
         T: Debug + ZeroCopySend + Copy + 'static,
@@ -265,15 +276,30 @@ impl Transport {
     {
         let factory = self.slice_service::<T, H>(spec)?;
         let service = self.service_name(spec);
-        let port = factory
+        let mut builder = factory
             .publisher_builder()
-            .backpressure_strategy(Self::strategy(spec))
+            .backpressure_strategy(Self::strategy(spec));
+        if let Some(stop) = give_up.as_ref() {
+            // A send that waits on a full subscriber queue keeps retrying until the stop
+            // signal is raised, then fails instead of holding the process forever.
+            let stop = stop.clone();
+            builder = builder.set_backpressure_handler(move |_: &BackpressureInfo| {
+                if stop.is_triggered() {
+                    BackpressureAction::DiscardDataAndFail
+                } else {
+                    BackpressureAction::Retry
+                }
+            });
+        }
+        let port = builder
             .max_loaned_samples(2)
             .initial_max_slice_len(spec.initial_slice_len.max(1))
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .create()
             .map_err(|e| service_err(&service, "creating a publisher", e))?;
-        Ok(self.outlet(factory, port, service, spec, kind, sender))
+        let mut outlet = self.outlet(factory, port, service, spec, kind, sender);
+        outlet.give_up = give_up;
+        Ok(outlet)
     }
 
     fn value_outlet<T>(
@@ -318,6 +344,7 @@ impl Transport {
             seq: 0,
             send_timeout: self.send_timeout,
             require_subscriber: spec.require_subscriber,
+            give_up: None,
         }
     }
 
@@ -380,8 +407,31 @@ impl Transport {
         &self,
         sender: SenderId,
     ) -> Result<TransitionsPublisher, TransportError> {
-        self.slice_outlet(&self.topology.transitions, MessageKind::Transitions, sender)
-            .map(SlicePublisher)
+        self.slice_outlet(
+            &self.topology.transitions,
+            MessageKind::Transitions,
+            sender,
+            None,
+        )
+        .map(SlicePublisher)
+    }
+
+    /// Like [`Transport::transitions_publisher`], but a send blocked by a full queue (the
+    /// replay server's rate limiter holding inserts back) gives up once `stop` is raised and
+    /// returns [`TransportError::GaveUp`]; what it held is dropped. Actors use this so that a
+    /// stop is never stuck behind the limiter.
+    pub fn transitions_publisher_until(
+        &self,
+        sender: SenderId,
+        stop: &Shutdown,
+    ) -> Result<TransitionsPublisher, TransportError> {
+        self.slice_outlet(
+            &self.topology.transitions,
+            MessageKind::Transitions,
+            sender,
+            Some(stop.clone()),
+        )
+        .map(SlicePublisher)
     }
 
     /// The replay server takes transitions from every actor here.
@@ -409,6 +459,7 @@ impl Transport {
             &self.topology.weights,
             MessageKind::PolicyWeights,
             SenderId::LEARNER,
+            None,
         )
         .map(SlicePublisher)
     }
@@ -424,6 +475,7 @@ impl Transport {
             &self.topology.priorities,
             MessageKind::PriorityUpdates,
             SenderId::LEARNER,
+            None,
         )
         .map(SlicePublisher)
     }
@@ -543,6 +595,9 @@ pub struct Outlet<P: Debug + IceoryxSend + ?Sized + 'static, H: WireHeader> {
     seq: u64,
     send_timeout: Duration,
     require_subscriber: bool,
+    /// The stop signal on which a send blocked by a full queue gives up (see
+    /// [`Transport::transitions_publisher_until`]).
+    give_up: Option<Shutdown>,
 }
 
 impl<P: Debug + IceoryxSend + ?Sized + 'static, H: WireHeader> Outlet<P, H> {
@@ -669,15 +724,28 @@ impl<T: Debug + ZeroCopySend + Copy + 'static, H: WireHeader> SlicePublisher<T, 
     /// forge a header (another wire version, a wrong magic).
     pub fn send_raw(&mut self, user_header: H, items: &[T]) -> Result<usize, TransportError> {
         let service = self.0.service.clone();
+        let stopping = self.0.give_up.clone();
         self.0.deliver(|port| {
             let mut sample = port
                 .loan_slice_uninit(items.len())
                 .map_err(|e| service_err(&service, "loaning a sample", e))?;
             *sample.user_header_mut() = user_header;
             let sample = sample.write_from_slice(items);
-            sample
-                .send()
-                .map_err(|e| service_err(&service, "sending", e))
+            sample.send().map_err(|e| {
+                use iceoryx2::port::SendError;
+                // The backpressure handler's refusal, or the wait interrupted by the signal
+                // that raised the stop (iceoryx2 reports a failed wait as an internal error).
+                let gave_up = matches!(e, SendError::UnableToDeliver)
+                    || matches!(e, SendError::InternalError)
+                        && stopping.as_ref().is_some_and(Shutdown::is_triggered);
+                if gave_up {
+                    TransportError::GaveUp {
+                        service: service.clone(),
+                    }
+                } else {
+                    service_err(&service, "sending", e)
+                }
+            })
         })
     }
 }
