@@ -376,6 +376,11 @@ pub struct LearnerConfig {
     pub gamma: f64,
     /// Polyak coefficient tau of the target networks. Default 0.005.
     pub tau: f64,
+    /// The learner multiplies every sampled reward by this before the update (episode
+    /// returns and metrics keep the environment's rewards). Default 1 (the paper's rewards
+    /// as they are). SAC's temperature and the critics' output scale both feel it (Haarnoja
+    /// et al. 2018 tune it per task); the paper's Env1 rewards put Q near -10^4.
+    pub reward_scale: f64,
     /// Transitions per update. Default 256.
     pub batch_size: u32,
     /// TD3: std of the target policy smoothing noise. Default 0.2.
@@ -412,6 +417,7 @@ impl Default for LearnerConfig {
             target_entropy: 0.0,
             gamma: 0.99,
             tau: 0.005,
+            reward_scale: 1.0,
             batch_size: 256,
             td3_policy_noise: 0.2,
             td3_noise_clip: 0.5,
@@ -725,6 +731,12 @@ impl RunConfig {
             return Err(invalid(
                 "learner.tau",
                 format!("must lie in (0, 1], got {}", l.tau),
+            ));
+        }
+        if !(l.reward_scale > 0.0 && l.reward_scale.is_finite()) {
+            return Err(invalid(
+                "learner.reward_scale",
+                format!("must be a positive number, got {}", l.reward_scale),
             ));
         }
         at_least("learner.batch_size", l.batch_size as u64, 1)?;

@@ -65,6 +65,7 @@ fn out_of_range_values_name_the_field_and_reason() {
         ("[learner]\nactor_lr = -0.001\n", "learner.actor_lr"),
         ("[learner]\nbatch_size = 0\n", "learner.batch_size"),
         ("[learner]\ngamma = 1.5\n", "learner.gamma"),
+        ("[learner]\nreward_scale = 0.0\n", "learner.reward_scale"),
         (
             "[replay]\ncapacity = 100\nmin_size = 1000\n",
             "replay.min_size",

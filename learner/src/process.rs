@@ -186,7 +186,8 @@ struct LocalBatch {
 }
 
 impl LocalBatch {
-    fn fill(&mut self, b: &alsac_common::wire::SampledBatch) {
+    /// Copies `b`, with its rewards multiplied by `reward_scale`.
+    fn fill(&mut self, b: &alsac_common::wire::SampledBatch, reward_scale: f32) {
         fn copy<T: Copy>(dst: &mut Vec<T>, src: &[T]) {
             dst.clear();
             dst.extend_from_slice(src);
@@ -196,6 +197,11 @@ impl LocalBatch {
         copy(&mut self.mask, b.mask);
         copy(&mut self.actions, b.actions);
         copy(&mut self.rewards, b.rewards);
+        if reward_scale != 1.0 {
+            for r in &mut self.rewards {
+                *r *= reward_scale;
+            }
+        }
         copy(&mut self.terminals, b.terminals);
         copy(&mut self.weights, b.weights);
     }
@@ -332,7 +338,7 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
                 found: batch.layout.history_len as u32,
             });
         }
-        local.fill(&batch);
+        local.fill(&batch, config.learner.reward_scale as f32);
         drop(response);
         pending = Some(client.request(b, beta, max_wait, PolicyVersion(algorithm.updates()))?);
         let train = TrainBatch {
@@ -424,4 +430,44 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
         final_checkpoint,
         published_version,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::LocalBatch;
+    use alsac_common::wire::{BatchLayout, SampledBatch};
+
+    #[test]
+    fn the_reward_scale_multiplies_only_the_rewards() {
+        let states = [0.5f32; 2 * 2 * 3];
+        let mask = [1.0f32; 4];
+        let actions = [0.25f32; 4];
+        let rewards = [-300.0f32, 15.0];
+        let ones = [1.0f32; 2];
+        let zeros = [0.0f32; 2];
+        let batch = SampledBatch {
+            layout: BatchLayout {
+                batch_size: 2,
+                history_len: 1,
+                obs_dim: 3,
+                action_dim: 2,
+            },
+            keys: &[7, 9],
+            states: &states,
+            mask: &mask,
+            actions: &actions,
+            rewards: &rewards,
+            terminals: &zeros,
+            truncations: &zeros,
+            weights: &ones,
+        };
+        let mut local = LocalBatch::default();
+        local.fill(&batch, 0.5);
+        assert_eq!(local.rewards, vec![-150.0, 7.5]);
+        assert_eq!(local.states, states.to_vec());
+        assert_eq!(local.actions, actions.to_vec());
+        assert_eq!(local.weights, ones.to_vec());
+        local.fill(&batch, 1.0);
+        assert_eq!(local.rewards, rewards.to_vec());
+    }
 }
