@@ -162,3 +162,50 @@ fn bad_requests_are_answered_with_a_status() {
     assert_eq!(response.status(), SampleStatus::NotReady);
     assert_eq!(response.header().min_size, 10);
 }
+
+#[test]
+fn a_slow_reader_takes_from_every_publisher_in_turn() {
+    // Two actors fill their queues (8 batches each, the default) before the reader takes
+    // anything; the reader then takes one batch at a time, as the replay server does behind
+    // its rate limiter. iceoryx2 alone would hand out the first publisher's 8 first.
+    let run = unique_run("fair");
+    let t = transport(&run, "fair-test");
+    let mut subscriber = t.transitions_subscriber().expect("subscriber");
+    let mut a = t
+        .transitions_publisher(SenderId::actor(ActorId(0)))
+        .expect("publisher a");
+    let mut b = t
+        .transitions_publisher(SenderId::actor(ActorId(1)))
+        .expect("publisher b");
+    let queue = RunConfig::default().transport.transitions_buffer as usize;
+    for p in [&mut a, &mut b] {
+        p.update_connections().expect("connections");
+    }
+    subscriber.drain_fair(0, |_, _| {}).expect("connects");
+    for _ in 0..queue {
+        for (p, actor) in [(&mut a, 0), (&mut b, 1)] {
+            let batch = [Transition {
+                actor: ActorId(actor),
+                ..Transition::default()
+            }; 2];
+            p.publish(&batch).expect("sent");
+        }
+    }
+    let mut order = Vec::new();
+    for _ in 0..2 * queue {
+        let n = subscriber
+            .drain_fair(1, |_, batch| order.push(batch[0].actor.0))
+            .expect("drained");
+        assert_eq!(n, 1, "one batch per call while both queues hold some");
+    }
+    assert_eq!(order.len(), 2 * queue);
+    // Within the first half, both publishers were served, and neither ran more than the
+    // borrow limit (4) ahead.
+    let first = &order[..queue];
+    let zeros = first.iter().filter(|&&x| x == 0).count();
+    assert!(
+        zeros >= queue / 2 - 2 && zeros <= queue / 2 + 2,
+        "unfair order {order:?}"
+    );
+    assert_eq!(order.iter().filter(|&&x| x == 0).count(), queue);
+}

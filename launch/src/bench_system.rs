@@ -302,6 +302,22 @@ pub struct Phase {
     pub cpu_percent: Vec<(String, f64)>,
     /// Full-system updates/s over the standalone learner's (full phase only).
     pub efficiency: f64,
+    /// Share of the machine's CPU time the hypervisor took (steal in `/proc/stat`) during
+    /// the window, percent: this VM's speed drifts with it.
+    pub steal_percent: f64,
+}
+
+/// (steal, total) jiffies of all CPUs from `/proc/stat`.
+fn cpu_steal() -> Option<(u64, u64)> {
+    let stat = std::fs::read_to_string("/proc/stat").ok()?;
+    let line = stat.lines().find(|l| l.starts_with("cpu "))?;
+    let v: Vec<u64> = line
+        .split_whitespace()
+        .skip(1)
+        .take(8)
+        .filter_map(|x| x.parse().ok())
+        .collect();
+    (v.len() == 8).then(|| (v[7], v.iter().sum()))
 }
 
 /// What `alsac bench system` measures.
@@ -474,6 +490,7 @@ fn phase(
     let (t0, r0) = fresh(&mut replay_stats)?;
     let r0 = r0.or(last_replay);
     let cpu0: Vec<Option<u64>> = kids.0.iter().map(|(_, c)| cpu_ticks(c.id())).collect();
+    let steal0 = cpu_steal();
     let l0 = learner_stats.latest()?.map(|(_, s)| s).or(last_learner);
     let mut env_steps = 0u64;
     while t0.elapsed().as_secs_f64() < seconds {
@@ -485,6 +502,12 @@ fn phase(
     let l1 = learner_stats.latest()?.map(|(_, s)| s).or(l0);
     let dt = (t1 - t0).as_secs_f64();
     let cpu1: Vec<Option<u64>> = kids.0.iter().map(|(_, c)| cpu_ticks(c.id())).collect();
+    let steal_percent = match (steal0, cpu_steal()) {
+        (Some((s0, t0)), Some((s1, t1))) if t1 > t0 => {
+            100.0 * s1.saturating_sub(s0) as f64 / (t1 - t0) as f64
+        }
+        _ => 0.0,
+    };
     // SAFETY: sysconf is always safe to call.
     let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
     let cpu_percent = kids
@@ -528,6 +551,7 @@ fn phase(
         sampled_transitions_per_sec: sampled,
         cpu_percent,
         efficiency: 0.0,
+        steal_percent,
     })
 }
 
@@ -640,7 +664,12 @@ pub fn report_system(r: &SystemBench, json: Option<&PathBuf>) -> Result<()> {
             .iter()
             .map(|(n, c)| format!("{n} {c:.0}%"))
             .collect();
-        println!("{:<12} cpu: {}", "", cpu.join(", "));
+        println!(
+            "{:<12} cpu: {}; hypervisor steal {:.1}% of the machine",
+            "",
+            cpu.join(", "),
+            p.steal_percent
+        );
     }
     for (alone, full, eff) in &r.pairs {
         println!(

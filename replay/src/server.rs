@@ -251,7 +251,9 @@ fn take_batch(
     log: &mut Option<log::TransitionLog>,
 ) -> Result<usize, ReplayError> {
     let mut log_error = None;
-    let got = transitions.drain(1, |_, batch| {
+    // Fair between actors: with the limiter holding inserts back, a plain drain would serve
+    // the first actor's queue only.
+    let got = transitions.drain_fair(1, |_, batch| {
         for t in batch {
             if replay.insert(t).is_some() {
                 if let Some(log) = log.as_mut() {

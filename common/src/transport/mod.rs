@@ -19,6 +19,7 @@
 
 pub mod topology;
 
+use std::collections::VecDeque;
 use std::fmt::Debug;
 use std::time::{Duration, Instant};
 
@@ -372,6 +373,7 @@ impl Transport {
             publishers_seen: usize::MAX,
             rejected: 0,
             last_rejection: None,
+            staged: VecDeque::new(),
         };
         inlet.connect_new_publishers()?;
         Ok(inlet)
@@ -838,6 +840,8 @@ pub struct Inlet<P: Debug + IceoryxSend + ?Sized + 'static, H: WireHeader> {
     publishers_seen: usize,
     rejected: u64,
     last_rejection: Option<WireError>,
+    /// Samples taken from the ports but not yet handed on ([`SliceSubscriber::drain_fair`]).
+    staged: VecDeque<iceoryx2::sample::Sample<ipc::Service, P, H>>,
 }
 
 impl<P: Debug + IceoryxSend + ?Sized + 'static, H: WireHeader> Inlet<P, H> {
@@ -929,6 +933,41 @@ impl<T: Debug + ZeroCopySend + Copy + 'static, H: WireHeader> SliceSubscriber<T,
                 .receive()
                 .map_err(|e| service_err(&self.0.service, "receiving", e))?
             else {
+                break;
+            };
+            let header = *sample.user_header();
+            if self.0.check(header.header()) {
+                f(&header, sample.payload());
+                taken += 1;
+            }
+        }
+        Ok(taken)
+    }
+
+    /// Like [`SliceSubscriber::drain`], but fair between publishers.
+    ///
+    /// iceoryx2 hands out samples from its first connection with data first, so a reader that
+    /// takes fewer than arrive (the replay server behind its rate limiter) would serve one
+    /// publisher and starve the others. Here samples are first taken into a queue of our own
+    /// until every publisher with data is at its borrow limit (the service's
+    /// `subscriber_max_borrowed_samples`), and handed on oldest first: each publisher gets
+    /// its turn within one round of that limit.
+    pub fn drain_fair(
+        &mut self,
+        max: usize,
+        mut f: impl FnMut(&H, &[T]),
+    ) -> Result<usize, TransportError> {
+        self.0.keep_connected()?;
+        let mut taken = 0;
+        while taken < max {
+            loop {
+                match self.0.port.receive() {
+                    Ok(Some(sample)) => self.0.staged.push_back(sample),
+                    Ok(None) | Err(iceoryx2::port::ReceiveError::ExceedsMaxBorrows) => break,
+                    Err(e) => return Err(service_err(&self.0.service, "receiving", e)),
+                }
+            }
+            let Some(sample) = self.0.staged.pop_front() else {
                 break;
             };
             let header = *sample.user_header();
