@@ -30,9 +30,16 @@ fn far_obstacles() -> [Obstacle; 3] {
     })
 }
 
+fn paper() -> TaskConfig {
+    TaskConfig {
+        reward: RewardVariant::Paper,
+        ..TaskConfig::default()
+    }
+}
+
 #[test]
 fn reward_branches_match_hand_computed_values() {
-    let mut cfg = TaskConfig::default();
+    let mut cfg = paper();
     // Goal: +15 whatever else.
     assert_eq!(reward(&cfg, 0.05, 0.2, 0.0), 15.0);
     // Collision: -30.
@@ -54,8 +61,50 @@ fn reward_branches_match_hand_computed_values() {
 }
 
 #[test]
-fn an_obstacle_touching_a_link_gives_zero_distance_and_the_collision_reward() {
+fn the_additive_reward_pays_every_term_on_every_step() {
     let cfg = TaskConfig::default();
+    assert_eq!(cfg.reward, RewardVariant::Additive);
+    let w = cfg.reward_weights();
+    let shaped = |d_t: f64, d_prev: f64, d_o: f64| {
+        w.distance as f64 * d_t
+            + w.progress as f64 * (d_prev - d_t)
+            + w.obstacle as f64 * (1.0 / (1.0 + d_o)).powf(w.obstacle_exponent as f64)
+    };
+    let close = |a: f32, b: f64| assert!((a as f64 - b).abs() < 1e-5, "{a} vs {b}");
+    // Far from everything: the shaped terms alone.
+    close(reward(&cfg, 0.3, 0.32, 0.2), shaped(0.3, 0.32, 0.2));
+    // In the goal: the bonus on top of the shaped terms, not instead of them.
+    close(
+        reward(&cfg, 0.05, 0.06, 0.2),
+        shaped(0.05, 0.06, 0.2) + w.goal as f64,
+    );
+    // In collision and in the goal: both.
+    close(
+        reward(&cfg, 0.05, 0.06, 0.0),
+        shaped(0.05, 0.06, 0.0) + (w.goal + w.collision) as f64,
+    );
+    // No colliding step pays more than a safe step at the same distance from the target
+    // (the paper's branches break this: -30 against -800 d_t).
+    for d_t in [0.02f32, 0.1, 0.3, 0.8] {
+        let touching = reward(&cfg, d_t, d_t, 0.0);
+        let clear = reward(&cfg, d_t, d_t, 0.05);
+        assert!(touching < clear, "d_t {d_t}: {touching} vs {clear}");
+        let paper = paper();
+        if d_t > 0.1 {
+            assert!(reward(&paper, d_t, d_t, 0.0) > reward(&paper, d_t, d_t, 0.05));
+        }
+    }
+    // An override replaces one constant of the preset.
+    let heavier = TaskConfig {
+        reward_collision: Some(-4.0),
+        ..TaskConfig::default()
+    };
+    close(reward(&heavier, 0.3, 0.3, 0.0), shaped(0.3, 0.3, 0.0) - 4.0);
+}
+
+#[test]
+fn an_obstacle_touching_a_link_gives_zero_distance_and_the_collision_reward() {
+    let cfg = paper();
     let mut env = env_with(&cfg, 1);
     // A sphere inside the obstacle box, overlapping the hand (the tool centre point is at
     // x = 0.307, the box starts at 0.30 and a 0.1 m sphere's centre at 0.40).
@@ -361,7 +410,7 @@ fn terminate_on_collision_ends_the_episode_as_a_true_terminal() {
     let out = env.step([0.0; 3], &mut obs).expect("steps");
     assert!(out.terminal && !out.truncated && out.done());
     // By default a collision is counted and the episode goes on.
-    let mut env = env_with(&TaskConfig::default(), 1);
+    let mut env = env_with(&paper(), 1);
     env.set_scene(Vec3::new(0.5, 0.3, 0.15), Vec3::ZERO, obstacles);
     let out = env.step([0.0; 3], &mut obs).expect("steps");
     assert!(out.reward == -30.0 && !out.done());

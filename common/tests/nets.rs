@@ -5,8 +5,10 @@ use std::collections::HashMap;
 
 use alsac_common::config::{EncoderKind, NetsConfig};
 use alsac_common::nets::{
-    log_one_minus_tanh_sq, DeterministicPolicy, EntityAttention, GaussianPolicy, MaskedLstm, TwinQ,
+    init_seeded, log_one_minus_tanh_sq, DeterministicPolicy, EntityAttention, GaussianPolicy,
+    MaskedLstm, TwinQ,
 };
+use alsac_common::rng::Rng;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 
@@ -35,6 +37,26 @@ fn batch(b: usize, k: usize, dev: &Device) -> (Tensor, Tensor) {
     )
 }
 
+/// Standard-normal noise `[b, 3]` from a seeded generator (candle's `randn` cannot be seeded,
+/// and an unseeded input makes a test fail one run in N).
+fn seeded_noise(b: usize, seed: u64, dev: &Device) -> Tensor {
+    let mut rng = Rng::new(seed);
+    let v: Vec<f32> = (0..b * 3)
+        .map(|_| {
+            let u1 = rng.next_f64().max(1e-12);
+            let u2 = rng.next_f64();
+            ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
+        })
+        .collect();
+    Tensor::from_vec(v, (b, 3), dev).expect("noise")
+}
+
+/// `ln(1 - tanh(u)^2) = -2 ln cosh u`, in f64 without underflow at any |u|.
+fn exact_log_one_minus_tanh_sq(u: f64) -> f64 {
+    let a = u.abs();
+    -2.0 * (a + (-2.0 * a).exp().ln_1p() - std::f64::consts::LN_2)
+}
+
 fn assert_every_parameter_gets_a_gradient(varmap: &VarMap, loss: &Tensor, what: &str) {
     let grads = loss.backward().expect("backward");
     let vars = varmap.data().lock().expect("lock");
@@ -60,11 +82,12 @@ fn every_parameter_of_every_network_receives_a_gradient() {
     for encoder in [EncoderKind::Mlp, EncoderKind::Lstm, EncoderKind::AttnLstm] {
         let cfg = small(encoder);
         let (states, mask) = batch(4, 3, &dev);
-        let noise = Tensor::randn(0f32, 1.0, (4, 3), &dev).expect("noise");
+        let noise = seeded_noise(4, 11, &dev);
 
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
         let policy = GaussianPolicy::new(&cfg, vb.pp("actor")).expect("policy");
+        init_seeded(&varmap, 12).expect("init");
         let s = policy.sample(&states, &mask, &noise).expect("sample");
         let loss =
             (s.action.sum_all().expect("sum") + s.log_prob.sum_all().expect("sum")).expect("add");
@@ -73,6 +96,7 @@ fn every_parameter_of_every_network_receives_a_gradient() {
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
         let critics = TwinQ::new(&cfg, vb.pp("critic")).expect("critics");
+        init_seeded(&varmap, 13).expect("init");
         let action = noise.tanh().expect("tanh");
         let q = (critics.q1.q(&states, &mask, &action).expect("q1")
             + critics.q2.q(&states, &mask, &action).expect("q2"))
@@ -83,6 +107,7 @@ fn every_parameter_of_every_network_receives_a_gradient() {
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
         let td3 = DeterministicPolicy::new(&cfg, vb.pp("actor")).expect("td3 actor");
+        init_seeded(&varmap, 14).expect("init");
         let loss = td3
             .act(&states, &mask)
             .expect("act")
@@ -264,11 +289,7 @@ fn squashed_gaussian_log_prob_matches_the_density_of_tanh_of_a_gaussian() {
         .to_vec1::<f32>()
         .expect("vec");
     for (x, g) in [-30.0f64, -3.0, 0.0, 0.5, 3.0, 30.0].iter().zip(&got) {
-        let exact = if x.abs() < 10.0 {
-            (1.0 - x.tanh().powi(2)).ln()
-        } else {
-            2.0 * (2f64.ln() - x.abs())
-        };
+        let exact = exact_log_one_minus_tanh_sq(*x);
         assert!((*g as f64 - exact).abs() < 1e-4, "u = {x}: {g} vs {exact}");
         assert!(g.is_finite());
     }
@@ -278,8 +299,10 @@ fn squashed_gaussian_log_prob_matches_the_density_of_tanh_of_a_gaussian() {
     let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
     let policy = GaussianPolicy::new(&cfg, vb).expect("policy");
+    init_seeded(&varmap, 3).expect("init");
     let (states, mask) = batch(4, 3, &dev);
-    let noise = Tensor::randn(0f32, 1.0, (4, 3), &dev).expect("noise");
+    // Large noise too, so that some u lie where tanh saturates and a naive oracle underflows.
+    let noise = (seeded_noise(4, 4, &dev) * 6.0).expect("scale");
     let s = policy.sample(&states, &mask, &noise).expect("sample");
     let (mean, log_std) = policy.distribution(&states, &mask).expect("dist");
     let (m, ls, n) = (
@@ -302,7 +325,7 @@ fn squashed_gaussian_log_prob_matches_the_density_of_tanh_of_a_gaussian() {
             );
             let gauss =
                 -0.5 * ((u - mu) / sd).powi(2) - sd.ln() - 0.5 * (2.0 * std::f64::consts::PI).ln();
-            expected += gauss - (1.0 - u.tanh().powi(2)).max(1e-300).ln();
+            expected += gauss - exact_log_one_minus_tanh_sq(u);
         }
         let tolerance = 1e-3 * expected.abs().max(1.0);
         assert!(
@@ -310,6 +333,43 @@ fn squashed_gaussian_log_prob_matches_the_density_of_tanh_of_a_gaussian() {
             "{} vs {expected}",
             lp[i]
         );
+    }
+}
+
+#[test]
+fn the_initial_policy_explores_with_a_std_between_0_3_and_3() {
+    // SPEC section 3: a tanh rescale of [-20, 2] started at std 1e-4, a deterministic policy
+    // that could not explore. With the default clamp of [-5, 2], a fresh head's log-std is near 0.
+    let dev = Device::Cpu;
+    for encoder in [EncoderKind::Mlp, EncoderKind::Lstm, EncoderKind::AttnLstm] {
+        let cfg = NetsConfig {
+            encoder,
+            ..NetsConfig::default()
+        };
+        for seed in 0..3 {
+            let varmap = VarMap::new();
+            let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+            let policy = GaussianPolicy::new(&cfg, vb).expect("policy");
+            init_seeded(&varmap, seed).expect("init");
+            // States like the task's: positions within a metre, velocities within 1 m/s.
+            let mut rng = Rng::new(100 + seed);
+            let (b, k) = (64, cfg.history_len as usize);
+            let states: Vec<f32> = (0..b * k * 30)
+                .map(|_| rng.next_f64() as f32 * 2.0 - 1.0)
+                .collect();
+            let states = Tensor::from_vec(states, (b, k, 30), &dev).expect("states");
+            let mask = Tensor::ones((b, k), DType::F32, &dev).expect("mask");
+            let (_, log_std) = policy.distribution(&states, &mask).expect("dist");
+            for row in log_std.to_vec2::<f32>().expect("ls") {
+                for ls in row {
+                    let std = ls.exp();
+                    assert!(
+                        (0.3..=3.0).contains(&std),
+                        "{encoder:?} seed {seed}: initial std {std}"
+                    );
+                }
+            }
+        }
     }
 }
 

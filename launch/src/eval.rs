@@ -1,40 +1,117 @@
-//! `alsac eval`: the deterministic policy of a checkpoint on N fresh episodes: a table of
-//! success rate, safety rate and return (mean and spread), and a PNG of one episode (top and
-//! side views of the end-effector path, the target path and the obstacles).
+//! `alsac eval`: a policy on N fresh episodes: a trained one (a run's newest checkpoint, a
+//! checkpoint folder, or a shipped policy folder), deterministic, or a baseline of
+//! `actor::sim::baselines`. Prints a table of success rate, safety rate and return (means and
+//! spreads), writes them as JSON, and draws one episode (top and side views of the
+//! end-effector path, the target path and the obstacles).
+//!
+//! Episode `i` is seeded with [`episode_seed`]`(seed, i)`, so the scenes do not depend on how
+//! many threads share the episodes, and a seed that training never draws (training envs mix
+//! the run seed with their actor and env ids in another way) gives scenes never trained on.
 
 use std::path::{Path, PathBuf};
 
+use alsac_actor::sim::baselines::{Baseline, Controller};
 use alsac_actor::sim::env::PandaEnv;
 use alsac_actor::sim::model::RobotModel;
-use alsac_common::config::{RunConfig, Task};
+use alsac_common::config::{embedded_origin, RunConfig, Task};
 use alsac_common::nets::candle::{Device, Tensor};
 use alsac_common::nets::candle_nn::VarMap;
 use alsac_common::nets::{import_safetensors, ActingPolicy};
-use alsac_common::wire::{ActorId, EnvId, EpisodeSummary, OBS_DIM};
+use alsac_common::wire::{ActorId, EnvId, EpisodeSummary, ACTION_DIM, OBS_DIM};
 use anyhow::{bail, Context, Result};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::plot::{Axes, Canvas, COLOURS};
 use crate::tools::resolve_asset;
 use crate::train::EnvName;
 
-/// What `alsac eval` measured.
-#[derive(Debug, Clone, Serialize)]
+/// Where the evaluated policy comes from.
+#[derive(Debug, Clone)]
+pub enum PolicySource {
+    /// The newest complete checkpoint of a run directory.
+    Run(PathBuf),
+    /// One checkpoint folder (`<run>/checkpoints/ckpt-...`).
+    Checkpoint(PathBuf),
+    /// A shipped policy folder (`assets/policies/<algo>-<env>/`, see [`write_policy_dir`]).
+    PolicyDir(PathBuf),
+    /// A baseline, on the env of `EvalOptions::config`.
+    Baseline(Baseline),
+}
+
+/// What `alsac eval` was asked.
+#[derive(Debug, Clone)]
+pub struct EvalOptions {
+    /// The policy.
+    pub source: PolicySource,
+    /// The env config for a baseline (default: the embedded one); a trained policy uses its
+    /// own run's config.
+    pub config: Option<PathBuf>,
+    /// Override the task (env1 or env2).
+    pub env: Option<EnvName>,
+    /// Episodes.
+    pub episodes: u64,
+    /// Base seed of the scenes.
+    pub seed: u64,
+    /// Threads sharing the episodes.
+    pub threads: usize,
+    /// Where to draw episode 0 (default: the run's `plots/` folder, else the working folder;
+    /// none for a policy folder unless given).
+    pub plot: Option<PathBuf>,
+}
+
+/// One episode's metrics.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct EpisodeRow {
+    /// Steps within the goal threshold / episode steps.
+    pub success: f64,
+    /// 1 - colliding steps / episode steps.
+    pub safety: f64,
+    /// Undiscounted return.
+    #[serde(rename = "return")]
+    pub episode_return: f64,
+    /// Colliding steps.
+    pub collision_steps: u32,
+    /// End-effector-to-target distance at the end, m.
+    pub final_distance_m: f64,
+}
+
+/// What `alsac eval` measured. Rates lie in [0, 1].
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct EvalReport {
-    /// The checkpoint evaluated.
-    pub checkpoint: PathBuf,
-    /// Its update count.
-    pub updates: u64,
-    /// Per episode: success rate, safety rate, return.
-    pub episodes: Vec<(f32, f32, f64)>,
-    /// Mean and standard deviation of the success rate.
-    pub success: (f64, f64),
-    /// Mean and standard deviation of the safety rate.
-    pub safety: (f64, f64),
-    /// Mean and standard deviation of the return.
-    pub episode_return: (f64, f64),
-    /// The PNG of the first episode.
-    pub plot: PathBuf,
+    /// The policy (a baseline's name, or `sac-mlp`, `sac-attn-lstm`, ...).
+    pub policy: String,
+    /// The checkpoint or policy folder evaluated, if trained.
+    pub source: Option<PathBuf>,
+    /// The policy's update count, if trained.
+    pub updates: Option<u64>,
+    /// `env1` or `env2`.
+    pub env: String,
+    /// The base seed of the scenes.
+    pub seed: u64,
+    /// Episodes evaluated.
+    pub episodes: usize,
+    /// Mean success rate.
+    pub success: f64,
+    /// Mean safety rate.
+    pub safety: f64,
+    /// Mean return.
+    #[serde(rename = "return")]
+    pub episode_return: f64,
+    /// Standard deviation of the success rate over episodes.
+    pub success_std: f64,
+    /// Standard deviation of the safety rate over episodes.
+    pub safety_std: f64,
+    /// Standard deviation of the return over episodes.
+    pub return_std: f64,
+    /// Every episode.
+    pub per_episode: Vec<EpisodeRow>,
+    /// The PNG of episode 0, if drawn.
+    pub plot: Option<PathBuf>,
+}
+
+/// The seed of scene `i` of an evaluation with base seed `seed`.
+pub fn episode_seed(seed: u64, i: u64) -> u64 {
+    (seed ^ 0x6576_616c_0000_0000).wrapping_add((i + 1).wrapping_mul(0xd1b5_4a32_d192_ed03))
 }
 
 fn mean_std(v: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
@@ -52,27 +129,89 @@ struct Trace {
     radii: [f32; 3],
 }
 
-/// Evaluates the checkpoint `checkpoint` (or the newest of run `run`).
-pub fn eval(
-    run: Option<&Path>,
-    checkpoint: Option<&Path>,
-    env: Option<EnvName>,
-    episodes: u64,
-    seed: u64,
-) -> Result<EvalReport> {
-    let (ckpt_path, config_path) = match (run, checkpoint) {
-        (Some(d), None) => {
+impl Trace {
+    fn new(env: &PandaEnv) -> Self {
+        let (_, o) = env.scene();
+        Self {
+            ee: Vec::new(),
+            target: Vec::new(),
+            obstacles: Vec::new(),
+            radii: [o[0].radius, o[1].radius, o[2].radius],
+        }
+    }
+
+    fn record(&mut self, o: &[f32; OBS_DIM]) {
+        self.ee.push([o[0], o[1], o[2]]);
+        self.target.push([o[6], o[7], o[8]]);
+        self.obstacles.push(std::array::from_fn(|i| {
+            [o[12 + 6 * i], o[13 + 6 * i], o[14 + 6 * i]]
+        }));
+    }
+}
+
+/// A trained actor, loaded once and instantiated per thread.
+struct Trained {
+    config: RunConfig,
+    weights: Vec<u8>,
+    origin: PathBuf,
+    updates: Option<u64>,
+    plots: Option<PathBuf>,
+}
+
+/// The manifest of a shipped policy folder.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyManifest {
+    /// `sac`, `lstm-sac`, `al-sac` or `td3`.
+    pub algo: String,
+    /// `env1` or `env2`.
+    pub env: String,
+    /// The learner's updates when the checkpoint was written.
+    pub updates: u64,
+    /// The run it comes from, and the command that trained it.
+    pub trained_by: String,
+    /// The config file beside it (the run's resolved config).
+    pub config: String,
+    /// The actor's weights beside it.
+    pub actor: String,
+}
+
+/// The manifest file of a policy folder.
+pub const POLICY_MANIFEST: &str = "policy.toml";
+
+fn load_trained(source: &PolicySource) -> Result<Option<Trained>> {
+    let (ckpt, config_path, plots) = match source {
+        PolicySource::Baseline(_) => return Ok(None),
+        PolicySource::PolicyDir(d) => {
+            let path = d.join(POLICY_MANIFEST);
+            let text = std::fs::read_to_string(&path).with_context(|| {
+                format!("reading {} (a policy folder holds one)", path.display())
+            })?;
+            let m: PolicyManifest =
+                toml::from_str(&text).with_context(|| format!("{}", path.display()))?;
+            let config = RunConfig::from_toml_file(&d.join(&m.config))?;
+            let actor = d.join(&m.actor);
+            let weights =
+                std::fs::read(&actor).with_context(|| format!("reading {}", actor.display()))?;
+            return Ok(Some(Trained {
+                config,
+                weights,
+                origin: d.clone(),
+                updates: Some(m.updates),
+                plots: None,
+            }));
+        }
+        PolicySource::Run(d) => {
             let (newest, warnings) = alsac_learner::checkpoint::newest(&d.join("checkpoints"))?;
             for w in warnings {
                 eprintln!("alsac: warning: {w}");
             }
             let c = newest.with_context(|| format!("{}: no complete checkpoint", d.display()))?;
-            (c.path, d.join("config.toml"))
+            (c.path, d.join("config.toml"), Some(d.join("plots")))
         }
-        (None, Some(p)) => {
-            let config = p
-                .parent()
-                .and_then(Path::parent)
+        PolicySource::Checkpoint(p) => {
+            let run = p.parent().and_then(Path::parent);
+            let config = run
                 .map(|r| r.join("config.toml"))
                 .filter(|c| c.is_file())
                 .with_context(|| {
@@ -81,106 +220,279 @@ pub fn eval(
                         p.display()
                     )
                 })?;
-            (p.to_path_buf(), config)
+            (p.clone(), config, run.map(|r| r.join("plots")))
         }
-        _ => bail!("give exactly one of --run D and --checkpoint P"),
     };
-    let mut config = RunConfig::from_toml_file(&config_path)?;
-    if let Some(e) = env {
+    let config = RunConfig::from_toml_file(&config_path)?;
+    let manifest = alsac_learner::checkpoint::read(&ckpt)?.manifest;
+    let actor = ckpt.join("actor.safetensors");
+    let weights = std::fs::read(&actor).with_context(|| format!("reading {}", actor.display()))?;
+    Ok(Some(Trained {
+        config,
+        weights,
+        origin: ckpt,
+        updates: Some(manifest.updates),
+        plots: plots.filter(|p| p.is_dir()),
+    }))
+}
+
+/// The policy's name in reports: `sac-mlp`, `sac-lstm`, `sac-attn-lstm`, `td3-mlp`, ...
+fn trained_name(config: &RunConfig) -> String {
+    let algo = format!("{:?}", config.learner.algorithm).to_lowercase();
+    let enc = match config.nets.encoder {
+        alsac_common::config::EncoderKind::Mlp => "mlp",
+        alsac_common::config::EncoderKind::Lstm => "lstm",
+        alsac_common::config::EncoderKind::AttnLstm => "attn-lstm",
+    };
+    format!("{algo}-{enc}")
+}
+
+/// What acts in one thread.
+enum Agent {
+    Neural {
+        policy: ActingPolicy,
+        k: usize,
+        window: Vec<f32>,
+        mask: Vec<f32>,
+    },
+    Baseline(Box<Controller>),
+}
+
+impl Agent {
+    fn start(&mut self, obs: &[f32; OBS_DIM]) {
+        if let Agent::Neural {
+            k, window, mask, ..
+        } = self
+        {
+            window.fill(0.0);
+            mask.fill(0.0);
+            window[(*k - 1) * OBS_DIM..].copy_from_slice(obs);
+            mask[*k - 1] = 1.0;
+        }
+    }
+
+    fn act(&mut self, env: &PandaEnv) -> Result<[f32; ACTION_DIM]> {
+        match self {
+            Agent::Baseline(c) => Ok(c.act(env)?),
+            Agent::Neural {
+                policy,
+                k,
+                window,
+                mask,
+            } => {
+                let dev = Device::Cpu;
+                let s = Tensor::from_slice(window, (1, *k, OBS_DIM), &dev)?;
+                let m = Tensor::from_slice(mask, (1, *k), &dev)?;
+                let a = policy.act(&s, &m)?.flatten_all()?.to_vec1::<f32>()?;
+                if a.len() != ACTION_DIM || a.iter().any(|v| !v.is_finite()) {
+                    bail!("the policy produced a non-finite action {a:?}");
+                }
+                Ok([a[0], a[1], a[2]])
+            }
+        }
+    }
+
+    fn observe(&mut self, obs: &[f32; OBS_DIM]) {
+        if let Agent::Neural {
+            k, window, mask, ..
+        } = self
+        {
+            window.copy_within(OBS_DIM.., 0);
+            window[(*k - 1) * OBS_DIM..].copy_from_slice(obs);
+            mask.copy_within(1.., 0);
+            mask[*k - 1] = 1.0;
+        }
+    }
+}
+
+/// Evaluates the policy of `opts` on `opts.episodes` fresh episodes.
+pub fn eval(opts: &EvalOptions) -> Result<EvalReport> {
+    let trained = load_trained(&opts.source)?;
+    let mut config = match (&trained, &opts.config) {
+        (Some(t), None) => t.config.clone(),
+        (Some(_), Some(c)) => bail!(
+            "--config {}: a trained policy runs on its own run's config (use --env to change the task)",
+            c.display()
+        ),
+        (None, Some(c)) => RunConfig::from_toml_file(c)?,
+        (None, None) => {
+            let c = RunConfig::default();
+            c.validate(embedded_origin())?;
+            c
+        }
+    };
+    if let Some(e) = opts.env {
         config.env.task = match e {
             EnvName::Env1 => Task::Env1,
             EnvName::Env2 => Task::Env2,
         };
     }
-    let ckpt = alsac_learner::checkpoint::read(&ckpt_path)?;
-    let varmap = VarMap::new();
-    let policy = ActingPolicy::new(config.learner.algorithm, 0.0, &config.nets, &varmap)?;
-    let actor_file = ckpt_path.join("actor.safetensors");
-    let bytes =
-        std::fs::read(&actor_file).with_context(|| format!("reading {}", actor_file.display()))?;
-    import_safetensors(&varmap, &bytes).with_context(|| format!("{}", actor_file.display()))?;
-
     let urdf = resolve_asset(&config.env.urdf).context("env.urdf")?;
     let model = RobotModel::from_file(&urdf)?;
-    let mut env = PandaEnv::new(&config.env, &model, seed, ActorId(0), EnvId(0))?;
-    let k = config.nets.history_len as usize;
-    let dev = Device::Cpu;
-    let mut summaries: Vec<EpisodeSummary> = Vec::new();
+    let episodes = opts.episodes.max(1);
+    let threads = opts.threads.clamp(1, episodes as usize);
+    let make_agent = |env: &PandaEnv| -> Result<Agent> {
+        Ok(match (&opts.source, &trained) {
+            (PolicySource::Baseline(b), _) => {
+                Agent::Baseline(Box::new(Controller::new(*b, env, &model, opts.seed)?))
+            }
+            (_, Some(t)) => {
+                let varmap = VarMap::new();
+                let policy =
+                    ActingPolicy::new(t.config.learner.algorithm, 0.0, &t.config.nets, &varmap)?;
+                import_safetensors(&varmap, &t.weights)
+                    .with_context(|| format!("{}", t.origin.display()))?;
+                let k = t.config.nets.history_len as usize;
+                Agent::Neural {
+                    policy,
+                    k,
+                    window: vec![0.0; k * OBS_DIM],
+                    mask: vec![0.0; k],
+                }
+            }
+            (_, None) => bail!("no policy to evaluate"),
+        })
+    };
+    // Episodes i = t, t + threads, ... run in thread t; thread 0 records episode 0.
+    let run_share = |t: usize| -> Result<(Vec<(u64, EpisodeSummary)>, Option<Trace>)> {
+        let mut env = PandaEnv::new(&config.env, &model, 0, ActorId(0), EnvId(t as u32))?;
+        let mut agent = make_agent(&env)?;
+        let mut out = Vec::new();
+        let mut trace = None;
+        let mut obs = [0.0f32; OBS_DIM];
+        for i in (t as u64..episodes).step_by(threads) {
+            env.reseed(episode_seed(opts.seed, i));
+            env.reset(&mut obs);
+            agent.start(&obs);
+            let mut tr = (i == 0).then(|| Trace::new(&env));
+            if let Some(tr) = tr.as_mut() {
+                tr.record(&obs);
+            }
+            loop {
+                let a = agent.act(&env)?;
+                let step = env.step(a, &mut obs)?;
+                agent.observe(&obs);
+                if let Some(tr) = tr.as_mut() {
+                    tr.record(&obs);
+                }
+                if step.done() {
+                    break;
+                }
+            }
+            out.push((i, env.summary()));
+            if tr.is_some() {
+                trace = tr;
+            }
+        }
+        Ok((out, trace))
+    };
+    let results: Vec<Result<(Vec<(u64, EpisodeSummary)>, Option<Trace>)>> =
+        std::thread::scope(|s| {
+            let handles: Vec<_> = (0..threads)
+                .map(|t| {
+                    let run_share = &run_share;
+                    s.spawn(move || run_share(t))
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| {
+                    h.join()
+                        .unwrap_or_else(|_| Err(anyhow::anyhow!("an evaluation thread panicked")))
+                })
+                .collect()
+        });
+    let mut summaries = Vec::new();
     let mut trace = None;
-    let mut obs = [0.0f32; OBS_DIM];
-    for ep in 0..episodes.max(1) {
-        env.reset(&mut obs);
-        let (mut window, mut mask) = (vec![0.0f32; k * OBS_DIM], vec![0.0f32; k]);
-        window[(k - 1) * OBS_DIM..].copy_from_slice(&obs);
-        mask[k - 1] = 1.0;
-        let (_, obstacles) = env.scene();
-        let radii = [
-            obstacles[0].radius,
-            obstacles[1].radius,
-            obstacles[2].radius,
-        ];
-        let mut t = Trace {
-            ee: Vec::new(),
-            target: Vec::new(),
-            obstacles: Vec::new(),
-            radii,
-        };
-        let record = |t: &mut Trace, o: &[f32; OBS_DIM]| {
-            t.ee.push([o[0], o[1], o[2]]);
-            t.target.push([o[6], o[7], o[8]]);
-            t.obstacles.push(std::array::from_fn(|i| {
-                [o[12 + 6 * i], o[13 + 6 * i], o[14 + 6 * i]]
-            }));
-        };
-        record(&mut t, &obs);
-        loop {
-            let s = Tensor::from_slice(&window, (1, k, OBS_DIM), &dev)?;
-            let m = Tensor::from_slice(&mask, (1, k), &dev)?;
-            let a = policy.act(&s, &m)?.flatten_all()?.to_vec1::<f32>()?;
-            if a.iter().any(|v| !v.is_finite()) {
-                bail!(
-                    "{}: the policy produced a non-finite action",
-                    ckpt_path.display()
-                );
-            }
-            let out = env.step([a[0], a[1], a[2]], &mut obs)?;
-            record(&mut t, &obs);
-            window.copy_within(OBS_DIM.., 0);
-            window[(k - 1) * OBS_DIM..].copy_from_slice(&obs);
-            mask.copy_within(1.., 0);
-            mask[k - 1] = 1.0;
-            if out.done() {
-                break;
-            }
-        }
-        summaries.push(env.summary());
-        if ep == 0 {
-            trace = Some(t);
+    for r in results {
+        let (s, t) = r?;
+        summaries.extend(s);
+        if t.is_some() {
+            trace = t;
         }
     }
-    let plot = ckpt_path
-        .parent()
-        .and_then(Path::parent)
-        .map(|r| r.join("plots"))
-        .filter(|p| p.is_dir())
-        .unwrap_or_else(|| PathBuf::from("."))
-        .join(format!("eval-{}-episode0.png", ckpt.manifest.updates));
-    if let Some(t) = &trace {
-        draw_episode(&plot, t)?;
-    }
-    let rows: Vec<(f32, f32, f64)> = summaries
+    summaries.sort_by_key(|(i, _)| *i);
+    let rows: Vec<EpisodeRow> = summaries
         .iter()
-        .map(|s| (s.success_rate, s.safety_rate, s.episode_return))
+        .map(|(_, s)| EpisodeRow {
+            success: f64::from(s.success_rate),
+            safety: f64::from(s.safety_rate),
+            episode_return: s.episode_return,
+            collision_steps: s.collision_steps,
+            final_distance_m: f64::from(s.final_distance_m),
+        })
         .collect();
+    let name = match (&opts.source, &trained) {
+        (PolicySource::Baseline(b), _) => b.name(),
+        (_, Some(t)) => trained_name(&t.config),
+        (_, None) => String::new(),
+    };
+    let plot = opts
+        .plot
+        .clone()
+        .or_else(|| match (&opts.source, &trained) {
+            (PolicySource::PolicyDir(_), _) => None,
+            (_, Some(t)) => Some(
+                t.plots
+                    .clone()
+                    .unwrap_or_else(|| PathBuf::from("."))
+                    .join(format!("eval-{}-episode0.png", t.updates.unwrap_or(0))),
+            ),
+            (_, None) => Some(PathBuf::from(format!(
+                "eval-{}-episode0.png",
+                name.replace(['(', ')', '='], "")
+            ))),
+        });
+    if let (Some(p), Some(t)) = (&plot, &trace) {
+        draw_episode(p, t)?;
+    }
+    let (success, success_std) = mean_std(rows.iter().map(|r| r.success));
+    let (safety, safety_std) = mean_std(rows.iter().map(|r| r.safety));
+    let (episode_return, return_std) = mean_std(rows.iter().map(|r| r.episode_return));
     Ok(EvalReport {
-        checkpoint: ckpt_path,
-        updates: ckpt.manifest.updates,
-        success: mean_std(rows.iter().map(|r| f64::from(r.0))),
-        safety: mean_std(rows.iter().map(|r| f64::from(r.1))),
-        episode_return: mean_std(rows.iter().map(|r| r.2)),
-        episodes: rows,
-        plot,
+        policy: name,
+        source: trained.as_ref().map(|t| t.origin.clone()),
+        updates: trained.as_ref().and_then(|t| t.updates),
+        env: format!("{:?}", config.env.task).to_lowercase(),
+        seed: opts.seed,
+        episodes: rows.len(),
+        success,
+        safety,
+        episode_return,
+        success_std,
+        safety_std,
+        return_std,
+        per_episode: rows,
+        plot: plot.filter(|_| trace.is_some()),
     })
+}
+
+/// Copies the newest checkpoint's actor of run `run` and the run's config into `dir` with a
+/// [`PolicyManifest`], so that `alsac eval --policy-dir dir` can load it without the run.
+pub fn write_policy_dir(run: &Path, dir: &Path, algo: &str, trained_by: &str) -> Result<()> {
+    let (newest, _) = alsac_learner::checkpoint::newest(&run.join("checkpoints"))?;
+    let c = newest.with_context(|| format!("{}: no complete checkpoint", run.display()))?;
+    let config = RunConfig::from_toml_file(&run.join("config.toml"))?;
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    std::fs::copy(
+        c.path.join("actor.safetensors"),
+        dir.join("actor.safetensors"),
+    )
+    .with_context(|| format!("copying the actor into {}", dir.display()))?;
+    std::fs::write(dir.join("config.toml"), config.to_toml_string()?)?;
+    let manifest = PolicyManifest {
+        algo: algo.to_string(),
+        env: format!("{:?}", config.env.task).to_lowercase(),
+        updates: alsac_learner::checkpoint::read(&c.path)?.manifest.updates,
+        trained_by: trained_by.to_string(),
+        config: "config.toml".into(),
+        actor: "actor.safetensors".into(),
+    };
+    std::fs::write(
+        dir.join(POLICY_MANIFEST),
+        toml::to_string_pretty(&manifest)?,
+    )?;
+    Ok(())
 }
 
 /// Top (x-y) and side (x-z) views side by side, equal scales.
@@ -244,34 +556,35 @@ fn draw_episode(path: &Path, t: &Trace) -> Result<()> {
 
 /// Prints the report as a table.
 pub fn print(report: &EvalReport) {
-    println!(
-        "checkpoint {} (update {})",
-        report.checkpoint.display(),
-        report.updates
-    );
+    match (&report.source, report.updates) {
+        (Some(s), Some(u)) => println!("{} from {} (update {u})", report.policy, s.display()),
+        _ => println!("{}", report.policy),
+    }
     println!(
         "{:>8} {:>9} {:>9} {:>11}",
         "episode", "success", "safety", "return"
     );
-    for (i, (s, f, r)) in report.episodes.iter().enumerate() {
+    for (i, r) in report.per_episode.iter().enumerate() {
         println!(
             "{:>8} {:>8.1}% {:>8.1}% {:>11.1}",
             i,
-            100.0 * s,
-            100.0 * f,
-            r
+            100.0 * r.success,
+            100.0 * r.safety,
+            r.episode_return
         );
     }
     println!(
         "{:>8} {:>8.1}% {:>8.1}% {:>11.1}\n{:>8} {:>8.1}% {:>8.1}% {:>11.1}",
         "mean",
-        100.0 * report.success.0,
-        100.0 * report.safety.0,
-        report.episode_return.0,
+        100.0 * report.success,
+        100.0 * report.safety,
+        report.episode_return,
         "std",
-        100.0 * report.success.1,
-        100.0 * report.safety.1,
-        report.episode_return.1
+        100.0 * report.success_std,
+        100.0 * report.safety_std,
+        report.return_std
     );
-    println!("episode 0: {}", report.plot.display());
+    if let Some(p) = &report.plot {
+        println!("episode 0: {}", p.display());
+    }
 }

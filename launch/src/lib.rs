@@ -5,8 +5,10 @@ pub mod bench;
 pub mod bench_system;
 pub mod children;
 pub mod eval;
+pub mod experiment;
 pub mod plot;
 pub mod probe;
+pub mod report;
 pub mod tools;
 pub mod train;
 

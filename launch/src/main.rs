@@ -42,30 +42,72 @@ enum Command {
         /// The run's seed.
         #[arg(long)]
         seed: Option<u64>,
+        /// The reward preset: additive (ours, the default), paper or euclidean-sparse.
+        #[arg(long, value_parser = parse_reward)]
+        reward: Option<alsac_common::config::RewardVariant>,
         /// The run directory (default `runs/<name>`).
         #[arg(long)]
         run_dir: Option<PathBuf>,
     },
-    /// Evaluate the deterministic policy of a checkpoint on fresh episodes.
+    /// Evaluate a policy on fresh episodes: a trained one (deterministic) or a baseline.
     Eval {
         /// A run directory (its newest checkpoint).
-        #[arg(long, conflicts_with = "checkpoint")]
+        #[arg(long, conflicts_with_all = ["checkpoint", "policy_dir", "policy"])]
         run: Option<PathBuf>,
         /// A checkpoint folder (`<run>/checkpoints/ckpt-...`).
-        #[arg(long)]
+        #[arg(long, conflicts_with_all = ["policy_dir", "policy"])]
         checkpoint: Option<PathBuf>,
-        /// The task (default: the run's).
+        /// A shipped policy folder (`assets/policies/<algo>-<env>/`).
+        #[arg(long, conflicts_with = "policy")]
+        policy_dir: Option<PathBuf>,
+        /// A baseline: random, scripted, apf, apf:GAIN or oracle.
+        #[arg(long)]
+        policy: Option<String>,
+        /// The env config for a baseline (default: the embedded one).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// The task (default: the run's, or the config's).
         #[arg(long, value_enum)]
         env: Option<alsac_launch::train::EnvName>,
         /// Episodes.
         #[arg(long, default_value_t = 20)]
         episodes: u64,
-        /// Seed of the scenes.
+        /// Base seed of the scenes (training never draws these scenes).
         #[arg(long, default_value_t = 12345)]
         seed: u64,
+        /// Threads sharing the episodes.
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        /// Draw episode 0 here (PNG).
+        #[arg(long)]
+        plot: Option<PathBuf>,
         /// Also write the report as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
+    },
+    /// Run a grid of training runs (algorithm x env x reward x seed) with their evaluations
+    /// and the baselines, resumably, and write its report (Table 2's form).
+    Experiment {
+        /// The experiment file (TOML).
+        file: PathBuf,
+        /// Only rewrite the report from what the runs wrote so far.
+        #[arg(long)]
+        report_only: bool,
+    },
+    /// Copy a run's newest policy into a shipped policy folder (`assets/policies/...`).
+    ShipPolicy {
+        /// The run directory.
+        #[arg(long)]
+        run: PathBuf,
+        /// The policy folder to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Its algorithm's name (sac, lstm-sac, al-sac, td3).
+        #[arg(long)]
+        algo: String,
+        /// How it was trained (the command), for the manifest.
+        #[arg(long)]
+        trained_by: String,
     },
     /// Continue a stopped or crashed run from its checkpoints and replay snapshot.
     Resume {
@@ -165,7 +207,7 @@ enum EnvCommand {
         /// Episodes.
         #[arg(long, default_value_t = 1)]
         episodes: u64,
-        /// The policy: only `random` for now (trained policies come with the learner).
+        /// The policy: random, scripted, apf, apf:GAIN or oracle (trained policies: `alsac eval`).
         #[arg(long, default_value = "random")]
         policy: String,
         /// The CSV file to write.
@@ -301,6 +343,17 @@ fn finish(outcome: &alsac_launch::train::RunOutcome) -> Result<()> {
     Ok(())
 }
 
+fn parse_reward(text: &str) -> Result<alsac_common::config::RewardVariant, String> {
+    alsac_common::config::RewardVariant::parse(text)
+        .ok_or_else(|| format!("expected additive, paper or euclidean-sparse, got {text:?}"))
+}
+
+fn parse_baseline(text: &str) -> Result<alsac_actor::sim::baselines::Baseline> {
+    alsac_actor::sim::baselines::Baseline::parse(text).with_context(|| {
+        format!("--policy {text:?}: expected random, scripted, apf, apf:GAIN (GAIN >= 0) or oracle")
+    })
+}
+
 fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
@@ -312,6 +365,7 @@ fn main() -> Result<()> {
             envs_per_actor,
             episodes,
             seed,
+            reward,
             run_dir,
         } => {
             let outcome = alsac_launch::train::train(&alsac_launch::train::TrainOptions {
@@ -322,6 +376,7 @@ fn main() -> Result<()> {
                 envs_per_actor,
                 episodes,
                 seed,
+                reward,
                 run_dir,
             })?;
             finish(&outcome)
@@ -329,23 +384,59 @@ fn main() -> Result<()> {
         Command::Eval {
             run,
             checkpoint,
+            policy_dir,
+            policy,
+            config,
             env,
             episodes,
             seed,
+            threads,
+            plot,
             json,
         } => {
-            let report = alsac_launch::eval::eval(
-                run.as_deref(),
-                checkpoint.as_deref(),
+            use alsac_launch::eval::PolicySource;
+            let source = match (run, checkpoint, policy_dir, policy) {
+                (Some(d), None, None, None) => PolicySource::Run(d),
+                (None, Some(c), None, None) => PolicySource::Checkpoint(c),
+                (None, None, Some(d), None) => PolicySource::PolicyDir(d),
+                (None, None, None, Some(p)) => PolicySource::Baseline(parse_baseline(&p)?),
+                _ => bail!("give exactly one of --run, --checkpoint, --policy-dir and --policy"),
+            };
+            let report = alsac_launch::eval::eval(&alsac_launch::eval::EvalOptions {
+                source,
+                config,
                 env,
                 episodes,
                 seed,
-            )?;
+                threads,
+                plot,
+            })?;
             alsac_launch::eval::print(&report);
             if let Some(path) = json {
                 std::fs::write(&path, serde_json::to_string_pretty(&report)?)
                     .with_context(|| format!("writing {}", path.display()))?;
             }
+            Ok(())
+        }
+        Command::Experiment { file, report_only } => {
+            if report_only {
+                let exp = alsac_launch::experiment::ExperimentConfig::from_file(&file)?;
+                alsac_launch::report::write(&exp, &exp.root())?;
+                println!("{}", exp.root().join("report.md").display());
+            } else {
+                let root = alsac_launch::experiment::run(&file)?;
+                println!("{}", root.join("report.md").display());
+            }
+            Ok(())
+        }
+        Command::ShipPolicy {
+            run,
+            out,
+            algo,
+            trained_by,
+        } => {
+            alsac_launch::eval::write_policy_dir(&run, &out, &algo, &trained_by)?;
+            println!("wrote {}", out.display());
             Ok(())
         }
         Command::Resume { run_dir } => finish(&alsac_launch::train::resume(&run_dir)?),
@@ -476,11 +567,10 @@ fn main() -> Result<()> {
                     out,
                 },
         } => {
-            if policy != "random" {
-                bail!("--policy {policy:?}: only `random` is available until the learner exists");
-            }
+            let baseline = parse_baseline(&policy)?;
             let config = load(config.as_ref())?;
-            let summaries = alsac_launch::tools::rollout(&config, seed, episodes.max(1), &out)?;
+            let summaries =
+                alsac_launch::tools::rollout(&config, baseline, seed, episodes.max(1), &out)?;
             alsac_launch::tools::print_summaries(&summaries);
             println!("wrote {}", out.display());
             Ok(())

@@ -315,6 +315,75 @@ pub fn line_chart(
     c.save(path)
 }
 
+/// Series of `(x, mean, low, high)` on common axes: each mean as a line over its band
+/// `[low, high]`, shaded in a light tint of the line's colour, saved to `path`.
+pub fn band_chart(
+    path: &Path,
+    title: &str,
+    xname: &str,
+    yname: &str,
+    series: &[(&str, &[(f64, f64, f64, f64)])],
+    y_range: Option<(f64, f64)>,
+) -> Result<()> {
+    let (w, h) = (800usize, 480usize);
+    let mut c = Canvas::new(w, h);
+    let finite = |p: &&(f64, f64, f64, f64)| p.0.is_finite() && p.2.is_finite() && p.3.is_finite();
+    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    for p in series.iter().flat_map(|(_, s)| s.iter()).filter(finite) {
+        x0 = x0.min(p.0);
+        x1 = x1.max(p.0);
+        y0 = y0.min(p.2);
+        y1 = y1.max(p.3);
+    }
+    if x0 > x1 {
+        (x0, x1, y0, y1) = (0.0, 1.0, 0.0, 1.0);
+    }
+    if x1 - x0 < 1e-9 {
+        x1 = x0 + 1.0;
+    }
+    if let Some(r) = y_range {
+        (y0, y1) = r;
+    } else {
+        let pad = ((y1 - y0) * 0.05).max(1e-3);
+        (y0, y1) = (y0 - pad, y1 + pad);
+    }
+    let axes = Axes {
+        area: (70.0, 50.0, w as f64 - 20.0, h as f64 - 50.0),
+        x: (x0, x1),
+        y: (y0, y1),
+    };
+    axes.draw(&mut c, title, xname, yname);
+    for (i, (_, s)) in series.iter().enumerate() {
+        let colour = COLOURS[i % COLOURS.len()];
+        let tint = colour.map(|v| (v as u16 + 3 * 255).div_euclid(4) as u8);
+        for p in s.iter().filter(finite) {
+            let lo = axes.at(p.0, p.2.clamp(y0, y1));
+            let hi = axes.at(p.0, p.3.clamp(y0, y1));
+            c.line(lo, hi, tint, 2);
+        }
+    }
+    for (i, (name, s)) in series.iter().enumerate() {
+        let colour = COLOURS[i % COLOURS.len()];
+        let mut prev: Option<(f64, f64)> = None;
+        for p in s.iter().filter(finite) {
+            let q = axes.at(p.0, p.1.clamp(y0, y1));
+            if let Some(r) = prev {
+                c.line(r, q, colour, 2);
+            }
+            prev = Some(q);
+        }
+        let ly = 60 + 14 * i as i64;
+        c.line(
+            (w as f64 - 190.0, ly as f64 + 3.0),
+            (w as f64 - 170.0, ly as f64 + 3.0),
+            colour,
+            3,
+        );
+        c.text(w as i64 - 164, ly, name, BLACK, 1);
+    }
+    c.save(path)
+}
+
 /// The mean over a trailing window of `n` values at each point.
 pub fn moving_average(v: &[f64], n: usize) -> Vec<f64> {
     let mut out = Vec::with_capacity(v.len());

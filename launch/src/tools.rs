@@ -3,9 +3,9 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use alsac_actor::sim::baselines::{Baseline, Controller};
 use alsac_actor::sim::{PandaEnv, RobotModel};
 use alsac_common::config::RunConfig;
-use alsac_common::rng::Rng;
 use alsac_common::wire::{ActorId, EnvId, EpisodeSummary, OBS_DIM};
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
@@ -76,9 +76,10 @@ pub fn forward_kinematics(urdf: &Path, q: &[f64]) -> Result<FkReport> {
     })
 }
 
-/// Runs `episodes` episodes of the random policy and writes one CSV row per step.
+/// Runs `episodes` episodes of a baseline policy and writes one CSV row per step.
 pub fn rollout(
     config: &RunConfig,
+    baseline: Baseline,
     seed: u64,
     episodes: u64,
     out: &Path,
@@ -86,7 +87,7 @@ pub fn rollout(
     let urdf = resolve_asset(&config.env.urdf).context("env.urdf")?;
     let model = RobotModel::from_file(&urdf)?;
     let mut env = PandaEnv::new(&config.env, &model, seed, ActorId(0), EnvId(0))?;
-    let mut rng = Rng::new(seed ^ 0x524f_4c4c);
+    let mut policy = Controller::new(baseline, &env, &model, seed ^ 0x524f_4c4c)?;
     let file = std::fs::File::create(out).with_context(|| format!("creating {}", out.display()))?;
     let mut csv = std::io::BufWriter::new(file);
     let mut header = vec!["episode".to_string(), "step".into(), "time_s".into()];
@@ -102,7 +103,7 @@ pub fn rollout(
     for episode in 0..episodes {
         env.reset(&mut obs);
         loop {
-            let a = [0, 1, 2].map(|_| rng.next_f64() as f32 * 2.0 - 1.0);
+            let a = policy.act(&env)?;
             let o = env.step(a, &mut obs)?;
             let (_, step) = env.position();
             let q = env.joint_positions().to_vec();

@@ -13,7 +13,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use alsac_actor::sim::model::RobotModel;
-use alsac_common::config::{AlgorithmKind, EncoderKind, RunConfig, Task};
+use alsac_common::config::{AlgorithmKind, EncoderKind, RewardVariant, RunConfig, Task};
 use alsac_common::transport::topology::Topology;
 use alsac_common::transport::Transport;
 use alsac_common::wire::{EpisodeSummary, ReplayStats};
@@ -62,6 +62,8 @@ pub struct TrainOptions {
     pub episodes: Option<u64>,
     /// `--seed`.
     pub seed: Option<u64>,
+    /// `--reward`.
+    pub reward: Option<RewardVariant>,
     /// `--run-dir`.
     pub run_dir: Option<PathBuf>,
 }
@@ -102,6 +104,9 @@ pub fn resolve_config(opts: &TrainOptions) -> Result<RunConfig> {
     }
     if let Some(s) = opts.seed {
         config.run.seed = s;
+    }
+    if let Some(r) = opts.reward {
+        config.env.reward = r;
     }
     config
         .validate(&origin)
@@ -269,6 +274,8 @@ pub fn train(opts: &TrainOptions) -> Result<RunOutcome> {
     if config.run.name.is_empty() {
         config.run.name = stem;
     }
+    // The run's config names every reward constant it trains with, not only the preset.
+    config.env.resolve_reward();
     for d in [
         dir.checkpoints(),
         dir.replay(),

@@ -31,6 +31,19 @@ pub struct ArmShape {
     pub shape: SharedShape,
 }
 
+/// The arm's dynamic state: enough to continue its motion elsewhere (a planner's copy).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ArmState {
+    /// Joint angles, rad.
+    pub q: Vec<f32>,
+    /// The multibody's generalised velocities, rad/s.
+    pub velocity: Vec<f32>,
+    /// Motor targets, rad.
+    pub targets: Vec<f32>,
+    /// Linear and angular velocity of every body, for the observation's end-effector velocity.
+    pub body_velocities: Vec<(Vector, Vector)>,
+}
+
 /// The simulated arm.
 pub struct Arm {
     world: PhysicsWorld,
@@ -300,6 +313,11 @@ impl Arm {
         Ok(arm)
     }
 
+    /// Bodies: the base, then one per actuated joint.
+    pub fn body_count(&self) -> usize {
+        self.bodies.len()
+    }
+
     /// Degrees of freedom.
     pub fn dofs(&self) -> usize {
         self.joints.len()
@@ -361,6 +379,43 @@ impl Arm {
         }
         self.set_targets(q);
         self.refresh_shapes();
+    }
+
+    /// The dynamic state, written into `out` (whose buffers are reused).
+    pub fn save_state(&self, out: &mut ArmState) {
+        out.q.resize(self.dofs(), 0.0);
+        self.joint_positions(&mut out.q);
+        out.velocity.clear();
+        if let Some(mb) = self.multibody() {
+            out.velocity.extend(mb.generalized_velocity().iter());
+        }
+        out.targets.clear();
+        out.targets.extend_from_slice(&self.targets);
+        out.body_velocities.clear();
+        out.body_velocities.extend(self.bodies.iter().map(|h| {
+            self.world
+                .bodies
+                .get(*h)
+                .map_or((Vector::ZERO, Vector::ZERO), |b| (b.linvel(), b.angvel()))
+        }));
+    }
+
+    /// Puts the arm in `state` (saved from an arm of the same model).
+    pub fn restore_state(&mut self, state: &ArmState) {
+        self.set_configuration(&state.q);
+        self.set_targets(&state.targets);
+        if let Some((mb, _)) = self.world.multibody_joints.get_mut(self.joints[0]) {
+            let mut v = mb.generalized_velocity_mut();
+            if v.len() == state.velocity.len() {
+                v.copy_from_slice(&state.velocity);
+            }
+        }
+        for (h, (lin, ang)) in self.bodies.iter().zip(&state.body_velocities) {
+            if let Some(body) = self.world.bodies.get_mut(*h) {
+                body.set_linvel(*lin, false);
+                body.set_angvel(*ang, false);
+            }
+        }
     }
 
     /// Sets the motor targets, clamped to the joint limits.

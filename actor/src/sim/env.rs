@@ -1,13 +1,13 @@
 //! The paper's dynamic tracking task (SPEC.md section 2): the Panda's tool centre point follows
 //! a target moving along world Y among three moving obstacle spheres.
 
-use alsac_common::config::{RewardVariant, TaskConfig};
+use alsac_common::config::{RewardWeights, TaskConfig};
 use alsac_common::rng::Rng;
 use alsac_common::wire::{ActorId, EnvId, EpisodeId, EpisodeSummary, ACTION_DIM, OBS_DIM};
 use rapier3d::glamx::{Quat, Vec3};
 use rapier3d::math::Pose;
 
-use super::arm::Arm;
+use super::arm::{Arm, ArmState};
 use super::model::RobotModel;
 use super::SimError;
 
@@ -51,27 +51,68 @@ impl StepOutcome {
     }
 }
 
-/// The branches of the reward, given the distances.
+/// The reward of one step under `cfg`'s preset and overrides, given the distances.
 pub fn reward(cfg: &TaskConfig, d_t: f32, d_prev: f32, d_o: f32) -> f32 {
-    if d_t < cfg.delta_m() {
-        cfg.reward_goal
-    } else if d_o < cfg.collision_distance_m {
-        cfg.reward_collision
+    reward_with(
+        &cfg.reward_weights(),
+        cfg.delta_m(),
+        cfg.collision_distance_m,
+        d_t,
+        d_prev,
+        d_o,
+    )
+}
+
+/// The reward of one step (SPEC section 2), given the distances: the paper's branches, or
+/// every term added (`RewardWeights::additive`).
+pub fn reward_with(
+    w: &RewardWeights,
+    delta_m: f32,
+    collision_m: f32,
+    d_t: f32,
+    d_prev: f32,
+    d_o: f32,
+) -> f32 {
+    let goal = d_t < delta_m;
+    let collided = d_o < collision_m;
+    let shaped = || {
+        w.distance * d_t
+            + w.progress * (d_prev - d_t)
+            + w.obstacle * (1.0 / (1.0 + d_o)).powf(w.obstacle_exponent)
+    };
+    if w.additive {
+        shaped() + if goal { w.goal } else { 0.0 } + if collided { w.collision } else { 0.0 }
+    } else if goal {
+        w.goal
+    } else if collided {
+        w.collision
     } else {
-        let r_t = cfg.reward_distance_weight * d_t;
-        let r_diff = match cfg.reward {
-            RewardVariant::DenseDiff => cfg.reward_progress_weight * (d_prev - d_t),
-            RewardVariant::EuclideanSparse => 0.0,
-        };
-        let r_o =
-            cfg.reward_obstacle_weight * (1.0 / (1.0 + d_o)).powf(cfg.reward_obstacle_exponent);
-        r_t + r_diff + r_o
+        shaped()
     }
+}
+
+/// Everything of a [`PandaEnv`] that a step reads or changes but its random generator: a
+/// planner copies it into its own env to try actions ahead (`actor::baselines::Oracle`).
+#[derive(Debug, Clone, Default)]
+pub struct EnvState {
+    arm: ArmState,
+    episode: EpisodeId,
+    step: u32,
+    target: Vec3,
+    target_velocity: Vec3,
+    obstacles: Vec<Obstacle>,
+    prev_distance: f32,
+    last_obs: Vec<f32>,
+    episode_return: f64,
+    success_steps: u32,
+    collision_steps: u32,
+    diverged: u32,
 }
 
 /// One Panda tracking environment.
 pub struct PandaEnv {
     cfg: TaskConfig,
+    weights: RewardWeights,
     arm: Arm,
     rng: Rng,
     actor: ActorId,
@@ -120,6 +161,7 @@ impl PandaEnv {
         let dofs = arm.dofs();
         Ok(Self {
             cfg: cfg.clone(),
+            weights: cfg.reward_weights(),
             arm,
             rng: Rng::new(seed),
             actor,
@@ -143,6 +185,12 @@ impl PandaEnv {
             q: vec![0.0; dofs],
             q_target: vec![0.0; dofs],
         })
+    }
+
+    /// Restarts the scene generator from `seed`: the next [`PandaEnv::reset`] draws the
+    /// scene an env created with `seed` would draw first.
+    pub fn reseed(&mut self, seed: u64) {
+        self.rng = Rng::new(seed);
     }
 
     fn uniform(&mut self, lo: f32, hi: f32) -> f32 {
@@ -300,7 +348,14 @@ impl PandaEnv {
         self.arm.refresh_shapes();
         let d_t = (self.arm.tcp_pose().translation - self.target).length();
         let d_o = self.obstacle_distance();
-        let r = reward(&self.cfg, d_t, self.prev_distance, d_o);
+        let r = reward_with(
+            &self.weights,
+            self.cfg.delta_m(),
+            self.cfg.collision_distance_m,
+            d_t,
+            self.prev_distance,
+            d_o,
+        );
         let collided = d_o < self.cfg.collision_distance_m;
         self.prev_distance = d_t;
         self.episode_return += r as f64;
@@ -349,6 +404,49 @@ impl PandaEnv {
             final_distance_m: self.prev_distance,
             diverged_resets: self.diverged,
         }
+    }
+
+    /// Copies the state into `out` (its buffers are reused).
+    pub fn save_state(&self, out: &mut EnvState) {
+        self.arm.save_state(&mut out.arm);
+        out.episode = self.episode;
+        out.step = self.step;
+        out.target = self.target;
+        out.target_velocity = self.target_velocity;
+        out.obstacles.clear();
+        out.obstacles.extend_from_slice(&self.obstacles);
+        out.prev_distance = self.prev_distance;
+        out.last_obs.clear();
+        out.last_obs.extend_from_slice(&self.last_obs);
+        out.episode_return = self.episode_return;
+        out.success_steps = self.success_steps;
+        out.collision_steps = self.collision_steps;
+        out.diverged = self.diverged;
+    }
+
+    /// Continues from `state`, saved from an env of the same config and robot.
+    pub fn restore_state(&mut self, state: &EnvState) {
+        self.arm.restore_state(&state.arm);
+        self.episode = state.episode;
+        self.step = state.step;
+        self.target = state.target;
+        self.target_velocity = state.target_velocity;
+        for (o, s) in self.obstacles.iter_mut().zip(&state.obstacles) {
+            *o = *s;
+        }
+        self.prev_distance = state.prev_distance;
+        if state.last_obs.len() == OBS_DIM {
+            self.last_obs.copy_from_slice(&state.last_obs);
+        }
+        self.episode_return = state.episode_return;
+        self.success_steps = state.success_steps;
+        self.collision_steps = state.collision_steps;
+        self.diverged = state.diverged;
+    }
+
+    /// The current observation (as the last step or reset wrote it).
+    pub fn observation(&self) -> [f32; OBS_DIM] {
+        self.last_obs
     }
 
     /// The current episode and step.

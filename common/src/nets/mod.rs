@@ -279,13 +279,13 @@ impl GaussianPolicy {
     pub fn distribution(&self, states: &Tensor, mask: &Tensor) -> Result<(Tensor, Tensor)> {
         let z = self.trunk.forward(&self.encoder.forward(states, mask)?)?;
         let mean = self.mean.forward(&z)?;
-        // A tanh-rescaled clamp keeps the gradient alive at the bounds.
-        let (lo, hi) = (self.log_std_min, self.log_std_max);
+        // A hard clamp, as Stable-Baselines3 does: a fresh head's output is near 0, so the
+        // initial std is near 1 and the policy explores. (A tanh rescale of the bounds starts
+        // at their midpoint instead: log-std -9, std 1e-4, for [-20, 2].)
         let log_std = self
             .log_std
             .forward(&z)?
-            .tanh()?
-            .affine((hi - lo) / 2.0, (hi + lo) / 2.0)?;
+            .clamp(self.log_std_min, self.log_std_max)?;
         Ok((mean, log_std))
     }
 

@@ -290,13 +290,12 @@ impl Policy {
         self.mean.forward(p, z, b, &mut tape.mean, false, None, th);
         self.log_std
             .forward(p, z, b, &mut tape.lsz, false, None, th);
-        let (scale, shift) = ((self.hi - self.lo) / 2.0, (self.hi + self.lo) / 2.0);
         let half_ln_2pi = (0.5 * (2.0 * std::f64::consts::PI).ln()) as f32;
         for r in 0..b {
             let mut lp = 0.0;
             for j in 0..ACTION_DIM {
                 let i = r * ACTION_DIM + j;
-                let ls = tape.lsz[i].tanh() * scale + shift;
+                let ls = tape.lsz[i].clamp(self.lo, self.hi);
                 let std = ls.exp();
                 let u = tape.mean[i] + std * noise[i];
                 tape.log_std[i] = ls;
@@ -327,15 +326,15 @@ impl Policy {
         let n = b * ACTION_DIM;
         ensure(&mut tape.dmean, n);
         ensure(&mut tape.dlsz, n);
-        let scale = (self.hi - self.lo) / 2.0;
         for i in 0..n {
             let a = tape.action[i];
             // d/du of -log(1 - tanh(u)^2) is 2 tanh(u).
             let du = daction[i] * (1.0 - a * a) + dlog_prob * 2.0 * a;
             tape.dmean[i] = du;
             let dls = -dlog_prob + du * tape.std[i] * noise[i];
-            let t = tape.lsz[i].tanh();
-            tape.dlsz[i] = dls * scale * (1.0 - t * t);
+            // The clamp passes the gradient strictly inside its bounds only.
+            let inside = tape.lsz[i] > self.lo && tape.lsz[i] < self.hi;
+            tape.dlsz[i] = if inside { dls } else { 0.0 };
         }
         let z = tape.trunk.output();
         let zw = self.mean.inp;

@@ -10,6 +10,9 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+mod task;
+pub use task::{RewardVariant, RewardWeights, Task, TaskConfig};
+
 /// Why a config was refused.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
@@ -93,161 +96,6 @@ impl Default for RunSection {
             seed: 0,
             actors: 2,
             episodes: 10_000,
-        }
-    }
-}
-
-/// Which of the paper's two tasks.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Task {
-    /// Goal threshold 0.1 m.
-    Env1,
-    /// Goal threshold 0.05 m.
-    Env2,
-}
-
-impl Task {
-    /// The task's goal threshold delta, metres.
-    pub fn goal_threshold_m(self) -> f32 {
-        match self {
-            Task::Env1 => 0.1,
-            Task::Env2 => 0.05,
-        }
-    }
-}
-
-/// Which reward of the paper.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum RewardVariant {
-    /// The paper's reward: distance, progress (`r_diff`), obstacle, goal and collision terms.
-    DenseDiff,
-    /// The paper's baseline "Euclidean + sparse": the same without `r_diff`.
-    EuclideanSparse,
-}
-
-/// `[env]`: every constant of the tracking task (SPEC §2). Distances in metres, speeds in m/s.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct TaskConfig {
-    /// `env1` or `env2`. Default `env1`.
-    pub task: Task,
-    /// Goal threshold delta, m; 0 means the task's (0.1 for env1, 0.05 for env2). Default 0.
-    pub goal_threshold_m: f32,
-    /// `dense-diff` (the paper's) or `euclidean-sparse` (its baseline). Default `dense-diff`.
-    pub reward: RewardVariant,
-    /// URDF of the arm, relative to the working directory or absolute.
-    /// Default `assets/panda/panda.urdf`.
-    pub urdf: PathBuf,
-    /// Actions per episode before truncation. Default 100.
-    pub episode_steps: u32,
-    /// Physics time step, s. Default 1/240.
-    pub physics_dt_secs: f32,
-    /// Physics steps per action. Default 10.
-    pub substeps: u32,
-    /// End-effector displacement per unit action, m. Default 0.05.
-    pub action_scale_m: f32,
-    /// Lower corner of the end-effector target box, m. Default (0.20, -0.50, 0.05).
-    pub workspace_min_m: [f32; 3],
-    /// Upper corner of the end-effector target box, m. Default (0.80, 0.50, 0.80).
-    pub workspace_max_m: [f32; 3],
-    /// Joint angles at reset, rad. Default the ready pose (0, -pi/4, 0, -3pi/4, 0, pi/2, pi/4).
-    pub ready_pose_rad: [f32; 7],
-    /// Target sphere radius, m (it never collides). Default 0.05.
-    pub target_radius_m: f32,
-    /// Target speed along world Y, m/s. Default 0.25.
-    pub target_speed_m_per_s: f32,
-    /// Range of the target's fixed x, m. Default (0.35, 0.55).
-    pub target_x_range_m: [f32; 2],
-    /// Range of the target's fixed z, m. Default (0.15, 0.50).
-    pub target_z_range_m: [f32; 2],
-    /// The target reflects at y = +-this, m. Default 0.30.
-    pub target_y_limit_m: f32,
-    /// Obstacle sphere radii, m. Default (0.1, 0.2, 0.3).
-    pub obstacle_radii_m: [f32; 3],
-    /// Obstacle speed, m/s. Default 0.25.
-    pub obstacle_speed_m_per_s: f32,
-    /// Lower corner of the box obstacles bounce in, m. Default (0.30, -0.70, 0.00).
-    pub obstacle_box_min_m: [f32; 3],
-    /// Upper corner of the box obstacles bounce in, m. Default (1.10, 0.70, 1.10).
-    pub obstacle_box_max_m: [f32; 3],
-    /// Clearance demanded at reset between obstacles and arm, and target and obstacles, m.
-    /// Default 0.05.
-    pub reset_clearance_m: f32,
-    /// d_o below this counts as a collision, m. Default 0.01.
-    pub collision_distance_m: f32,
-    /// Reward when d_t < delta. Default +15.
-    pub reward_goal: f32,
-    /// Reward when in collision. Default -30.
-    pub reward_collision: f32,
-    /// w1, weight of the distance term `w1 * d_t`. Default -800.
-    pub reward_distance_weight: f32,
-    /// w2, weight of the obstacle term `w2 * (1 / (1 + d_o))^p`. Default -25.
-    pub reward_obstacle_weight: f32,
-    /// w3, weight of the progress term `w3 * (d_{t-1} - d_t)`. Default +1500.
-    pub reward_progress_weight: f32,
-    /// p, exponent of the obstacle term. Default 35.
-    pub reward_obstacle_exponent: f32,
-    /// End the episode (a true terminal) on collision. Default false (the paper counts them).
-    pub terminate_on_collision: bool,
-    /// Damping of the damped-least-squares IK. Default 0.01 (rapier's 1.0 does not converge).
-    pub ik_damping: f32,
-}
-
-impl Default for TaskConfig {
-    fn default() -> Self {
-        use std::f32::consts::FRAC_PI_4;
-        Self {
-            task: Task::Env1,
-            goal_threshold_m: 0.0,
-            reward: RewardVariant::DenseDiff,
-            urdf: PathBuf::from("assets/panda/panda.urdf"),
-            episode_steps: 100,
-            physics_dt_secs: 1.0 / 240.0,
-            substeps: 10,
-            action_scale_m: 0.05,
-            workspace_min_m: [0.20, -0.50, 0.05],
-            workspace_max_m: [0.80, 0.50, 0.80],
-            ready_pose_rad: [
-                0.0,
-                -FRAC_PI_4,
-                0.0,
-                -3.0 * FRAC_PI_4,
-                0.0,
-                2.0 * FRAC_PI_4,
-                FRAC_PI_4,
-            ],
-            target_radius_m: 0.05,
-            target_speed_m_per_s: 0.25,
-            target_x_range_m: [0.35, 0.55],
-            target_z_range_m: [0.15, 0.50],
-            target_y_limit_m: 0.30,
-            obstacle_radii_m: [0.1, 0.2, 0.3],
-            obstacle_speed_m_per_s: 0.25,
-            obstacle_box_min_m: [0.30, -0.70, 0.00],
-            obstacle_box_max_m: [1.10, 0.70, 1.10],
-            reset_clearance_m: 0.05,
-            collision_distance_m: 0.01,
-            reward_goal: 15.0,
-            reward_collision: -30.0,
-            reward_distance_weight: -800.0,
-            reward_obstacle_weight: -25.0,
-            reward_progress_weight: 1500.0,
-            reward_obstacle_exponent: 35.0,
-            terminate_on_collision: false,
-            ik_damping: 0.01,
-        }
-    }
-}
-
-impl TaskConfig {
-    /// The goal threshold delta in force, m.
-    pub fn delta_m(&self) -> f32 {
-        if self.goal_threshold_m > 0.0 {
-            self.goal_threshold_m
-        } else {
-            self.task.goal_threshold_m()
         }
     }
 }
@@ -459,7 +307,7 @@ pub struct NetsConfig {
     pub lstm_hidden: u32,
     /// Hidden layers of the actor and critic heads. Default [512, 256].
     pub hidden: Vec<u32>,
-    /// Lower clamp of the policy's log-std. Default -20.
+    /// Lower clamp of the policy's log-std. Default -5 (cleanrl's bound; SPEC section 3).
     pub log_std_min: f32,
     /// Upper clamp of the policy's log-std. Default 2.
     pub log_std_max: f32,
@@ -473,7 +321,7 @@ impl Default for NetsConfig {
             embed_dim: 256,
             lstm_hidden: 256,
             hidden: vec![512, 256],
-            log_std_min: -20.0,
+            log_std_min: -5.0,
             log_std_max: 2.0,
         }
     }
@@ -664,6 +512,24 @@ impl RunConfig {
             ));
         }
         positive("env.ik_damping", e.ik_damping as f64)?;
+        for (field, v) in [
+            ("env.reward_goal", e.reward_goal),
+            ("env.reward_collision", e.reward_collision),
+            ("env.reward_distance_weight", e.reward_distance_weight),
+            ("env.reward_obstacle_weight", e.reward_obstacle_weight),
+            ("env.reward_progress_weight", e.reward_progress_weight),
+            ("env.reward_obstacle_exponent", e.reward_obstacle_exponent),
+        ] {
+            if let Some(v) = v.filter(|v| !v.is_finite()) {
+                return Err(invalid(field, format!("must be a finite number, got {v}")));
+            }
+        }
+        if e.reward_obstacle_exponent.is_some_and(|p| p < 0.0) {
+            return Err(invalid(
+                "env.reward_obstacle_exponent",
+                "must not be negative".into(),
+            ));
+        }
         if e.urdf.as_os_str().is_empty() {
             return Err(invalid("env.urdf", "must name a URDF file".into()));
         }
