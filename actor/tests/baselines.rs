@@ -79,14 +79,14 @@ fn the_potential_field_pushes_the_hand_away_from_a_near_obstacle() {
     let mut obs = [0.0f32; OBS_DIM];
     env.reset(&mut obs);
     let tcp = env.arm().tcp_pose().translation;
-    // The target straight ahead in +x; an obstacle just above the hand, far from the target.
+    // The target straight ahead in +x; an obstacle beside the hand (+y), 3 cm from it.
     let far = |r: f32| Obstacle {
         position: Vec3::new(1.1 - r, 0.7 - r, 1.1 - r),
         velocity: Vec3::ZERO,
         radius: r,
     };
     let near = Obstacle {
-        position: tcp + Vec3::new(0.0, 0.0, 0.15),
+        position: tcp + Vec3::new(0.0, 0.13, 0.0),
         velocity: Vec3::ZERO,
         radius: 0.1,
     };
@@ -111,8 +111,8 @@ fn the_potential_field_pushes_the_hand_away_from_a_near_obstacle() {
     let s = scripted.act(&env).expect("act");
     let p = apf.act(&env).expect("act");
     assert!(
-        p[2] < s[2] - 0.1,
-        "pushed down, away from the obstacle: {p:?} vs {s:?}"
+        p[1] < s[1] - 0.1,
+        "pushed along -y, away from the obstacle: {p:?} vs {s:?}"
     );
     let mut off = Controller::new(
         Baseline::Apf(Apf {

@@ -415,3 +415,47 @@ fn terminate_on_collision_ends_the_episode_as_a_true_terminal() {
     let out = env.step([0.0; 3], &mut obs).expect("steps");
     assert!(out.reward == -30.0 && !out.done());
 }
+
+/// Regression: rapier's IK, clamped to the joint limits after solving, let random actions
+/// drive the arm into stretched, flipped configurations it never left (steering afterwards
+/// tracked the target on 62% of the steps, the hand below the table). `sim::ik` keeps limits
+/// and posture inside the solve.
+#[test]
+fn steering_still_tracks_after_seventy_random_actions() {
+    let cfg = TaskConfig {
+        obstacle_radii_m: [0.001; 3],
+        ..TaskConfig::default()
+    };
+    let mut env = env_with(&cfg, 3);
+    let mut rng = Rng::new(1);
+    let mut obs = [0.0; OBS_DIM];
+    let (mut on_target, mut steps) = (0u32, 0u32);
+    let down = env.arm().tcp_pose().rotation;
+    for _ in 0..6 {
+        env.reset(&mut obs);
+        loop {
+            let (_, step) = env.position();
+            let a = if step < 70 {
+                [0, 1, 2].map(|_| rng.next_f64() as f32 * 2.0 - 1.0)
+            } else {
+                let ee = Vec3::from_slice(&obs[0..3]);
+                let target =
+                    Vec3::from_slice(&obs[6..9]) + Vec3::from_slice(&obs[9..12]) * (10.0 / 240.0);
+                let a = (target - ee) / 0.05;
+                [a.x, a.y, a.z].map(|v| v.clamp(-1.0, 1.0))
+            };
+            let out = env.step(a, &mut obs).expect("steps");
+            if step >= 85 {
+                steps += 1;
+                on_target += u32::from(out.distance_to_target_m < 0.1);
+                let tilt = env.arm().tcp_pose().rotation.angle_between(down);
+                assert!(tilt < 0.1, "the hand tilted {tilt} rad from pointing down");
+            }
+            if out.done() {
+                break;
+            }
+        }
+    }
+    let rate = on_target as f32 / steps as f32;
+    assert!(rate > 0.95, "steering tracked on {rate} of the steps");
+}

@@ -7,9 +7,9 @@
 
 use rapier3d::glamx::{DQuat, DVec3};
 use rapier3d::math::{Pose, Vector};
-use rapier3d::na::DVector;
 use rapier3d::prelude::*;
 
+use super::ik::{Chain, IkOptions};
 use super::model::{Frame, JointKind, RobotModel};
 use super::SimError;
 
@@ -59,11 +59,13 @@ pub struct Arm {
     shapes: Vec<ArmShape>,
     /// World poses of the shapes, refreshed by [`Arm::refresh_shapes`].
     shape_poses: Vec<Pose>,
-    ik_options: InverseKinematicsOption,
-    displacements: DVector<f32>,
+    chain: Chain,
+    ik_options: IkOptions,
+    /// The posture the IK prefers in its null space, rad.
+    rest: Vec<f64>,
+    ik_start: Vec<f64>,
+    ik_out: Vec<f64>,
     targets: Vec<f32>,
-    /// Scratch for the measured configuration, so a step allocates nothing.
-    current: Vec<f32>,
     /// What the arm was built from, to rebuild it after the state went non-finite.
     recipe: Recipe,
 }
@@ -142,12 +144,11 @@ impl Arm {
                 "{tcp_link:?} is not carried by the last joint"
             )));
         }
-        let tcp_local = in_body[tcp_link_id]
-            .then(&Frame {
-                translation: DVec3::new(0.0, 0.0, tcp_offset_m),
-                rotation: DQuat::IDENTITY,
-            })
-            .to_pose();
+        let tcp_frame = in_body[tcp_link_id].then(&Frame {
+            translation: DVec3::new(0.0, 0.0, tcp_offset_m),
+            rotation: DQuat::IDENTITY,
+        });
+        let tcp_local = tcp_frame.to_pose();
 
         let mut world = PhysicsWorld::new();
         world.gravity = Vector::new(0.0, 0.0, -9.81);
@@ -220,6 +221,7 @@ impl Arm {
             bodies.push(world.insert_body(builder.pose(zero[link].to_pose())));
         }
 
+        let mut chain_joints = Vec::with_capacity(actuated.len());
         let mut joints = Vec::with_capacity(actuated.len());
         let mut lower = Vec::with_capacity(actuated.len());
         let mut upper = Vec::with_capacity(actuated.len());
@@ -235,6 +237,7 @@ impl Arm {
                 translation: DVec3::ZERO,
                 rotation: align,
             };
+            chain_joints.push((in_body[j.parent].then(&j.origin), j.axis));
             let (lo, hi) = if j.kind == JointKind::Continuous {
                 (f32::MIN, f32::MAX)
             } else {
@@ -281,6 +284,11 @@ impl Arm {
             .map(|h| world.multibody_joints.get(*h).map(|(_, l)| l))
             .collect::<Option<Vec<usize>>>()
             .ok_or_else(|| robot_err("rapier lost a joint of the arm".into()))?;
+        let (lower64, upper64): (Vec<f64>, Vec<f64>) = lower
+            .iter()
+            .zip(&upper)
+            .map(|(l, h)| (f64::from(*l), f64::from(*h)))
+            .unzip();
         let mut arm = Self {
             world,
             bodies,
@@ -291,16 +299,19 @@ impl Arm {
             tcp_local,
             shape_poses: vec![Pose::IDENTITY; shapes.len()],
             shapes,
-            ik_options: InverseKinematicsOption {
-                damping: ik_damping,
-                max_iters: 10,
-                constrained_axes: JointAxesMask::all(),
-                epsilon_linear: 1.0e-4,
-                epsilon_angular: 1.0e-3,
+            chain: Chain::new(chain_joints, tcp_frame, lower64.clone(), upper64.clone()),
+            ik_options: IkOptions {
+                damping: f64::from(ik_damping),
+                ..IkOptions::default()
             },
-            displacements: DVector::zeros(dofs),
+            rest: lower64
+                .iter()
+                .zip(&upper64)
+                .map(|(l, h)| 0.5 * (l.max(-1e3) + h.min(1e3)))
+                .collect(),
+            ik_start: vec![0.0; dofs],
+            ik_out: vec![0.0; dofs],
             targets: vec![0.0; dofs],
-            current: vec![0.0; dofs],
             recipe: Recipe {
                 model: model.clone(),
                 tcp_link: tcp_link.to_string(),
@@ -475,50 +486,40 @@ impl Arm {
         })
     }
 
-    /// Joint targets that bring the tool centre point to `target` (damped least squares on
-    /// the multibody Jacobian, starting from the current motor targets), clamped to the limits.
-    pub fn inverse_kinematics(&mut self, target: &Pose, out: &mut [f32]) {
-        // The IK moves the last body; ask for the body pose that puts the TCP on target.
-        let body_target = *target * self.tcp_local.inverse();
-        let mut current = std::mem::take(&mut self.current);
-        self.joint_positions(&mut current);
-        // nalgebra's SVD inside rapier's IK never returns on NaN input: never hand it one.
-        let finite = current.iter().chain(&self.targets).all(|v| v.is_finite())
-            && target.is_finite()
-            && self.is_finite();
-        let multibody = self
-            .world
-            .multibody_joints
-            .get(self.joints[0])
-            .map(|(mb, _)| mb);
-        match (multibody, finite) {
-            (Some(mb), true) => {
-                let last = self.links[self.links.len() - 1];
-                // Start from the commanded configuration: consecutive solves stay continuous.
-                self.displacements.fill(0.0);
-                for (k, l) in self.links.iter().enumerate() {
-                    if let Some(link) = mb.link(*l) {
-                        self.displacements[link.assembly_id()] = self.targets[k] - current[k];
-                    }
-                }
-                mb.inverse_kinematics(
-                    &self.world.bodies,
-                    last,
-                    &self.ik_options,
-                    &body_target,
-                    |_| true,
-                    &mut self.displacements,
-                );
-                for (k, l) in self.links.iter().enumerate() {
-                    let d = mb
-                        .link(*l)
-                        .map_or(0.0, |link| self.displacements[link.assembly_id()]);
-                    out[k] = (current[k] + d).clamp(self.lower[k], self.upper[k]);
-                }
-            }
-            _ => out.copy_from_slice(&self.targets),
+    /// The posture the IK prefers where the task leaves freedom (the null space), rad.
+    pub fn set_rest_posture(&mut self, q: &[f32]) {
+        for (r, v) in self.rest.iter_mut().zip(q) {
+            *r = f64::from(*v);
         }
-        self.current = current;
+    }
+
+    /// Joint targets that bring the tool centre point to `target` (`sim::ik`: damped least
+    /// squares on the kinematic chain, starting from the current motor targets, with the rest
+    /// posture in the null space), within the joint limits.
+    pub fn inverse_kinematics(&mut self, target: &Pose, out: &mut [f32]) {
+        let finite = self.targets.iter().all(|v| v.is_finite()) && target.is_finite();
+        if !finite {
+            out.copy_from_slice(&self.targets);
+            return;
+        }
+        for (s, t) in self.ik_start.iter_mut().zip(&self.targets) {
+            *s = f64::from(*t);
+        }
+        let goal = Frame {
+            translation: target.translation.as_dvec3(),
+            rotation: target.rotation.as_dquat(),
+        };
+        let (start, mut result) = (
+            std::mem::take(&mut self.ik_start),
+            std::mem::take(&mut self.ik_out),
+        );
+        self.chain
+            .solve(&start, &goal, &self.rest, &self.ik_options, &mut result);
+        for (o, r) in out.iter_mut().zip(&result) {
+            *o = *r as f32;
+        }
+        self.ik_start = start;
+        self.ik_out = result;
     }
 
     /// Recomputes the world poses of the collision shapes.

@@ -157,6 +157,7 @@ impl PandaEnv {
             });
         }
         arm.set_configuration(&cfg.ready_pose_rad);
+        arm.set_rest_posture(&cfg.ready_pose_rad);
         let down = arm.tcp_pose().rotation;
         let dofs = arm.dofs();
         Ok(Self {
