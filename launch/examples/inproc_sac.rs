@@ -12,6 +12,18 @@ use alsac_common::wire::{ActorId, ACTION_DIM, OBS_DIM};
 use alsac_learner::algorithm::{build, TrainBatch};
 use anyhow::{Context, Result};
 
+/// `OBS=relative`: target and obstacle positions as offsets from the end effector (the same
+/// information, linearly re-expressed).
+fn transform(o: &mut [f32]) {
+    if std::env::var("OBS").as_deref() == Ok("relative") {
+        for s in [6usize, 12, 18, 24] {
+            for k in 0..3 {
+                o[s + k] -= o[k];
+            }
+        }
+    }
+}
+
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let config = RunConfig::from_toml_file(std::path::Path::new(
@@ -34,6 +46,7 @@ fn main() -> Result<()> {
         .map(|i| {
             let mut o = [0.0; OBS_DIM];
             o.copy_from_slice(&envs.obs[i * OBS_DIM..(i + 1) * OBS_DIM]);
+            transform(&mut o);
             vec![o]
         })
         .collect();
@@ -82,6 +95,7 @@ fn main() -> Result<()> {
         for i in 0..e {
             let mut next = [0.0; OBS_DIM];
             next.copy_from_slice(&envs.next_obs[i * OBS_DIM..(i + 1) * OBS_DIM]);
+            transform(&mut next);
             hist[i].push(next);
             window(&hist[i], k + 1, &mut ws, &mut wm);
             rs.extend_from_slice(&ws);
@@ -94,6 +108,7 @@ fn main() -> Result<()> {
                 done_eps.push((s.success_rate, s.safety_rate, s.episode_return));
                 let mut o0 = [0.0; OBS_DIM];
                 o0.copy_from_slice(&envs.obs[i * OBS_DIM..(i + 1) * OBS_DIM]);
+                transform(&mut o0);
                 hist[i] = vec![o0];
             }
         }

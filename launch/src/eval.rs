@@ -140,12 +140,13 @@ impl Trace {
         }
     }
 
-    fn record(&mut self, o: &[f32; OBS_DIM]) {
-        self.ee.push([o[0], o[1], o[2]]);
-        self.target.push([o[6], o[7], o[8]]);
-        self.obstacles.push(std::array::from_fn(|i| {
-            [o[12 + 6 * i], o[13 + 6 * i], o[14 + 6 * i]]
-        }));
+    /// World positions now (whatever frame the observation uses).
+    fn record(&mut self, env: &PandaEnv) {
+        let (target, obstacles) = env.scene();
+        self.ee.push(env.arm().tcp_pose().translation.to_array());
+        self.target.push(target.to_array());
+        self.obstacles
+            .push(std::array::from_fn(|i| obstacles[i].position.to_array()));
     }
 }
 
@@ -366,14 +367,14 @@ pub fn eval(opts: &EvalOptions) -> Result<EvalReport> {
             agent.start(&obs);
             let mut tr = (i == 0).then(|| Trace::new(&env));
             if let Some(tr) = tr.as_mut() {
-                tr.record(&obs);
+                tr.record(&env);
             }
             loop {
                 let a = agent.act(&env)?;
                 let step = env.step(a, &mut obs)?;
                 agent.observe(&obs);
                 if let Some(tr) = tr.as_mut() {
-                    tr.record(&obs);
+                    tr.record(&env);
                 }
                 if step.done() {
                     break;

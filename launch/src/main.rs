@@ -21,7 +21,7 @@ struct Cli {
 enum Command {
     /// Train with the embedded default config, or the one given.
     Train {
-        /// Config file (TOML); default: the embedded paper defaults (AL-SAC, Env1, 2 actors).
+        /// Config file (TOML); default: the embedded one (SAC, Env1, 2 actors, 2,000 episodes).
         #[arg(long)]
         config: Option<PathBuf>,
         /// The task.
@@ -338,6 +338,26 @@ fn finish(outcome: &alsac_launch::train::RunOutcome) -> Result<()> {
             "alsac: done, {} episodes; plots in {}",
             outcome.episodes,
             outcome.run_dir.join("plots").display()
+        );
+        // The run's final policy, deterministic, on scenes training never drew.
+        let report = alsac_launch::eval::eval(&alsac_launch::eval::EvalOptions {
+            source: alsac_launch::eval::PolicySource::Run(outcome.run_dir.clone()),
+            config: None,
+            env: None,
+            episodes: 50,
+            seed: 900_001,
+            threads: 2,
+            plot: Some(outcome.run_dir.join("plots").join("eval-episode0.png")),
+        })?;
+        let path = outcome.run_dir.join("eval.json");
+        std::fs::write(&path, serde_json::to_string_pretty(&report)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+        eprintln!(
+            "alsac: final policy on 50 fresh scenes: success {:.1}%, safety {:.1}%, return {:.1} ({})",
+            100.0 * report.success,
+            100.0 * report.safety,
+            report.episode_return,
+            path.display()
         );
     }
     Ok(())

@@ -561,6 +561,39 @@ pub fn write_plots(dir: &RunDir) -> Result<()> {
     Ok(())
 }
 
+/// Learner updates per second of each encoder in the whole system on the 2 cores here
+/// (BENCHMARKS.md and RESULTS.md: SAC's MLP 55-70, LSTM-SAC about 8, AL-SAC about 2.5), for the
+/// duration printed at the start. Another machine will differ; the progress line's ETA
+/// measures.
+fn updates_per_sec_here(encoder: EncoderKind) -> f64 {
+    match encoder {
+        EncoderKind::Mlp => 60.0,
+        EncoderKind::Lstm => 8.0,
+        EncoderKind::AttnLstm => 2.5,
+    }
+}
+
+/// "SAC (mlp) for 2000 episodes (200000 env steps, 200000 updates): about 0.9 h ..." when
+/// the rate limiter sets the pace (it does by default); `None` with the limiter off.
+pub fn expected_duration(config: &RunConfig) -> Option<String> {
+    let spi = config.replay.samples_per_insert;
+    if spi <= 0.0 {
+        return None;
+    }
+    let steps = config.run.episodes * u64::from(config.env.episode_steps);
+    let updates = steps as f64 * spi / f64::from(config.learner.batch_size.max(1));
+    let rate = updates_per_sec_here(config.nets.encoder);
+    let hours = updates / rate / 3600.0;
+    Some(format!(
+        "{} ({:?} encoder) for {} episodes ({steps} env steps, {updates:.0} updates): about \
+         {hours:.1} h at {rate} updates/s, this encoder's rate on 2 cores of the machine it was \
+         measured on",
+        algo_name(config).to_uppercase(),
+        config.nets.encoder,
+        config.run.episodes,
+    ))
+}
+
 /// `pids`: one `name pid` line per child (0 while it waits for a restart), for tools and tests.
 fn write_pids(dir: &RunDir, children: &[Supervised]) {
     let text: String = children
@@ -614,6 +647,10 @@ fn supervise(
         run_id.as_str(),
         dir.root.display()
     ));
+    if let Some(line) = expected_duration(config) {
+        eprintln!("alsac: {line}");
+        event(&line);
+    }
 
     // Stale shared memory of a crashed earlier session of this run.
     let transport = Transport::connect(

@@ -1,5 +1,6 @@
 //! End-to-end scenarios against the real binaries, one module per area.
 
+mod experiment;
 mod replay;
 mod system;
 mod transport;

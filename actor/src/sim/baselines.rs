@@ -109,11 +109,11 @@ impl Default for OracleOptions {
 
 /// Where the target will be after one control period.
 fn steer(env: &PandaEnv) -> Vec3 {
-    let obs = env.observation();
     let cfg = env.config();
     let period = cfg.physics_dt_secs * cfg.substeps as f32;
-    let ee = Vec3::from_slice(&obs[0..3]);
-    let target = Vec3::from_slice(&obs[6..9]) + Vec3::from_slice(&obs[9..12]) * period;
+    let ee = env.arm().tcp_pose().translation;
+    let (target, _) = env.scene();
+    let target = target + env.target_velocity() * period;
     (target - ee) / cfg.action_scale_m
 }
 

@@ -1,7 +1,7 @@
 //! The paper's dynamic tracking task (SPEC.md section 2): the Panda's tool centre point follows
 //! a target moving along world Y among three moving obstacle spheres.
 
-use alsac_common::config::{RewardWeights, TaskConfig};
+use alsac_common::config::{ObservationKind, RewardWeights, TaskConfig};
 use alsac_common::rng::Rng;
 use alsac_common::wire::{ActorId, EnvId, EpisodeId, EpisodeSummary, ACTION_DIM, OBS_DIM};
 use rapier3d::glamx::{Quat, Vec3};
@@ -263,10 +263,15 @@ impl PandaEnv {
         let v = self.arm.tcp_velocity();
         obs[0..3].copy_from_slice(&tcp.to_array());
         obs[3..6].copy_from_slice(&v.to_array());
-        obs[6..9].copy_from_slice(&self.target.to_array());
+        // Positions of the other entities in the world frame, or relative to the hand.
+        let origin = match self.cfg.observation {
+            ObservationKind::Paper => Vec3::ZERO,
+            ObservationKind::Relative => tcp,
+        };
+        obs[6..9].copy_from_slice(&(self.target - origin).to_array());
         obs[9..12].copy_from_slice(&self.target_velocity.to_array());
         for (i, o) in self.obstacles.iter().enumerate() {
-            obs[12 + 6 * i..15 + 6 * i].copy_from_slice(&o.position.to_array());
+            obs[12 + 6 * i..15 + 6 * i].copy_from_slice(&(o.position - origin).to_array());
             obs[15 + 6 * i..18 + 6 * i].copy_from_slice(&o.velocity.to_array());
         }
     }
@@ -453,6 +458,11 @@ impl PandaEnv {
     /// The current episode and step.
     pub fn position(&self) -> (EpisodeId, u32) {
         (self.episode, self.step)
+    }
+
+    /// The target's velocity, m/s.
+    pub fn target_velocity(&self) -> Vec3 {
+        self.target_velocity
     }
 
     /// The target and obstacles.

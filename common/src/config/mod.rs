@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 mod task;
-pub use task::{RewardVariant, RewardWeights, Task, TaskConfig};
+pub use task::{ObservationKind, RewardVariant, RewardWeights, Task, TaskConfig};
 
 /// Why a config was refused.
 #[derive(Debug, thiserror::Error)]
@@ -84,7 +84,8 @@ pub struct RunSection {
     pub seed: u64,
     /// Actor processes. Default 2.
     pub actors: u32,
-    /// Stop after this many episodes in total over all environments. Default 10000 (the paper).
+    /// Stop after this many episodes in total over all environments. Default 2000 (200,000 env
+    /// steps, a few hours with SAC on 2 cores; the paper trained 10,000).
     pub episodes: u64,
 }
 
@@ -95,7 +96,7 @@ impl Default for RunSection {
             root_dir: PathBuf::from("runs"),
             seed: 0,
             actors: 2,
-            episodes: 10_000,
+            episodes: 2_000,
         }
     }
 }
@@ -297,7 +298,8 @@ pub enum EncoderKind {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct NetsConfig {
-    /// `mlp`, `lstm` or `attn-lstm`. Default `attn-lstm` (AL-SAC).
+    /// `mlp`, `lstm` or `attn-lstm`. Default `mlp` (SAC: it trains a working arm in hours on
+    /// 2 cores; AL-SAC's `attn-lstm` is `--algo al-sac` away).
     pub encoder: EncoderKind,
     /// History length K: states seen by the lstm encoders. Default 4.
     pub history_len: u32,
@@ -316,7 +318,7 @@ pub struct NetsConfig {
 impl Default for NetsConfig {
     fn default() -> Self {
         Self {
-            encoder: EncoderKind::AttnLstm,
+            encoder: EncoderKind::Mlp,
             history_len: 4,
             embed_dim: 256,
             lstm_hidden: 256,

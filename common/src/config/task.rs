@@ -69,6 +69,19 @@ impl RewardVariant {
     }
 }
 
+/// How the observation's 30 floats express positions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ObservationKind {
+    /// The paper's eq. 9: every position in the world frame.
+    Paper,
+    /// The same 30 floats in the same order, with the target's and each obstacle's position
+    /// given relative to the end effector (`p - p_ee`); the end effector's own position and
+    /// every velocity stay in the world frame. The same information, linearly re-expressed:
+    /// SAC learns to track from it about three times faster (RESULTS.md).
+    Relative,
+}
+
 /// The reward's constants in force: the preset's, with the config's overrides.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RewardWeights {
@@ -111,9 +124,9 @@ impl RewardWeights {
                 additive: true,
                 goal: 1.0,
                 collision: -1.0,
-                distance: -1.0,
+                distance: -5.0,
                 obstacle: -1.0,
-                progress: 0.0,
+                progress: 10.0,
                 obstacle_exponent: 35.0,
             },
         }
@@ -132,6 +145,9 @@ pub struct TaskConfig {
     /// name `dense-diff` is accepted) or `euclidean-sparse` (the paper's baseline). The
     /// `reward_*` keys below override single constants of it. Default `additive`.
     pub reward: RewardVariant,
+    /// `paper` (world positions, eq. 9) or `relative` (target and obstacle positions relative
+    /// to the end effector, same layout). Default `paper`.
+    pub observation: ObservationKind,
     /// URDF of the arm, relative to the working directory or absolute.
     /// Default `assets/panda/panda.urdf`.
     pub urdf: PathBuf,
@@ -179,7 +195,7 @@ pub struct TaskConfig {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reward_collision: Option<f32>,
     /// w1, weight of the distance term `w1 * d_t`, per m. Default: the preset's (paper -800,
-    /// additive -1).
+    /// additive -5).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reward_distance_weight: Option<f32>,
     /// w2, weight of the obstacle term `w2 * (1 / (1 + d_o))^p`. Default: the preset's (paper
@@ -187,7 +203,7 @@ pub struct TaskConfig {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reward_obstacle_weight: Option<f32>,
     /// w3, weight of the progress term `w3 * (d_{t-1} - d_t)`, per m. Default: the preset's
-    /// (paper +1500, euclidean-sparse and additive 0).
+    /// (paper +1500, euclidean-sparse 0, additive +10).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reward_progress_weight: Option<f32>,
     /// p, exponent of the obstacle term. Default: the preset's (35 in all three).
@@ -206,6 +222,7 @@ impl Default for TaskConfig {
             task: Task::Env1,
             goal_threshold_m: 0.0,
             reward: RewardVariant::Additive,
+            observation: ObservationKind::Paper,
             urdf: PathBuf::from("assets/panda/panda.urdf"),
             episode_steps: 100,
             physics_dt_secs: 1.0 / 240.0,
