@@ -273,6 +273,9 @@ pub fn run(path: &Path) -> Result<PathBuf> {
                 continue;
             }
             let kind = Baseline::parse(b).with_context(|| format!("baseline {b:?}"))?;
+            if let Some(d) = file.parent() {
+                fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+            }
             eprintln!("alsac experiment: baseline {b} on {}", env_name(env));
             let r = crate::eval::eval(&EvalOptions {
                 source: PolicySource::Baseline(kind),

@@ -194,14 +194,17 @@ fn a_short_run_writes_checkpoints_metrics_and_plots_and_its_counters_add_up() ->
     let table = String::from_utf8_lossy(&o.stdout);
     assert!(table.contains("mean") && table.contains("std"), "{table}");
     let report: Value = serde_json::from_str(&read(&report))?;
+    assert_eq!(u(&report, &["episodes"]), 3, "{report}");
     assert_eq!(
-        report["episodes"].as_array().map(Vec::len),
+        report["per_episode"].as_array().map(Vec::len),
         Some(3),
         "{report}"
     );
     assert_eq!(u(&report, &["updates"]), ckpts[0]);
-    let success = report["success"][0].as_f64().expect("success");
-    assert!((0.0..=1.0).contains(&success), "{report}");
+    for key in ["success", "safety"] {
+        let rate = report[key].as_f64().expect("rate");
+        assert!((0.0..=1.0).contains(&rate), "{report}");
+    }
     let png = std::fs::read(report["plot"].as_str().expect("plot"))?;
     assert_eq!(&png[..4], b"\x89PNG");
     let _ = std::fs::remove_dir_all(&root);
