@@ -4,6 +4,7 @@
 pub mod bench;
 pub mod bench_system;
 pub mod children;
+pub mod episode_plot;
 pub mod eval;
 pub mod experiment;
 pub mod plot;

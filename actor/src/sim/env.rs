@@ -188,6 +188,12 @@ impl PandaEnv {
         })
     }
 
+    /// Sets the collision cost `r_c` of the following steps (the curriculum of
+    /// `TaskConfig::reward_collision_final`).
+    pub fn set_collision_reward(&mut self, r_c: f32) {
+        self.weights.collision = r_c;
+    }
+
     /// Restarts the scene generator from `seed`: the next [`PandaEnv::reset`] draws the
     /// scene an env created with `seed` would draw first.
     pub fn reseed(&mut self, seed: u64) {
@@ -559,6 +565,13 @@ impl VecEnv {
     /// The environments.
     pub fn envs(&self) -> &[PandaEnv] {
         &self.envs
+    }
+
+    /// Sets the collision cost of every environment.
+    pub fn set_collision_reward(&mut self, r_c: f32) {
+        for env in &mut self.envs {
+            env.set_collision_reward(r_c);
+        }
     }
 
     /// Steps every environment with its action from `actions` (`[E x 3]`).

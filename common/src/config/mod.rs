@@ -517,6 +517,7 @@ impl RunConfig {
         for (field, v) in [
             ("env.reward_goal", e.reward_goal),
             ("env.reward_collision", e.reward_collision),
+            ("env.reward_collision_final", e.reward_collision_final),
             ("env.reward_distance_weight", e.reward_distance_weight),
             ("env.reward_obstacle_weight", e.reward_obstacle_weight),
             ("env.reward_progress_weight", e.reward_progress_weight),
@@ -525,6 +526,13 @@ impl RunConfig {
             if let Some(v) = v.filter(|v| !v.is_finite()) {
                 return Err(invalid(field, format!("must be a finite number, got {v}")));
             }
+        }
+        let [ramp_a, ramp_b] = e.reward_collision_ramp_updates;
+        if ramp_a > ramp_b {
+            return Err(invalid(
+                "env.reward_collision_ramp_updates",
+                format!("must be [start, end] with start <= end, got [{ramp_a}, {ramp_b}]"),
+            ));
         }
         if e.reward_obstacle_exponent.is_some_and(|p| p < 0.0) {
             return Err(invalid(

@@ -194,6 +194,14 @@ pub struct TaskConfig {
     /// `r_c`, paid in collision. Default: the preset's (paper -30, additive -1).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reward_collision: Option<f32>,
+    /// If set, the collision cost moves linearly from `reward_collision` to this over
+    /// `reward_collision_ramp_updates` (a curriculum: SAC first learns to reach the target,
+    /// then to give way; RESULTS.md). Evaluations use this final value. Default: none.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reward_collision_final: Option<f32>,
+    /// The learner updates (the policy version the actor acts with) over which the collision
+    /// cost moves to `reward_collision_final`: [start, end]. Default [0, 0].
+    pub reward_collision_ramp_updates: [u64; 2],
     /// w1, weight of the distance term `w1 * d_t`, per m. Default: the preset's (paper -800,
     /// additive -5).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -252,6 +260,8 @@ impl Default for TaskConfig {
             collision_distance_m: 0.01,
             reward_goal: None,
             reward_collision: None,
+            reward_collision_final: None,
+            reward_collision_ramp_updates: [0, 0],
             reward_distance_weight: None,
             reward_obstacle_weight: None,
             reward_progress_weight: None,
@@ -269,11 +279,34 @@ impl TaskConfig {
         RewardWeights {
             additive: p.additive,
             goal: self.reward_goal.unwrap_or(p.goal),
-            collision: self.reward_collision.unwrap_or(p.collision),
+            collision: self
+                .reward_collision_final
+                .or(self.reward_collision)
+                .unwrap_or(p.collision),
             distance: self.reward_distance_weight.unwrap_or(p.distance),
             obstacle: self.reward_obstacle_weight.unwrap_or(p.obstacle),
             progress: self.reward_progress_weight.unwrap_or(p.progress),
             obstacle_exponent: self.reward_obstacle_exponent.unwrap_or(p.obstacle_exponent),
+        }
+    }
+
+    /// The collision cost in force for a policy of `updates` learner updates: the ramp of
+    /// `reward_collision_final`, or the constant cost.
+    pub fn collision_reward_at(&self, updates: u64) -> f32 {
+        let start = self
+            .reward_collision
+            .unwrap_or(RewardWeights::preset(self.reward).collision);
+        let Some(end) = self.reward_collision_final else {
+            return start;
+        };
+        let [a, b] = self.reward_collision_ramp_updates;
+        if updates <= a {
+            start
+        } else if updates >= b {
+            end
+        } else {
+            let t = (updates - a) as f64 / (b - a).max(1) as f64;
+            start + (end - start) * t as f32
         }
     }
 
@@ -282,7 +315,8 @@ impl TaskConfig {
     pub fn resolve_reward(&mut self) {
         let w = self.reward_weights();
         self.reward_goal = Some(w.goal);
-        self.reward_collision = Some(w.collision);
+        // The start of a ramp, or the constant cost (`w.collision` is a ramp's end).
+        self.reward_collision = Some(self.collision_reward_at(0));
         self.reward_distance_weight = Some(w.distance);
         self.reward_obstacle_weight = Some(w.obstacle);
         self.reward_progress_weight = Some(w.progress);
