@@ -459,3 +459,31 @@ fn steering_still_tracks_after_seventy_random_actions() {
     let rate = on_target as f32 / steps as f32;
     assert!(rate > 0.95, "steering tracked on {rate} of the steps");
 }
+
+#[test]
+fn the_relative_observation_is_the_papers_with_positions_taken_from_the_hand() {
+    use alsac_common::config::ObservationKind;
+    let paper = TaskConfig::default();
+    let relative = TaskConfig {
+        observation: ObservationKind::Relative,
+        ..TaskConfig::default()
+    };
+    let (mut a, mut b) = (env_with(&paper, 8), env_with(&relative, 8));
+    let (mut oa, mut ob) = ([0.0; OBS_DIM], [0.0; OBS_DIM]);
+    for step in 0..5 {
+        a.step([0.3, -0.2, 0.1], &mut oa).expect("steps");
+        b.step([0.3, -0.2, 0.1], &mut ob).expect("steps");
+        // The hand's position and every velocity are the same floats.
+        for i in (0..6).chain([9, 10, 11, 15, 16, 17, 21, 22, 23, 27, 28, 29]) {
+            assert_eq!(oa[i], ob[i], "step {step}, float {i}");
+        }
+        for s in [6usize, 12, 18, 24] {
+            for k in 0..3 {
+                assert!(
+                    (ob[s + k] - (oa[s + k] - oa[k])).abs() < 1e-6,
+                    "step {step}"
+                );
+            }
+        }
+    }
+}

@@ -92,3 +92,41 @@ fn missing_file_names_the_path() {
     let err = RunConfig::from_toml_file(Path::new("/nonexistent/alsac.toml")).expect_err("missing");
     assert!(err.to_string().contains("/nonexistent/alsac.toml"), "{err}");
 }
+
+#[test]
+fn reward_presets_resolve_and_the_collision_ramp_runs_from_start_to_end() {
+    use alsac_common::config::RewardVariant;
+    let c = parse(
+        "[env]\nreward = \"additive\"\nreward_collision = -1.0\nreward_collision_final = -3.0\nreward_collision_ramp_updates = [100, 300]\n",
+    )
+    .expect("valid");
+    let e = &c.env;
+    assert_eq!(e.collision_reward_at(0), -1.0);
+    assert_eq!(e.collision_reward_at(100), -1.0);
+    assert_eq!(e.collision_reward_at(200), -2.0);
+    assert_eq!(e.collision_reward_at(300), -3.0);
+    assert_eq!(e.collision_reward_at(10_000), -3.0);
+    // Evaluations use the end of the ramp.
+    assert_eq!(e.reward_weights().collision, -3.0);
+    // A resolved config names every constant and keeps the ramp's start.
+    let mut resolved = c.env.clone();
+    resolved.resolve_reward();
+    assert_eq!(resolved.reward_collision, Some(-1.0));
+    assert_eq!(resolved.reward_goal, Some(1.0));
+    assert_eq!(resolved.reward_weights(), e.reward_weights());
+    // The old name of the paper's preset still parses.
+    let p = parse("[env]\nreward = \"dense-diff\"\n").expect("valid");
+    assert_eq!(p.env.reward, RewardVariant::Paper);
+    assert_eq!(p.env.reward_weights().distance, -800.0);
+    // A ramp that ends before it starts, and a non-finite constant, are refused by name.
+    let err = parse("[env]\nreward_collision_ramp_updates = [5, 1]\n").expect_err("bad ramp");
+    assert!(
+        err.to_string()
+            .contains("env.reward_collision_ramp_updates"),
+        "{err}"
+    );
+    let err = parse("[env]\nreward_goal = nan\n").expect_err("nan");
+    assert!(err.to_string().contains("env.reward_goal"), "{err}");
+    let err = parse("[env]\nobservation = \"egocentric\"\n").expect_err("unknown kind");
+    assert!(err.to_string().contains("env.observation"), "{err}");
+}

@@ -102,4 +102,3 @@ pub fn draw_episode(path: &Path, t: &Trace) -> Result<()> {
     c.text(622, 487, "OBSTACLES", [0, 0, 0], 1);
     c.save(path)
 }
-
