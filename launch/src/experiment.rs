@@ -225,7 +225,7 @@ pub fn run(path: &Path) -> Result<PathBuf> {
         );
         if !finished(&dir, episodes) {
             let outcome = if dir.join("config.toml").is_file() {
-                crate::train::resume(&dir)?
+                crate::train::resume(&dir, false)?
             } else {
                 crate::train::train(&TrainOptions {
                     config: exp.config.clone(),

@@ -113,6 +113,10 @@ enum Command {
     Resume {
         /// The run directory.
         run_dir: PathBuf,
+        /// Train the learner from scratch when no checkpoint of the run can be read (it is
+        /// refused otherwise).
+        #[arg(long)]
+        from_scratch: bool,
     },
     /// Inspect configs.
     Config {
@@ -459,7 +463,10 @@ fn main() -> Result<()> {
             println!("wrote {}", out.display());
             Ok(())
         }
-        Command::Resume { run_dir } => finish(&alsac_launch::train::resume(&run_dir)?),
+        Command::Resume {
+            run_dir,
+            from_scratch,
+        } => finish(&alsac_launch::train::resume(&run_dir, from_scratch)?),
         Command::Config {
             command: ConfigCommand::Show { config },
         } => {

@@ -128,3 +128,69 @@ fn env_rollout_is_deterministic_and_seeds_differ() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn absurd_actor_counts_and_replay_sizes_are_refused_before_anything_starts() {
+    let dir = std::env::temp_dir().join(format!("alsac-cli-sizes-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    let run_dir = dir.join("run");
+    let run = run_dir.to_string_lossy().into_owned();
+    let out = alsac(&["train", "--actors", "100000", "--run-dir", &run]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("run.actors") && err.contains("per core"),
+        "{err}"
+    );
+    let big = dir.join("big.toml");
+    std::fs::write(&big, "[replay]\ncapacity = 100000000000000\n").expect("write");
+    let out = alsac(&[
+        "train",
+        "--config",
+        big.to_str().expect("path"),
+        "--run-dir",
+        &run,
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("replay.capacity") && err.contains("bytes") && err.contains("available"),
+        "{err}"
+    );
+    assert!(!run_dir.exists(), "a run directory was created");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn resume_refuses_a_run_whose_every_checkpoint_is_damaged() {
+    let dir = std::env::temp_dir().join(format!("alsac-cli-damaged-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let smoke = concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/configs/smoke.toml");
+    let config = alsac_common::config::RunConfig::from_toml_file(std::path::Path::new(smoke))
+        .expect("smoke config");
+    std::fs::create_dir_all(dir.join("checkpoints")).expect("dirs");
+    std::fs::write(
+        dir.join("config.toml"),
+        config.to_toml_string().expect("toml"),
+    )
+    .expect("write");
+    std::fs::write(dir.join("run_id"), "damaged-run\n").expect("write");
+    for n in [50, 100] {
+        let c = dir.join(format!("checkpoints/ckpt-{n:012}"));
+        std::fs::create_dir_all(&c).expect("dir");
+        std::fs::write(c.join("manifest.json"), "{ not json").expect("write");
+        std::fs::write(c.join("COMPLETE"), "").expect("write");
+    }
+    let out = alsac(&["resume", dir.to_str().expect("path")]);
+    assert!(!out.status.success(), "resumed from nothing");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("no checkpoint can be resumed")
+            && err.contains("ckpt-000000000050")
+            && err.contains("ckpt-000000000100")
+            && err.contains("--from-scratch"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
