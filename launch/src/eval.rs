@@ -219,10 +219,13 @@ fn trained_name(config: &RunConfig) -> String {
     format!("{algo}-{enc}")
 }
 
+/// One thread's episodes as (index, summary), with the trace of episode 0 if it ran there.
+type Share = (Vec<(u64, EpisodeSummary)>, Option<Trace>);
+
 /// What acts in one thread.
 enum Agent {
     Neural {
-        policy: ActingPolicy,
+        policy: Box<ActingPolicy>,
         k: usize,
         window: Vec<f32>,
         mask: Vec<f32>,
@@ -316,7 +319,7 @@ pub fn eval(opts: &EvalOptions) -> Result<EvalReport> {
                     .with_context(|| format!("{}", t.origin.display()))?;
                 let k = t.config.nets.history_len as usize;
                 Agent::Neural {
-                    policy,
+                    policy: Box::new(policy),
                     k,
                     window: vec![0.0; k * OBS_DIM],
                     mask: vec![0.0; k],
@@ -326,7 +329,7 @@ pub fn eval(opts: &EvalOptions) -> Result<EvalReport> {
         })
     };
     // Episodes i = t, t + threads, ... run in thread t; thread 0 records episode 0.
-    let run_share = |t: usize| -> Result<(Vec<(u64, EpisodeSummary)>, Option<Trace>)> {
+    let run_share = |t: usize| -> Result<Share> {
         let mut env = PandaEnv::new(&config.env, &model, 0, ActorId(0), EnvId(t as u32))?;
         let mut agent = make_agent(&env)?;
         let mut out = Vec::new();
@@ -358,22 +361,21 @@ pub fn eval(opts: &EvalOptions) -> Result<EvalReport> {
         }
         Ok((out, trace))
     };
-    let results: Vec<Result<(Vec<(u64, EpisodeSummary)>, Option<Trace>)>> =
-        std::thread::scope(|s| {
-            let handles: Vec<_> = (0..threads)
-                .map(|t| {
-                    let run_share = &run_share;
-                    s.spawn(move || run_share(t))
-                })
-                .collect();
-            handles
-                .into_iter()
-                .map(|h| {
-                    h.join()
-                        .unwrap_or_else(|_| Err(anyhow::anyhow!("an evaluation thread panicked")))
-                })
-                .collect()
-        });
+    let results: Vec<Result<Share>> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..threads)
+            .map(|t| {
+                let run_share = &run_share;
+                s.spawn(move || run_share(t))
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(anyhow::anyhow!("an evaluation thread panicked")))
+            })
+            .collect()
+    });
     let mut summaries = Vec::new();
     let mut trace = None;
     for r in results {

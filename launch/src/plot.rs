@@ -315,6 +315,9 @@ pub fn line_chart(
     c.save(path)
 }
 
+/// One point of a band: `(x, mean, low, high)`.
+pub type BandPoint = (f64, f64, f64, f64);
+
 /// Series of `(x, mean, low, high)` on common axes: each mean as a line over its band
 /// `[low, high]`, shaded in a light tint of the line's colour, saved to `path`.
 pub fn band_chart(
@@ -322,12 +325,12 @@ pub fn band_chart(
     title: &str,
     xname: &str,
     yname: &str,
-    series: &[(&str, &[(f64, f64, f64, f64)])],
+    series: &[(&str, &[BandPoint])],
     y_range: Option<(f64, f64)>,
 ) -> Result<()> {
     let (w, h) = (800usize, 480usize);
     let mut c = Canvas::new(w, h);
-    let finite = |p: &&(f64, f64, f64, f64)| p.0.is_finite() && p.2.is_finite() && p.3.is_finite();
+    let finite = |p: &&BandPoint| p.0.is_finite() && p.2.is_finite() && p.3.is_finite();
     let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
     for p in series.iter().flat_map(|(_, s)| s.iter()).filter(finite) {
         x0 = x0.min(p.0);

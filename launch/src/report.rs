@@ -188,9 +188,13 @@ fn summarise(r: &RunRecord) -> RunSummary {
     }
 }
 
+/// One environment's cell of the paper's Table 2: (convergence episode, average success %,
+/// average reward).
+pub type PaperCell = (u32, f64, f64);
+
 /// The paper's Table 2 (SPEC section 5): algorithm, then Env1 and Env2 each as (convergence
 /// episode, average success %, average reward).
-pub const PAPER_TABLE_2: [(&str, [(u32, f64, f64); 2]); 5] = [
+pub const PAPER_TABLE_2: [(&str, [PaperCell; 2]); 5] = [
     ("SAC", [(1920, 80.7, 1388.0), (4000, 64.49, 1224.1)]),
     ("LSTM-SAC", [(1100, 81.09, 1415.4), (1960, 71.8, 1302.45)]),
     ("AL-SAC", [(600, 83.15, 1483.1), (1000, 74.1, 1343.5)]),
@@ -539,7 +543,7 @@ fn write_curves(root: &Path, records: &[RunRecord]) -> Result<Vec<PathBuf>> {
         }
         let path = dir.join(format!("{stem}.png"));
         let title = format!("{} ({} SEEDS)", stem.to_uppercase(), g.len());
-        let series: Vec<(&str, &[(f64, f64, f64, f64)])> =
+        let series: Vec<(&str, &[crate::plot::BandPoint])> =
             bands.iter().map(|(n, b)| (*n, b.as_slice())).collect();
         crate::plot::band_chart(&path, &title, "EPISODE", "%", &series, Some((0.0, 100.0)))?;
         out.push(path);
