@@ -199,6 +199,7 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
     };
     let mut last_log = Instant::now();
     let mut vec_steps = 0u64;
+    let mut first_version: Option<u64> = None;
     while !shutdown.is_triggered() && settings.max_env_steps.is_none_or(|m| report.env_steps < m) {
         if vec_steps.is_multiple_of(WEIGHTS_CHECK_STEPS) {
             let outcome = weights.latest_weights(|w| {
@@ -214,7 +215,10 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
                     .map_err(|e: WeightsError| format!("weights {version}: {e}"))
             })?;
             match outcome {
-                Some(Ok(version)) => acting.version = Some(version),
+                Some(Ok(version)) => {
+                    acting.version = Some(version);
+                    first_version.get_or_insert(version);
+                }
                 Some(Err(why)) => {
                     report.refused_weights += 1;
                     eprintln!("actor {}: refused {why}", actor.0);
@@ -222,7 +226,11 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
                 None => {}
             }
         }
-        let random = report.env_steps < config.actor.warmup_steps || acting.version.is_none();
+        // Random warm-up fills a fresh run's replay; a resumed learner's first weights carry
+        // its update count, and a trained policy needs no warm-up.
+        let warming =
+            first_version.is_some_and(|v| v == 0) && report.env_steps < config.actor.warmup_steps;
+        let random = warming || acting.version.is_none();
         if random {
             for a in actions.iter_mut() {
                 *a = rng.next_f64() as f32 * 2.0 - 1.0;

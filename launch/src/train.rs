@@ -568,6 +568,10 @@ struct EpisodeRow {
     ret: f64,
     success: f64,
     safety: f64,
+    /// Env steps of the run so far (0 in files written before the column counted across
+    /// sessions).
+    env_steps_total: u64,
+    wall_secs: f64,
 }
 
 fn read_episode_rows(path: &Path) -> Vec<EpisodeRow> {
@@ -584,6 +588,8 @@ fn read_episode_rows(path: &Path) -> Vec<EpisodeRow> {
                 ret: c.get(4)?.parse().ok()?,
                 success: c.get(5)?.parse().ok()?,
                 safety: c.get(6)?.parse().ok()?,
+                env_steps_total: c.get(11).and_then(|v| v.parse().ok()).unwrap_or(0),
+                wall_secs: c.get(12).and_then(|v| v.parse().ok()).unwrap_or(0.0),
             })
         })
         .collect()
@@ -813,7 +819,10 @@ fn supervise(
         .rev()
         .map(|r| (r.success, r.safety, r.ret))
         .collect();
-    let mut env_steps: u64 = 0;
+    // Env steps and wall time continue the earlier sessions' counts, so that a resumed run's
+    // rows read as one run.
+    let mut env_steps: u64 = previous.last().map_or(0, |r| r.env_steps_total);
+    let wall_before = previous.last().map_or(0.0, |r| r.wall_secs);
     let fresh = !episodes_path.exists();
     let mut episodes_csv = fs::OpenOptions::new()
         .create(true)
@@ -895,7 +904,14 @@ fn supervise(
             if recent.len() > 20 {
                 recent.pop_front();
             }
-            episode_row(&mut rows, episodes_done, h, s, env_steps, now_secs);
+            episode_row(
+                &mut rows,
+                episodes_done,
+                h,
+                s,
+                env_steps,
+                wall_before + now_secs,
+            );
         })?;
         if !rows.is_empty() {
             episodes_csv.write_all(rows.as_bytes())?;
@@ -991,7 +1007,14 @@ fn supervise(
         episodes_done += 1;
         env_steps += u64::from(s.length_steps);
         let now_secs = started.elapsed().as_secs_f64();
-        episode_row(&mut rows, episodes_done, h, s, env_steps, now_secs);
+        episode_row(
+            &mut rows,
+            episodes_done,
+            h,
+            s,
+            env_steps,
+            wall_before + now_secs,
+        );
     })?;
     episodes_csv.write_all(rows.as_bytes())?;
     episodes_csv.flush()?;

@@ -451,8 +451,33 @@ fn a_killed_launcher_leaves_no_process_and_resume_skips_a_truncated_checkpoint()
         "{resumed}"
     );
     // The episode metrics continue the first session's.
-    let episodes_after = read(&run.join("metrics/episodes.csv")).lines().count();
+    let csv = read(&run.join("metrics/episodes.csv"));
+    let episodes_after = csv.lines().count();
     assert!(episodes_after > episodes_before);
+    // Env steps and wall time count on across the sessions, and the outcome's total is the
+    // last row's.
+    let totals: Vec<(u64, f64)> = csv
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let c: Vec<&str> = l.split(',').collect();
+            (
+                c[11].parse().expect("env_steps_total"),
+                c[12].parse().expect("wall_secs"),
+            )
+        })
+        .collect();
+    for w in totals.windows(2) {
+        assert!(
+            w[1].0 >= w[0].0 && w[1].1 >= w[0].1,
+            "counts went back: {w:?}"
+        );
+    }
+    assert_eq!(
+        totals.last().map(|t| t.0),
+        Some(u(&out, &["env_steps"])),
+        "{out}"
+    );
     let _ = std::fs::remove_dir_all(&root);
     Ok(())
 }

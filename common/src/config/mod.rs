@@ -107,7 +107,8 @@ impl Default for RunSection {
 pub struct ActorConfig {
     /// Environments stepped by each actor (one policy call per step for all). Default 4.
     pub envs_per_actor: u32,
-    /// Env steps per actor of uniform random actions before the policy acts. Default 2500.
+    /// Env steps per actor of uniform random actions before the policy acts, in a fresh run
+    /// (a resumed run acts with its checkpoint's policy at once). Default 2500.
     pub warmup_steps: u64,
     /// Transitions per published batch (a partial batch is flushed at each episode end).
     /// Default 64.
