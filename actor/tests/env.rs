@@ -103,6 +103,35 @@ fn the_additive_reward_pays_every_term_on_every_step() {
 }
 
 #[test]
+fn measured_to_the_goal_ball_every_point_inside_it_pays_alike() {
+    let cfg = TaskConfig {
+        reward_distance_outside_goal: Some(true),
+        reward_obstacle_weight: Some(0.0),
+        ..TaskConfig::default()
+    };
+    let w = cfg.reward_weights();
+    let delta = cfg.delta_m() as f64;
+    let close = |a: f32, b: f64| assert!((a as f64 - b).abs() < 1e-5, "{a} vs {b}");
+    // Inside the ball: the goal bonus only, wherever the hand is and however it moved there.
+    close(reward(&cfg, 0.02, 0.08, 0.5), w.goal as f64);
+    close(reward(&cfg, 0.09, 0.01, 0.5), w.goal as f64);
+    // Outside: the distance to the ball's surface, and progress towards it.
+    let (d_t, d_prev) = (0.3f64, 0.35f64);
+    close(
+        reward(&cfg, d_t as f32, d_prev as f32, 0.5),
+        w.distance as f64 * (d_t - delta) + w.progress as f64 * (d_prev - d_t),
+    );
+    // Entering the ball pays the progress up to its surface, not to the centre.
+    close(
+        reward(&cfg, 0.05, 0.15, 0.5),
+        w.goal as f64 + w.progress as f64 * (0.15 - delta),
+    );
+    // The default measures to the centre: the same two inside points pay differently.
+    let centre = TaskConfig::default();
+    assert!(reward(&centre, 0.02, 0.02, 0.5) > reward(&centre, 0.09, 0.09, 0.5));
+}
+
+#[test]
 fn an_obstacle_touching_a_link_gives_zero_distance_and_the_collision_reward() {
     let cfg = paper();
     let mut env = env_with(&cfg, 1);

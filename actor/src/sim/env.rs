@@ -75,9 +75,16 @@ pub fn reward_with(
 ) -> f32 {
     let goal = d_t < delta_m;
     let collided = d_o < collision_m;
+    let measure = |d: f32| {
+        if w.distance_outside_goal {
+            (d - delta_m).max(0.0)
+        } else {
+            d
+        }
+    };
     let shaped = || {
-        w.distance * d_t
-            + w.progress * (d_prev - d_t)
+        w.distance * measure(d_t)
+            + w.progress * (measure(d_prev) - measure(d_t))
             + w.obstacle * (1.0 / (1.0 + d_o)).powf(w.obstacle_exponent)
     };
     if w.additive {

@@ -99,6 +99,10 @@ pub struct RewardWeights {
     pub progress: f32,
     /// p of `r_o`.
     pub obstacle_exponent: f32,
+    /// The distance and progress terms measure the distance to the goal ball's surface,
+    /// `max(0, d_t - delta)`, instead of to the target's centre: anywhere inside the ball pays
+    /// alike, so the hand may give way to an obstacle without leaving it.
+    pub distance_outside_goal: bool,
 }
 
 impl RewardWeights {
@@ -113,6 +117,7 @@ impl RewardWeights {
             obstacle: -25.0,
             progress: 1500.0,
             obstacle_exponent: 35.0,
+            distance_outside_goal: false,
         };
         match variant {
             RewardVariant::Paper => paper,
@@ -128,6 +133,7 @@ impl RewardWeights {
                 obstacle: -1.0,
                 progress: 10.0,
                 obstacle_exponent: 35.0,
+                distance_outside_goal: false,
             },
         }
     }
@@ -217,6 +223,12 @@ pub struct TaskConfig {
     /// p, exponent of the obstacle term. Default: the preset's (35 in all three).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reward_obstacle_exponent: Option<f32>,
+    /// Measure the distance and progress terms to the goal ball's surface,
+    /// `max(0, d_t - delta)`, so that every point inside the ball pays alike and the hand can
+    /// give way to an obstacle without losing the goal (RESULTS.md). Default: the preset's
+    /// (false in all three).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reward_distance_outside_goal: Option<bool>,
     /// End the episode (a true terminal) on collision. Default false (the paper counts them).
     pub terminate_on_collision: bool,
     /// Damping of the damped-least-squares IK. Default 0.01 (rapier's 1.0 does not converge).
@@ -266,6 +278,7 @@ impl Default for TaskConfig {
             reward_obstacle_weight: None,
             reward_progress_weight: None,
             reward_obstacle_exponent: None,
+            reward_distance_outside_goal: None,
             terminate_on_collision: false,
             ik_damping: 0.01,
         }
@@ -287,6 +300,9 @@ impl TaskConfig {
             obstacle: self.reward_obstacle_weight.unwrap_or(p.obstacle),
             progress: self.reward_progress_weight.unwrap_or(p.progress),
             obstacle_exponent: self.reward_obstacle_exponent.unwrap_or(p.obstacle_exponent),
+            distance_outside_goal: self
+                .reward_distance_outside_goal
+                .unwrap_or(p.distance_outside_goal),
         }
     }
 
@@ -321,6 +337,7 @@ impl TaskConfig {
         self.reward_obstacle_weight = Some(w.obstacle);
         self.reward_progress_weight = Some(w.progress);
         self.reward_obstacle_exponent = Some(w.obstacle_exponent);
+        self.reward_distance_outside_goal = Some(w.distance_outside_goal);
     }
 
     /// The goal threshold delta in force, m.
