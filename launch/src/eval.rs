@@ -54,8 +54,8 @@ pub struct EvalOptions {
     pub seed: u64,
     /// Threads sharing the episodes.
     pub threads: usize,
-    /// Where to draw episode 0 (default: the run's `plots/` folder, else the working folder;
-    /// none for a policy folder unless given).
+    /// Where to draw episode 0 (default: the run's `plots/` folder; nothing for a policy
+    /// folder, a baseline or a loose checkpoint unless given).
     pub plot: Option<PathBuf>,
 }
 
@@ -401,21 +401,18 @@ pub fn eval(opts: &EvalOptions) -> Result<EvalReport> {
         (_, Some(t)) => trained_name(&t.config),
         (_, None) => String::new(),
     };
+    // Episode 0 is drawn into a run's `plots/` folder, or where `--plot` says; never into
+    // the working folder unasked.
     let plot = opts
         .plot
         .clone()
         .or_else(|| match (&opts.source, &trained) {
-            (PolicySource::PolicyDir(_), _) => None,
-            (_, Some(t)) => Some(
-                t.plots
-                    .clone()
-                    .unwrap_or_else(|| PathBuf::from("."))
-                    .join(format!("eval-{}-episode0.png", t.updates.unwrap_or(0))),
-            ),
-            (_, None) => Some(PathBuf::from(format!(
-                "eval-{}-episode0.png",
-                name.replace(['(', ')', '='], "")
-            ))),
+            (PolicySource::PolicyDir(_) | PolicySource::Baseline(_), _) => None,
+            (_, Some(t)) => t
+                .plots
+                .as_ref()
+                .map(|p| p.join(format!("eval-{}-episode0.png", t.updates.unwrap_or(0)))),
+            (_, None) => None,
         });
     if let (Some(p), Some(t)) = (&plot, &trace) {
         draw_episode(p, t)?;
