@@ -5,11 +5,15 @@ pub mod bench;
 pub mod bench_system;
 pub mod children;
 pub mod episode_plot;
+pub mod episodes;
 pub mod eval;
 pub mod experiment;
 pub mod plot;
+pub mod preflight;
 pub mod probe;
 pub mod report;
+pub mod run_dir;
+pub mod supervisor;
 pub mod tools;
 pub mod train;
 

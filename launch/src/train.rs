@@ -1,18 +1,15 @@
-//! `alsac train` and `alsac resume`: the run directory, the checks made before any child
-//! starts, the children (replay server, learner, N actors) and their supervision, progress,
-//! episode metrics, plots, and a clean stop.
+//! `alsac train` and `alsac resume`: the resolved config, the children (replay server,
+//! learner, N actors) and their supervision, progress, and a clean stop. The run directory,
+//! the checks before any child starts and the episode metrics live in `run_dir`,
+//! `preflight` and `episodes`.
 
 use std::collections::VecDeque;
 use std::fs;
-use std::io::{BufRead, IsTerminal, Write};
-use std::os::unix::process::CommandExt;
+use std::io::{IsTerminal, Write};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
-use alsac_actor::sim::model::RobotModel;
 use alsac_common::config::{AlgorithmKind, EncoderKind, RewardVariant, RunConfig, Task};
 use alsac_common::transport::topology::Topology;
 use alsac_common::transport::Transport;
@@ -21,7 +18,14 @@ use alsac_common::RunId;
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
-use crate::tools::resolve_asset;
+pub use crate::episodes::write_plots;
+use crate::episodes::{episode_row, read_episode_rows, EPISODES_HEADER};
+pub use crate::preflight::{check_resources, preflight, ACTOR_BYTES, MAX_ACTORS_PER_CORE};
+use crate::run_dir::new_run_id;
+pub use crate::run_dir::{lock, RunDir, RunLock};
+pub use crate::supervisor::ACTOR_NICE;
+use crate::supervisor::{install_stop_flag, write_pids, Supervised, MAX_RESTARTS};
+pub(crate) use crate::supervisor::{last_json_line, spawn_child};
 
 /// The algorithms of the paper as `--algo` names them.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -121,178 +125,6 @@ fn algo_name(config: &RunConfig) -> &'static str {
         (AlgorithmKind::Sac, EncoderKind::Lstm) => "lstm-sac",
         (AlgorithmKind::Sac, EncoderKind::AttnLstm) => "al-sac",
     }
-}
-
-/// The folders of a run directory.
-#[derive(Debug, Clone)]
-pub struct RunDir {
-    /// The run directory.
-    pub root: PathBuf,
-}
-
-impl RunDir {
-    /// `config.toml`, the resolved config.
-    pub fn config(&self) -> PathBuf {
-        self.root.join("config.toml")
-    }
-    /// `checkpoints/`.
-    pub fn checkpoints(&self) -> PathBuf {
-        self.root.join("checkpoints")
-    }
-    /// `replay/`.
-    pub fn replay(&self) -> PathBuf {
-        self.root.join("replay")
-    }
-    /// `metrics/`.
-    pub fn metrics(&self) -> PathBuf {
-        self.root.join("metrics")
-    }
-    /// `plots/`.
-    pub fn plots(&self) -> PathBuf {
-        self.root.join("plots")
-    }
-    /// `logs/`.
-    pub fn logs(&self) -> PathBuf {
-        self.root.join("logs")
-    }
-    fn run_id_file(&self) -> PathBuf {
-        self.root.join("run_id")
-    }
-    fn lock_file(&self) -> PathBuf {
-        self.root.join("lock")
-    }
-}
-
-/// Holds the run directory's lock while the run is live.
-pub struct RunLock {
-    _file: fs::File,
-}
-
-/// Takes the lock of `dir`, or says which process holds it.
-pub fn lock(dir: &RunDir) -> Result<RunLock> {
-    let path = dir.lock_file();
-    let mut file = fs::OpenOptions::new()
-        .create(true)
-        .truncate(false)
-        .read(true)
-        .write(true)
-        .open(&path)
-        .with_context(|| format!("opening {}", path.display()))?;
-    match file.try_lock() {
-        Ok(()) => {}
-        Err(fs::TryLockError::WouldBlock) => {
-            let holder = fs::read_to_string(&path).unwrap_or_default();
-            bail!(
-                "{} is in use by another live alsac run (pid {}); stop it first or use another --run-dir",
-                dir.root.display(),
-                holder.trim()
-            );
-        }
-        Err(fs::TryLockError::Error(e)) => {
-            return Err(e).with_context(|| format!("locking {}", path.display()))
-        }
-    }
-    file.set_len(0).ok();
-    writeln!(file, "{}", std::process::id()).ok();
-    Ok(RunLock { _file: file })
-}
-
-fn new_run_id(stem: &str) -> Result<RunId> {
-    let clean: String = stem
-        .chars()
-        .map(|c| {
-            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
-                c
-            } else {
-                '-'
-            }
-        })
-        .collect();
-    let clean = clean.trim_matches('-');
-    let mut stem: String = clean.chars().take(28).collect();
-    if stem.is_empty() {
-        stem = "run".into();
-    }
-    let nanos = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos() as u64)
-        .unwrap_or(0);
-    let tag = (nanos ^ (u64::from(std::process::id()) << 32)) & 0xff_ffff;
-    Ok(RunId::new(&format!("{stem}-{tag:06x}"))?)
-}
-
-/// Actor processes per core at most: rate-limited actors mostly wait, free-running ones each
-/// take a core; beyond this a machine only thrashes.
-pub const MAX_ACTORS_PER_CORE: u32 = 16;
-/// Memory one actor process needs, bytes (its env, policy and queues; about 40 MB measured).
-pub const ACTOR_BYTES: u64 = 64 << 20;
-
-/// `MemAvailable` of /proc/meminfo, bytes (None where it cannot be read).
-fn available_memory() -> Option<u64> {
-    let text = fs::read_to_string("/proc/meminfo").ok()?;
-    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
-    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kib * 1024)
-}
-
-/// Refuses sizes this machine cannot serve, naming the field and the limit: the actor count
-/// against the cores and the memory, the replay table against the memory.
-pub fn check_resources(config: &RunConfig) -> Result<()> {
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get()) as u32;
-    let limit = MAX_ACTORS_PER_CORE * cores;
-    if config.run.actors > limit {
-        bail!(
-            "run.actors = {}: at most {limit} on this machine ({MAX_ACTORS_PER_CORE} per core, {cores} cores)",
-            config.run.actors
-        );
-    }
-    let per_item = alsac_replay::table::Table::BYTES_PER_ITEM as u64
-        + match config.replay.sampler {
-            alsac_common::config::SamplerKind::Uniform => 0,
-            // The sum and min trees, each 2 x capacity f64.
-            alsac_common::config::SamplerKind::Prioritized => 32,
-        };
-    let replay = config.replay.capacity.saturating_mul(per_item);
-    let actors = u64::from(config.run.actors).saturating_mul(ACTOR_BYTES);
-    if let Some(free) = available_memory() {
-        if replay > free {
-            bail!(
-                "replay.capacity = {}: the table needs {replay} bytes ({per_item} per transition), this machine has {free} available",
-                config.replay.capacity
-            );
-        }
-        if replay.saturating_add(actors) > free {
-            bail!(
-                "run.actors = {}: {actors} bytes of actors ({ACTOR_BYTES} each) beside the replay's {replay} exceed the {free} bytes available",
-                config.run.actors
-            );
-        }
-    }
-    Ok(())
-}
-
-/// The checks made before any child starts: the URDF resolves
-/// and parses, and the newest checkpoint (if any) fits the configured networks. A run whose
-/// checkpoints are all damaged is refused unless `from_scratch` (its progress would be
-/// silently replaced). Returns the resolved URDF path.
-pub fn preflight(config: &RunConfig, dir: &RunDir, from_scratch: bool) -> Result<PathBuf> {
-    let urdf = resolve_asset(&config.env.urdf).context("env.urdf")?;
-    RobotModel::from_file(&urdf).with_context(|| format!("env.urdf = {}", urdf.display()))?;
-    let (_, resumed, warnings) = alsac_learner::process::prepare(config, &dir.checkpoints())
-        .map_err(|e| anyhow::anyhow!("{e}"))
-        .context("the run's checkpoints do not fit its config")?;
-    if resumed.is_none() && !warnings.is_empty() && !from_scratch {
-        bail!(
-            "{}: no checkpoint can be resumed:\n  {}\nrestart the learner from scratch with `alsac resume {} --from-scratch`",
-            dir.checkpoints().display(),
-            warnings.join("\n  "),
-            dir.root.display()
-        );
-    }
-    for w in warnings {
-        eprintln!("alsac: warning: {w}");
-    }
-    Ok(urdf)
 }
 
 /// Starts a new run: creates its directory and runs it to the end (or to Ctrl-C).
@@ -409,226 +241,6 @@ pub struct RunOutcome {
     pub actors: Vec<Option<serde_json::Value>>,
 }
 
-const MAX_RESTARTS: u32 = 5;
-/// The niceness actors run at (see [`spawn_child`]).
-pub const ACTOR_NICE: i32 = 19;
-
-struct Supervised {
-    name: String,
-    /// argv[0] as `ps` shows it (`alsac-replay`, ...).
-    arg0: String,
-    command: Vec<std::ffi::OsString>,
-    threads: u32,
-    log: PathBuf,
-    child: Option<Child>,
-    restarts: u32,
-    restart_at: Option<Instant>,
-}
-
-impl Supervised {
-    fn spawn(&mut self) -> Result<()> {
-        self.child = Some(spawn_child(
-            &self.name,
-            &self.arg0,
-            &self.command,
-            self.threads,
-            &self.log,
-            true,
-        )?);
-        Ok(())
-    }
-
-    fn signal(&self, sig: i32) {
-        if let Some(c) = &self.child {
-            // SAFETY: kill(2) on our own child's pid.
-            unsafe {
-                libc::kill(c.id() as i32, sig);
-            }
-        }
-    }
-
-    fn pid(&self) -> Option<u32> {
-        self.child.as_ref().map(|c| c.id())
-    }
-}
-
-/// Starts `command` (argv[0] shown as `arg0`) with its output appended to `log`, compute
-/// threads limited to `threads`, and SIGTERM delivered to it when the launcher dies. With
-/// `pin` (a run with a learner), the learner and the rest get separate cores.
-pub(crate) fn spawn_child(
-    name: &str,
-    arg0: &str,
-    command: &[std::ffi::OsString],
-    threads: u32,
-    log: &Path,
-    pin: bool,
-) -> Result<Child> {
-    // Actors yield the CPU to the learner: on 2 cores, N actors at the default priority would
-    // take a learner's core share down to 2/(N+1). At nice 19 the scheduler weighs them 15/1024
-    // of the learner, so the learner keeps its core and the actors share what is left (nice 10
-    // left the learner 80% of a core: 79% efficiency in `alsac bench system`).
-    let nice = if arg0 == "alsac-actor" { ACTOR_NICE } else { 0 };
-    // And the learner gets cores of its own: with C cores and T learner threads, the learner
-    // runs on cores 0..T and everything else on T..C (when C > T). Without this, 25 times a
-    // second an actor took the learner's core for a time slice (72% of a core, 73% efficiency).
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let learner_cores = (threads as usize).min(cores.saturating_sub(1));
-    let cpus: Option<std::ops::Range<usize>> = match arg0 {
-        _ if learner_cores == 0 || !pin => None,
-        "alsac-learner" => Some(0..learner_cores),
-        "alsac-actor" | "alsac-replay" => Some(learner_cores..cores),
-        _ => None,
-    };
-    let out = fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(log)
-        .with_context(|| format!("opening {}", log.display()))?;
-    let err = out.try_clone().context("cloning a log handle")?;
-    let mut cmd = Command::new(&command[0]);
-    cmd.arg0(arg0)
-        .args(&command[1..])
-        .env("RAYON_NUM_THREADS", threads.to_string())
-        .env("OMP_NUM_THREADS", threads.to_string())
-        .stdin(Stdio::null())
-        .stdout(out)
-        .stderr(err);
-    // SAFETY: prctl is async-signal-safe; the closure allocates nothing. The child gets
-    // SIGTERM when the launcher dies, so none outlives it holding shared memory.
-    unsafe {
-        cmd.pre_exec(move || {
-            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
-                return Err(std::io::Error::last_os_error());
-            }
-            if nice != 0 && libc::setpriority(libc::PRIO_PROCESS, 0, nice) != 0 {
-                return Err(std::io::Error::last_os_error());
-            }
-            if let Some(range) = cpus.clone() {
-                let mut set: libc::cpu_set_t = std::mem::zeroed();
-                for cpu in range {
-                    libc::CPU_SET(cpu, &mut set);
-                }
-                // Best effort: a container may forbid it; the run still works without.
-                libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
-            }
-            Ok(())
-        });
-    }
-    cmd.spawn()
-        .with_context(|| format!("starting {name} ({:?})", command[0]))
-}
-
-/// The last line of `path` that parses as a JSON object (a child's final report).
-pub(crate) fn last_json_line(path: &Path) -> Option<serde_json::Value> {
-    let f = fs::File::open(path).ok()?;
-    let mut last = None;
-    for line in std::io::BufReader::new(f).lines().map_while(Result::ok) {
-        if line.starts_with('{') {
-            if let Ok(v) = serde_json::from_str::<serde_json::Value>(&line) {
-                last = Some(v);
-            }
-        }
-    }
-    last
-}
-
-/// The episode metrics file: one row per finished episode, appended across sessions.
-const EPISODES_HEADER: &str = "episode,actor,env,actor_episode,return,success_rate,safety_rate,collision_steps,length_steps,final_distance_m,policy_version,env_steps_total,wall_secs";
-
-/// Appends one `episodes.csv` row (columns of [`EPISODES_HEADER`]).
-fn episode_row(
-    rows: &mut String,
-    episode: u64,
-    h: &alsac_common::wire::Header,
-    s: &EpisodeSummary,
-    env_steps: u64,
-    wall_secs: f64,
-) {
-    use std::fmt::Write as _;
-    let _ = writeln!(
-        rows,
-        "{},{},{},{},{:.4},{:.4},{:.4},{},{},{:.4},{},{},{:.3}",
-        episode,
-        s.actor.0,
-        s.env.0,
-        s.episode.0,
-        s.episode_return,
-        s.success_rate,
-        s.safety_rate,
-        s.collision_steps,
-        s.length_steps,
-        s.final_distance_m,
-        h.policy_version.0,
-        env_steps,
-        wall_secs
-    );
-}
-
-struct EpisodeRow {
-    ret: f64,
-    success: f64,
-    safety: f64,
-    /// Env steps of the run so far (0 in files written before the column counted across
-    /// sessions).
-    env_steps_total: u64,
-    wall_secs: f64,
-}
-
-fn read_episode_rows(path: &Path) -> Vec<EpisodeRow> {
-    let Ok(f) = fs::File::open(path) else {
-        return Vec::new();
-    };
-    std::io::BufReader::new(f)
-        .lines()
-        .map_while(Result::ok)
-        .skip(1)
-        .filter_map(|l| {
-            let c: Vec<&str> = l.split(',').collect();
-            Some(EpisodeRow {
-                ret: c.get(4)?.parse().ok()?,
-                success: c.get(5)?.parse().ok()?,
-                safety: c.get(6)?.parse().ok()?,
-                env_steps_total: c.get(11).and_then(|v| v.parse().ok()).unwrap_or(0),
-                wall_secs: c.get(12).and_then(|v| v.parse().ok()).unwrap_or(0.0),
-            })
-        })
-        .collect()
-}
-
-/// Writes the learning curves of `metrics/episodes.csv` to `plots/`.
-pub fn write_plots(dir: &RunDir) -> Result<()> {
-    let rows = read_episode_rows(&dir.metrics().join("episodes.csv"));
-    let x: Vec<f64> = (1..=rows.len()).map(|i| i as f64).collect();
-    let curves = [
-        ("success_rate.png", "SUCCESS RATE", Some((0.0, 100.0))),
-        ("safety_rate.png", "SAFETY RATE", Some((0.0, 100.0))),
-        ("return.png", "RETURN", None),
-    ];
-    for (i, (file, title, range)) in curves.into_iter().enumerate() {
-        let v: Vec<f64> = rows
-            .iter()
-            .map(|r| match i {
-                0 => 100.0 * r.success,
-                1 => 100.0 * r.safety,
-                _ => r.ret,
-            })
-            .collect();
-        let avg = crate::plot::moving_average(&v, 20);
-        let raw: Vec<(f64, f64)> = x.iter().copied().zip(v).collect();
-        let smooth: Vec<(f64, f64)> = x.iter().copied().zip(avg).collect();
-        let yname = if range.is_some() { "%" } else { "" };
-        crate::plot::line_chart(
-            &dir.plots().join(file),
-            title,
-            "EPISODE",
-            yname,
-            &[("EPISODE", &raw), ("MEAN OF 20", &smooth)],
-            range,
-        )?;
-    }
-    Ok(())
-}
-
 /// Learner updates per second of each encoder in the whole system on the 2 cores here
 /// (BENCHMARKS.md and RESULTS.md: SAC's MLP 55-70, LSTM-SAC about 8, AL-SAC about 2.5), for the
 /// duration printed at the start. Another machine will differ; the progress line's ETA
@@ -662,29 +274,9 @@ pub fn expected_duration(config: &RunConfig) -> Option<String> {
     ))
 }
 
-/// `pids`: one `name pid` line per child (0 while it waits for a restart), for tools and tests.
-fn write_pids(dir: &RunDir, children: &[Supervised]) {
-    let text: String = children
-        .iter()
-        .map(|c| format!("{} {}\n", c.name, c.pid().unwrap_or(0)))
-        .collect();
-    let tmp = dir.root.join("pids.tmp");
-    if fs::write(&tmp, text).is_ok() {
-        let _ = fs::rename(&tmp, dir.root.join("pids"));
-    }
-}
-
 fn bar(done: u64, total: u64, width: usize) -> String {
     let filled = ((done as f64 / total.max(1) as f64).min(1.0) * width as f64) as usize;
     format!("[{}{}]", "#".repeat(filled), ".".repeat(width - filled))
-}
-
-fn install_stop_flag() -> Result<Arc<AtomicBool>> {
-    let flag = Arc::new(AtomicBool::new(false));
-    for s in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(s, flag.clone()).context("installing signal handlers")?;
-    }
-    Ok(flag)
 }
 
 /// Starts the children, supervises them until the episode budget is reached or a signal

@@ -1,0 +1,163 @@
+//! The children of a run as the launcher supervises them: starting one (its argv[0], log,
+//! thread limit, core and death signal), signalling it, its final report line, and the `pids`
+//! file tools and tests read.
+
+use std::fs;
+use std::io::BufRead;
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+
+use crate::run_dir::RunDir;
+
+/// Restarts of one child before the run gives up on it.
+pub(crate) const MAX_RESTARTS: u32 = 5;
+/// The niceness actors run at (see [`spawn_child`]).
+pub const ACTOR_NICE: i32 = 19;
+
+/// One child of a run: how to start it again, and its restarts so far.
+pub(crate) struct Supervised {
+    pub(crate) name: String,
+    /// argv[0] as `ps` shows it (`alsac-replay`, ...).
+    pub(crate) arg0: String,
+    pub(crate) command: Vec<std::ffi::OsString>,
+    pub(crate) threads: u32,
+    pub(crate) log: PathBuf,
+    pub(crate) child: Option<Child>,
+    pub(crate) restarts: u32,
+    /// When a child that died is due to start again (its back-off).
+    pub(crate) restart_at: Option<Instant>,
+}
+
+impl Supervised {
+    pub(crate) fn spawn(&mut self) -> Result<()> {
+        self.child = Some(spawn_child(
+            &self.name,
+            &self.arg0,
+            &self.command,
+            self.threads,
+            &self.log,
+            true,
+        )?);
+        Ok(())
+    }
+
+    pub(crate) fn signal(&self, sig: i32) {
+        if let Some(c) = &self.child {
+            // SAFETY: kill(2) on our own child's pid.
+            unsafe {
+                libc::kill(c.id() as i32, sig);
+            }
+        }
+    }
+
+    pub(crate) fn pid(&self) -> Option<u32> {
+        self.child.as_ref().map(|c| c.id())
+    }
+}
+
+/// Starts `command` (argv[0] shown as `arg0`) with its output appended to `log`, compute
+/// threads limited to `threads`, and SIGTERM delivered to it when the launcher dies. With
+/// `pin` (a run with a learner), the learner and the rest get separate cores.
+pub(crate) fn spawn_child(
+    name: &str,
+    arg0: &str,
+    command: &[std::ffi::OsString],
+    threads: u32,
+    log: &Path,
+    pin: bool,
+) -> Result<Child> {
+    // Actors yield the CPU to the learner: on 2 cores, N actors at the default priority would
+    // take a learner's core share down to 2/(N+1). At nice 19 the scheduler weighs them 15/1024
+    // of the learner, so the learner keeps its core and the actors share what is left (nice 10
+    // left the learner 80% of a core: 79% efficiency in `alsac bench system`).
+    let nice = if arg0 == "alsac-actor" { ACTOR_NICE } else { 0 };
+    // And the learner gets cores of its own: with C cores and T learner threads, the learner
+    // runs on cores 0..T and everything else on T..C (when C > T). Without this, 25 times a
+    // second an actor took the learner's core for a time slice (72% of a core, 73% efficiency).
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let learner_cores = (threads as usize).min(cores.saturating_sub(1));
+    let cpus: Option<std::ops::Range<usize>> = match arg0 {
+        _ if learner_cores == 0 || !pin => None,
+        "alsac-learner" => Some(0..learner_cores),
+        "alsac-actor" | "alsac-replay" => Some(learner_cores..cores),
+        _ => None,
+    };
+    let out = fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(log)
+        .with_context(|| format!("opening {}", log.display()))?;
+    let err = out.try_clone().context("cloning a log handle")?;
+    let mut cmd = Command::new(&command[0]);
+    cmd.arg0(arg0)
+        .args(&command[1..])
+        .env("RAYON_NUM_THREADS", threads.to_string())
+        .env("OMP_NUM_THREADS", threads.to_string())
+        .stdin(Stdio::null())
+        .stdout(out)
+        .stderr(err);
+    // SAFETY: prctl is async-signal-safe; the closure allocates nothing. The child gets
+    // SIGTERM when the launcher dies, so none outlives it holding shared memory.
+    unsafe {
+        cmd.pre_exec(move || {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            if nice != 0 && libc::setpriority(libc::PRIO_PROCESS, 0, nice) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            if let Some(range) = cpus.clone() {
+                let mut set: libc::cpu_set_t = std::mem::zeroed();
+                for cpu in range {
+                    libc::CPU_SET(cpu, &mut set);
+                }
+                // Best effort: a container may forbid it; the run still works without.
+                libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
+            }
+            Ok(())
+        });
+    }
+    cmd.spawn()
+        .with_context(|| format!("starting {name} ({:?})", command[0]))
+}
+
+/// The last line of `path` that parses as a JSON object (a child's final report).
+pub(crate) fn last_json_line(path: &Path) -> Option<serde_json::Value> {
+    let f = fs::File::open(path).ok()?;
+    let mut last = None;
+    for line in std::io::BufReader::new(f).lines().map_while(Result::ok) {
+        if line.starts_with('{') {
+            if let Ok(v) = serde_json::from_str::<serde_json::Value>(&line) {
+                last = Some(v);
+            }
+        }
+    }
+    last
+}
+
+/// `pids`: one `name pid` line per child (0 while it waits for a restart), for tools and tests.
+pub(crate) fn write_pids(dir: &RunDir, children: &[Supervised]) {
+    let text: String = children
+        .iter()
+        .map(|c| format!("{} {}\n", c.name, c.pid().unwrap_or(0)))
+        .collect();
+    let tmp = dir.root.join("pids.tmp");
+    if fs::write(&tmp, text).is_ok() {
+        let _ = fs::rename(&tmp, dir.root.join("pids"));
+    }
+}
+
+/// A flag raised by SIGINT or SIGTERM.
+pub(crate) fn install_stop_flag() -> Result<Arc<AtomicBool>> {
+    let flag = Arc::new(AtomicBool::new(false));
+    for s in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(s, flag.clone()).context("installing signal handlers")?;
+    }
+    Ok(flag)
+}
