@@ -35,8 +35,20 @@ impl Common {
     }
 }
 
+/// Names this process `name` in `/proc/self/comm` (what `top`, `ps -e` and `pgrep` show;
+/// the kernel keeps 15 bytes), so that a child is found by its role.
+pub fn name_process(name: &str) {
+    let mut bytes: Vec<u8> = name.bytes().filter(|b| *b != 0).take(15).collect();
+    bytes.push(0);
+    // SAFETY: PR_SET_NAME reads a NUL-terminated string of at most 16 bytes, which `bytes` is.
+    unsafe {
+        libc::prctl(libc::PR_SET_NAME, bytes.as_ptr() as libc::c_ulong, 0, 0, 0);
+    }
+}
+
 /// The replay server.
 pub fn replay(common: &Common, snapshot_dir: PathBuf) -> Result<()> {
+    name_process("alsac-replay");
     let (config, run, shutdown) = common.load()?;
     let r = alsac_replay::server::run(
         alsac_replay::server::ReplaySettings {
@@ -66,6 +78,7 @@ pub fn learner(
     metrics: PathBuf,
     max_updates: Option<u64>,
 ) -> Result<()> {
+    name_process("alsac-learner");
     let (config, run, shutdown) = common.load()?;
     let r = alsac_learner::process::run(
         alsac_learner::process::LearnerSettings {
@@ -98,6 +111,7 @@ pub fn actor(
     urdf: Option<PathBuf>,
     max_env_steps: Option<u64>,
 ) -> Result<()> {
+    name_process(&format!("alsac-actor-{actor}"));
     let (config, run, shutdown) = common.load()?;
     let urdf = urdf.unwrap_or_else(|| config.env.urdf.clone());
     let r = alsac_actor::process::run(

@@ -11,6 +11,7 @@ pub mod experiment;
 pub mod plot;
 pub mod preflight;
 pub mod probe;
+pub mod progress;
 pub mod report;
 pub mod run_dir;
 pub mod supervisor;

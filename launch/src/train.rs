@@ -426,7 +426,8 @@ fn supervise(
     }
 
     let started = Instant::now();
-    let session_start_episodes = episodes_done;
+    // The time left, from the episode rate of the last five minutes or so.
+    let mut eta = crate::progress::Eta::new(Duration::from_secs(300));
     let tty = std::io::stderr().is_terminal();
     let (mut last_progress, mut last_plot) = (Instant::now(), Instant::now());
     let mut replay_stats = ReplayStats::default();
@@ -525,15 +526,10 @@ fn supervise(
             let n = recent.len().max(1) as f64;
             let success = 100.0 * recent.iter().map(|r| r.0).sum::<f64>() / n;
             let safety = 100.0 * recent.iter().map(|r| r.1).sum::<f64>() / n;
-            let rate = (episodes_done - session_start_episodes) as f64 / now_secs.max(1e-3);
-            let eta = if rate > 0.0 {
-                format!(
-                    "{:.0} s",
-                    (target - episodes_done.min(target)) as f64 / rate
-                )
-            } else {
-                "-".into()
-            };
+            eta.observe(now_secs, episodes_done);
+            let eta = eta
+                .remaining(target - episodes_done.min(target))
+                .map_or_else(|| "-".into(), crate::progress::human);
             let line = format!(
                 "{} {}/{} episodes | {} env steps | success {success:.1}% safety {safety:.1}% (last 20) | {updates_per_sec:.1} updates/s | {:.0} samples/s | lag {policy_lag} | ETA {eta}",
                 bar(episodes_done, target, 20),

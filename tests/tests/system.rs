@@ -405,6 +405,16 @@ fn a_killed_launcher_leaves_no_process_and_resume_skips_a_truncated_checkpoint()
         .iter()
         .map(|n| pid_of(&run, n).expect("pid"))
         .collect();
+    // Each child's process name is its role, as `top` and `pgrep` show it.
+    for (pid, name) in children.iter().zip([
+        "alsac-replay",
+        "alsac-learner",
+        "alsac-actor-0",
+        "alsac-actor-1",
+    ]) {
+        let comm = read(Path::new(&format!("/proc/{pid}/comm")));
+        assert_eq!(comm.trim(), name, "pid {pid}");
+    }
     let episodes_before = read(&run.join("metrics/episodes.csv")).lines().count();
     drop(p); // SIGKILL
     wait_for(

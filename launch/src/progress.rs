@@ -1,0 +1,110 @@
+//! The progress line's estimate of the time left: the episode rate over a recent,
+//! exponentially weighted window (the random warm-up's fast episodes are forgotten within
+//! minutes, where a mean since the start kept them for the whole run), in human units.
+
+use std::time::Duration;
+
+/// The episode rate, weighted towards the last `window`.
+#[derive(Debug, Clone)]
+pub struct Eta {
+    window_secs: f64,
+    rate: Option<f64>,
+    last: Option<(f64, u64)>,
+}
+
+impl Eta {
+    /// A rate that forgets with time constant `window`.
+    pub fn new(window: Duration) -> Self {
+        Self {
+            window_secs: window.as_secs_f64().max(1e-3),
+            rate: None,
+            last: None,
+        }
+    }
+
+    /// Records that `done` episodes were finished at `secs` since the start.
+    pub fn observe(&mut self, secs: f64, done: u64) {
+        if let Some((t0, d0)) = self.last {
+            let dt = secs - t0;
+            if dt <= 0.0 {
+                return;
+            }
+            let now = done.saturating_sub(d0) as f64 / dt;
+            let a = 1.0 - (-dt / self.window_secs).exp();
+            self.rate = Some(match self.rate {
+                Some(r) => r + a * (now - r),
+                None => now,
+            });
+        }
+        self.last = Some((secs, done));
+    }
+
+    /// Episodes per second of the recent window (None before two observations).
+    pub fn rate(&self) -> Option<f64> {
+        self.rate
+    }
+
+    /// The time `left` episodes take at the recent rate (None without a rate).
+    pub fn remaining(&self, left: u64) -> Option<Duration> {
+        let r = self.rate.filter(|r| *r > 0.0)?;
+        Some(Duration::from_secs_f64((left as f64 / r).min(1e9)))
+    }
+}
+
+/// `45 s`, `12 min`, `2 h 14 min`, `9 d 6 h`.
+pub fn human(d: Duration) -> String {
+    let s = d.as_secs();
+    match s {
+        0..60 => format!("{s} s"),
+        60..3_600 => format!("{} min", s / 60),
+        3_600..86_400 => format!("{} h {} min", s / 3_600, s % 3_600 / 60),
+        _ => format!("{} d {} h", s / 86_400, s % 86_400 / 3_600),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_estimate_follows_the_recent_rate_not_the_warm_up() {
+        let mut eta = Eta::new(Duration::from_secs(300));
+        // A warm-up of 100 episodes in 10 s, then one episode every 10 s for an hour.
+        eta.observe(0.0, 0);
+        eta.observe(10.0, 100);
+        let mut done = 100;
+        for i in 1..=360 {
+            done += 1;
+            eta.observe(10.0 + 10.0 * f64::from(i), done);
+        }
+        let rate = eta.rate().expect("a rate");
+        assert!((rate - 0.1).abs() < 0.01, "{rate}");
+        // The mean since the start (461 episodes in 3,610 s) would say 0.128/s.
+        let left = eta.remaining(1_000).expect("a time").as_secs_f64();
+        assert!((9_000.0..11_000.0).contains(&left), "{left}");
+    }
+
+    #[test]
+    fn no_estimate_before_a_rate_is_measured() {
+        let mut eta = Eta::new(Duration::from_secs(60));
+        assert!(eta.remaining(10).is_none());
+        eta.observe(5.0, 0);
+        assert!(eta.remaining(10).is_none());
+        eta.observe(15.0, 0);
+        assert!(eta.remaining(10).is_none(), "a zero rate gives no time");
+    }
+
+    #[test]
+    fn durations_read_in_the_largest_units() {
+        assert_eq!(human(Duration::from_secs(45)), "45 s");
+        assert_eq!(human(Duration::from_secs(12 * 60 + 5)), "12 min");
+        assert_eq!(
+            human(Duration::from_secs(2 * 3_600 + 14 * 60)),
+            "2 h 14 min"
+        );
+        assert_eq!(
+            human(Duration::from_secs(9 * 86_400 + 6 * 3_600 + 59)),
+            "9 d 6 h"
+        );
+    }
+}
