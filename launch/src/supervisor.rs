@@ -102,12 +102,18 @@ pub(crate) fn spawn_child(
         .stdin(Stdio::null())
         .stdout(out)
         .stderr(err);
-    // SAFETY: prctl is async-signal-safe; the closure allocates nothing. The child gets
-    // SIGTERM when the launcher dies, so none outlives it holding shared memory.
+    let launcher = std::process::id() as libc::pid_t;
+    // SAFETY: prctl, getppid and _exit are async-signal-safe; the closure allocates nothing.
+    // The child gets SIGTERM when the launcher dies, so none outlives it holding shared
+    // memory. A launcher that died between the fork and the prctl sends no signal: the child
+    // then has another parent already and exits at once, before it starts anything.
     unsafe {
         cmd.pre_exec(move || {
             if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
                 return Err(std::io::Error::last_os_error());
+            }
+            if libc::getppid() != launcher {
+                libc::_exit(1);
             }
             if nice != 0 && libc::setpriority(libc::PRIO_PROCESS, 0, nice) != 0 {
                 return Err(std::io::Error::last_os_error());
