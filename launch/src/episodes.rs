@@ -2,82 +2,138 @@
 //! across sessions), and the learning curves drawn from it into `plots/`.
 
 use std::fs;
-use std::io::BufRead;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use alsac_common::wire::EpisodeSummary;
-use anyhow::Result;
+use anyhow::{Context, Result};
+use serde::{Deserialize, Serialize};
 
 use crate::run_dir::RunDir;
 
-/// The episode metrics file: one row per finished episode, appended across sessions.
-pub(crate) const EPISODES_HEADER: &str = "episode,actor,env,actor_episode,return,success_rate,safety_rate,collision_steps,length_steps,final_distance_m,policy_version,env_steps_total,wall_secs";
-
-/// Appends one `episodes.csv` row (columns of [`EPISODES_HEADER`]).
-pub(crate) fn episode_row(
-    rows: &mut String,
-    episode: u64,
-    h: &alsac_common::wire::Header,
-    s: &EpisodeSummary,
-    env_steps: u64,
-    wall_secs: f64,
-) {
-    use std::fmt::Write as _;
-    let _ = writeln!(
-        rows,
-        "{},{},{},{},{:.4},{:.4},{:.4},{},{},{:.4},{},{},{:.3}",
-        episode,
-        s.actor.0,
-        s.env.0,
-        s.episode.0,
-        s.episode_return,
-        s.success_rate,
-        s.safety_rate,
-        s.collision_steps,
-        s.length_steps,
-        s.final_distance_m,
-        h.policy_version.0,
-        env_steps,
-        wall_secs
-    );
+/// One row of `metrics/episodes.csv`: one finished episode. Written and read by its header
+/// through the `csv` crate (the report and the tests read it the same way).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeCsvRow {
+    /// 1-based episode number of the run (all actors, all sessions).
+    pub episode: u64,
+    /// The actor that ran it.
+    pub actor: u32,
+    /// Its env within the actor.
+    pub env: u32,
+    /// The episode's number within its env.
+    pub actor_episode: u64,
+    /// Undiscounted return.
+    #[serde(rename = "return")]
+    pub episode_return: f64,
+    /// Share of steps within delta of the target, in [0, 1].
+    pub success_rate: f64,
+    /// Share of steps without a collision, in [0, 1].
+    pub safety_rate: f64,
+    /// Steps in collision.
+    pub collision_steps: u32,
+    /// Steps of the episode.
+    pub length_steps: u32,
+    /// Distance to the target at the end, m.
+    pub final_distance_m: f64,
+    /// The learner update of the policy that acted (0: random warm-up).
+    pub policy_version: u64,
+    /// Env steps of the whole run when the episode ended (earlier sessions included).
+    pub env_steps_total: u64,
+    /// Seconds of the run's sessions so far.
+    pub wall_secs: f64,
 }
 
-/// The columns of an `episodes.csv` row that the launcher reads back.
-pub(crate) struct EpisodeRow {
-    pub(crate) ret: f64,
-    pub(crate) success: f64,
-    pub(crate) safety: f64,
-    /// Env steps of the run so far (0 in files written before the column counted across
-    /// sessions).
-    pub(crate) env_steps_total: u64,
-    pub(crate) wall_secs: f64,
+fn round(x: f64, places: i32) -> f64 {
+    let k = 10f64.powi(places);
+    (x * k).round() / k
 }
 
-/// The rows of `path` (none if it cannot be read; unreadable rows are skipped).
-pub(crate) fn read_episode_rows(path: &Path) -> Vec<EpisodeRow> {
-    let Ok(f) = fs::File::open(path) else {
+impl EpisodeCsvRow {
+    /// The row of episode `episode` of the run, from the actor's summary and header.
+    pub fn new(
+        episode: u64,
+        h: &alsac_common::wire::Header,
+        s: &EpisodeSummary,
+        env_steps_total: u64,
+        wall_secs: f64,
+    ) -> Self {
+        Self {
+            episode,
+            actor: s.actor.0,
+            env: s.env.0,
+            actor_episode: s.episode.0,
+            episode_return: round(s.episode_return, 4),
+            success_rate: round(f64::from(s.success_rate), 4),
+            safety_rate: round(f64::from(s.safety_rate), 4),
+            collision_steps: s.collision_steps,
+            length_steps: s.length_steps,
+            final_distance_m: round(f64::from(s.final_distance_m), 4),
+            policy_version: h.policy_version.0,
+            env_steps_total,
+            wall_secs: round(wall_secs, 3),
+        }
+    }
+}
+
+/// Appends rows to `episodes.csv`, writing the header only into a new (or empty) file.
+pub struct EpisodesWriter {
+    path: PathBuf,
+    out: csv::Writer<fs::File>,
+}
+
+impl EpisodesWriter {
+    /// Opens `path` for appending.
+    pub fn open(path: &Path) -> Result<Self> {
+        let fresh = fs::metadata(path).map_or(true, |m| m.len() == 0);
+        let file = fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .with_context(|| format!("opening {}", path.display()))?;
+        let out = csv::WriterBuilder::new()
+            .has_headers(fresh)
+            .from_writer(file);
+        Ok(Self {
+            path: path.to_path_buf(),
+            out,
+        })
+    }
+
+    /// Appends one row (buffered until [`Self::flush`]).
+    pub fn append(&mut self, row: &EpisodeCsvRow) -> Result<()> {
+        self.out
+            .serialize(row)
+            .with_context(|| format!("writing {}", self.path.display()))
+    }
+
+    /// Writes the buffered rows out.
+    pub fn flush(&mut self) -> Result<()> {
+        self.out
+            .flush()
+            .with_context(|| format!("writing {}", self.path.display()))
+    }
+}
+
+/// Every row of `path`, by its header; the error names the file and the row.
+pub fn read_episodes(path: &Path) -> Result<Vec<EpisodeCsvRow>> {
+    let mut r = csv::Reader::from_path(path).with_context(|| format!("{}", path.display()))?;
+    r.deserialize()
+        .map(|row| row.with_context(|| format!("{}", path.display())))
+        .collect()
+}
+
+/// The rows of `path` for the launcher's own use (none if it is missing; a row that does not
+/// parse, such as one cut short by a kill, is skipped).
+pub(crate) fn read_episodes_lenient(path: &Path) -> Vec<EpisodeCsvRow> {
+    let Ok(mut r) = csv::Reader::from_path(path) else {
         return Vec::new();
     };
-    std::io::BufReader::new(f)
-        .lines()
-        .map_while(Result::ok)
-        .skip(1)
-        .filter_map(|l| {
-            let c: Vec<&str> = l.split(',').collect();
-            Some(EpisodeRow {
-                ret: c.get(4)?.parse().ok()?,
-                success: c.get(5)?.parse().ok()?,
-                safety: c.get(6)?.parse().ok()?,
-                env_steps_total: c.get(11).and_then(|v| v.parse().ok()).unwrap_or(0),
-                wall_secs: c.get(12).and_then(|v| v.parse().ok()).unwrap_or(0.0),
-            })
-        })
-        .collect()
+    r.deserialize().filter_map(Result::ok).collect()
 }
 
 /// Writes the learning curves of `metrics/episodes.csv` to `plots/`.
 pub fn write_plots(dir: &RunDir) -> Result<()> {
-    let rows = read_episode_rows(&dir.metrics().join("episodes.csv"));
+    let rows = read_episodes_lenient(&dir.metrics().join("episodes.csv"));
     let x: Vec<f64> = (1..=rows.len()).map(|i| i as f64).collect();
     let curves = [
         ("success_rate.png", "SUCCESS RATE", Some((0.0, 100.0))),
@@ -88,9 +144,9 @@ pub fn write_plots(dir: &RunDir) -> Result<()> {
         let v: Vec<f64> = rows
             .iter()
             .map(|r| match i {
-                0 => 100.0 * r.success,
-                1 => 100.0 * r.safety,
-                _ => r.ret,
+                0 => 100.0 * r.success_rate,
+                1 => 100.0 * r.safety_rate,
+                _ => r.episode_return,
             })
             .collect();
         let avg = crate::plot::moving_average(&v, 20);
@@ -107,4 +163,61 @@ pub fn write_plots(dir: &RunDir) -> Result<()> {
         )?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use alsac_common::wire::{ActorId, EnvId, EpisodeId, Header, PolicyVersion};
+
+    fn row(episode: u64, success: f32) -> EpisodeCsvRow {
+        let h = Header {
+            policy_version: PolicyVersion(700 + episode),
+            ..Header::default()
+        };
+        let s = EpisodeSummary {
+            actor: ActorId(1),
+            env: EnvId(3),
+            episode: EpisodeId(episode),
+            episode_return: -12.345678,
+            success_rate: success,
+            safety_rate: 0.78,
+            collision_steps: 22,
+            length_steps: 100,
+            final_distance_m: 0.123456,
+            diverged_resets: 0,
+        };
+        EpisodeCsvRow::new(episode, &h, &s, 100 * episode, 1.5 * episode as f64)
+    }
+
+    #[test]
+    fn rows_appended_over_two_sessions_read_back_under_one_header() -> Result<()> {
+        let dir = std::env::temp_dir().join(format!("alsac-episodes-{}", std::process::id()));
+        fs::create_dir_all(&dir)?;
+        let path = dir.join("episodes.csv");
+        let _ = fs::remove_file(&path);
+        let rows = [row(1, 0.25), row(2, 0.5), row(3, 0.0)];
+        let mut w = EpisodesWriter::open(&path)?;
+        w.append(&rows[0])?;
+        w.append(&rows[1])?;
+        w.flush()?;
+        drop(w);
+        let mut w = EpisodesWriter::open(&path)?;
+        w.append(&rows[2])?;
+        w.flush()?;
+        let text = fs::read_to_string(&path)?;
+        assert_eq!(text.matches("episode,actor").count(), 1, "{text}");
+        // Rates as written, not as f32 widened: 0.78, not 0.7799999713897705.
+        assert!(
+            text.contains(",0.78,") && text.contains(",-12.3457,"),
+            "{text}"
+        );
+        assert_eq!(read_episodes(&path)?, rows.to_vec());
+        // A row cut short by a kill is an error for the report, skipped by the launcher.
+        fs::write(&path, format!("{text}4,1,3,4,-1.0,0.5"))?;
+        assert!(read_episodes(&path).is_err());
+        assert_eq!(read_episodes_lenient(&path), rows.to_vec());
+        fs::remove_dir_all(&dir)?;
+        Ok(())
+    }
 }

@@ -12,7 +12,7 @@ use std::fs;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
 use crate::eval::EvalReport;
 use crate::experiment::{algo_name, baseline_file, env_name, load_run, Cell, ExperimentConfig};
@@ -23,29 +23,10 @@ pub const WINDOW: usize = 20;
 /// How close to its final value the moving mean must stay after convergence.
 pub const CONVERGENCE_BAND: f64 = 0.05;
 
-/// One row of `metrics/episodes.csv`, the columns the report reads (by name).
-#[derive(Debug, Clone, Deserialize)]
-pub struct EpisodeMetrics {
-    /// Undiscounted return.
-    #[serde(rename = "return")]
-    pub episode_return: f64,
-    /// Success rate in [0, 1].
-    pub success_rate: f64,
-    /// Safety rate in [0, 1].
-    pub safety_rate: f64,
-    /// Env steps of the whole run when the episode ended.
-    pub env_steps_total: u64,
-    /// Seconds since the run started.
-    pub wall_secs: f64,
-}
-
 /// Reads `episodes.csv` by its header.
-pub fn read_episodes(path: &Path) -> Result<Vec<EpisodeMetrics>> {
-    let mut r = csv::Reader::from_path(path).with_context(|| format!("{}", path.display()))?;
-    r.deserialize()
-        .map(|row| row.with_context(|| format!("{}", path.display())))
-        .collect()
-}
+pub use crate::episodes::read_episodes;
+/// One row of `metrics/episodes.csv` (the launcher's own row type).
+pub use crate::episodes::EpisodeCsvRow as EpisodeMetrics;
 
 /// One run of the grid, as read back from its folder.
 #[derive(Debug, Clone)]

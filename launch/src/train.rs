@@ -19,7 +19,7 @@ use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
 pub use crate::episodes::write_plots;
-use crate::episodes::{episode_row, read_episode_rows, EPISODES_HEADER};
+use crate::episodes::{read_episodes_lenient, EpisodeCsvRow, EpisodesWriter};
 pub use crate::preflight::{check_resources, preflight, ACTOR_BYTES, MAX_ACTORS_PER_CORE};
 use crate::run_dir::new_run_id;
 pub use crate::run_dir::{lock, RunDir, RunLock};
@@ -402,28 +402,20 @@ fn supervise(
 
     // Episode metrics, continued across sessions.
     let episodes_path = dir.metrics().join("episodes.csv");
-    let previous = read_episode_rows(&episodes_path);
+    let previous = read_episodes_lenient(&episodes_path);
     let mut episodes_done = previous.len() as u64;
     let mut recent: VecDeque<(f64, f64, f64)> = previous
         .iter()
         .rev()
         .take(20)
         .rev()
-        .map(|r| (r.success, r.safety, r.ret))
+        .map(|r| (r.success_rate, r.safety_rate, r.episode_return))
         .collect();
     // Env steps and wall time continue the earlier sessions' counts, so that a resumed run's
     // rows read as one run.
     let mut env_steps: u64 = previous.last().map_or(0, |r| r.env_steps_total);
     let wall_before = previous.last().map_or(0.0, |r| r.wall_secs);
-    let fresh = !episodes_path.exists();
-    let mut episodes_csv = fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&episodes_path)
-        .with_context(|| format!("opening {}", episodes_path.display()))?;
-    if fresh {
-        writeln!(episodes_csv, "{EPISODES_HEADER}")?;
-    }
+    let mut episodes_csv = EpisodesWriter::open(&episodes_path)?;
 
     let started = Instant::now();
     // The time left, from the episode rate of the last five minutes or so.
@@ -484,7 +476,7 @@ fn supervise(
         }
         // Metrics.
         let now_secs = started.elapsed().as_secs_f64();
-        let mut rows = String::new();
+        let mut rows: Vec<EpisodeCsvRow> = Vec::new();
         episodes_in.drain(usize::MAX, |h, s: &EpisodeSummary| {
             episodes_done += 1;
             env_steps += u64::from(s.length_steps);
@@ -497,17 +489,19 @@ fn supervise(
             if recent.len() > 20 {
                 recent.pop_front();
             }
-            episode_row(
-                &mut rows,
+            rows.push(EpisodeCsvRow::new(
                 episodes_done,
                 h,
                 s,
                 env_steps,
                 wall_before + now_secs,
-            );
+            ));
         })?;
         if !rows.is_empty() {
-            episodes_csv.write_all(rows.as_bytes())?;
+            for r in &rows {
+                episodes_csv.append(r)?;
+            }
+            episodes_csv.flush()?;
         }
         if let Some((_, s)) = replay_stats_in.latest()? {
             replay_stats = s;
@@ -590,21 +584,22 @@ fn supervise(
     let (services, actors) = children.split_at_mut(2);
     stop_group(actors, Duration::from_secs(20));
     // Episodes the actors finished while stopping.
-    let mut rows = String::new();
+    let mut rows: Vec<EpisodeCsvRow> = Vec::new();
     episodes_in.drain(usize::MAX, |h, s: &EpisodeSummary| {
         episodes_done += 1;
         env_steps += u64::from(s.length_steps);
         let now_secs = started.elapsed().as_secs_f64();
-        episode_row(
-            &mut rows,
+        rows.push(EpisodeCsvRow::new(
             episodes_done,
             h,
             s,
             env_steps,
             wall_before + now_secs,
-        );
+        ));
     })?;
-    episodes_csv.write_all(rows.as_bytes())?;
+    for r in &rows {
+        episodes_csv.append(r)?;
+    }
     episodes_csv.flush()?;
     stop_group(services, Duration::from_secs(60));
     write_plots(dir)?;

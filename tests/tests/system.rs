@@ -141,18 +141,9 @@ fn a_short_run_writes_checkpoints_metrics_and_plots_and_its_counters_add_up() ->
         "the final checkpoint is the last update"
     );
     // Metrics: one row per episode; the learner's CSV has rows.
-    let episodes_csv = read(&run.join("metrics/episodes.csv"));
-    let rows: Vec<&str> = episodes_csv.lines().skip(1).collect();
+    let rows = alsac_launch::episodes::read_episodes(&run.join("metrics/episodes.csv"))?;
     assert_eq!(rows.len() as u64, u(&out, &["episodes"]));
-    let steps: u64 = rows
-        .iter()
-        .map(|r| {
-            r.split(',')
-                .nth(8)
-                .and_then(|s| s.parse::<u64>().ok())
-                .expect("length")
-        })
-        .sum();
+    let steps: u64 = rows.iter().map(|r| u64::from(r.length_steps)).sum();
     assert_eq!(steps, u(&out, &["env_steps"]));
     assert!(read(&run.join("metrics/learner.csv")).lines().count() > 1);
     // Plots are PNG files.
@@ -461,21 +452,13 @@ fn a_killed_launcher_leaves_no_process_and_resume_skips_a_truncated_checkpoint()
         "{resumed}"
     );
     // The episode metrics continue the first session's.
-    let csv = read(&run.join("metrics/episodes.csv"));
-    let episodes_after = csv.lines().count();
-    assert!(episodes_after > episodes_before);
+    let rows = alsac_launch::episodes::read_episodes(&run.join("metrics/episodes.csv"))?;
+    assert!(rows.len() + 1 > episodes_before);
     // Env steps and wall time count on across the sessions, and the outcome's total is the
     // last row's.
-    let totals: Vec<(u64, f64)> = csv
-        .lines()
-        .skip(1)
-        .map(|l| {
-            let c: Vec<&str> = l.split(',').collect();
-            (
-                c[11].parse().expect("env_steps_total"),
-                c[12].parse().expect("wall_secs"),
-            )
-        })
+    let totals: Vec<(u64, f64)> = rows
+        .iter()
+        .map(|r| (r.env_steps_total, r.wall_secs))
         .collect();
     for w in totals.windows(2) {
         assert!(
