@@ -263,15 +263,23 @@ pub fn expected_duration(config: &RunConfig) -> Option<String> {
     let steps = config.run.episodes * u64::from(config.env.episode_steps);
     let updates = steps as f64 * spi / f64::from(config.learner.batch_size.max(1));
     let rate = updates_per_sec_here(config.nets.encoder);
-    let hours = updates / rate / 3600.0;
-    Some(format!(
+    let secs = updates / rate;
+    let mut line = format!(
         "{} ({:?} encoder) for {} episodes ({steps} env steps, {updates:.0} updates): about \
-         {hours:.1} h at {rate} updates/s, this encoder's rate on 2 cores of the machine it was \
+         {} at {rate} updates/s, this encoder's rate on 2 cores of the machine it was \
          measured on",
         algo_name(config).to_uppercase(),
         config.nets.encoder,
         config.run.episodes,
-    ))
+        crate::progress::human(Duration::from_secs_f64(secs)),
+    );
+    if secs > 86_400.0 {
+        line.push_str(
+            "; more than a day: fewer episodes (--episodes), fewer updates per env step \
+             (replay.samples_per_insert) or SAC's MLP (--algo sac) shorten it",
+        );
+    }
+    Some(line)
 }
 
 fn bar(done: u64, total: u64, width: usize) -> String {
@@ -633,4 +641,31 @@ fn supervise(
         );
     }
     Ok(outcome)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_expected_duration_reads_in_human_units_and_warns_past_a_day() {
+        let mut c = RunConfig::default();
+        let line = expected_duration(&c).expect("the limiter is on by default");
+        assert!(line.contains("about 55 min"), "{line}");
+        assert!(!line.contains("more than a day"), "{line}");
+        // The paper's AL-SAC budget: 10,000 episodes at 2.5 updates/s.
+        c.nets.encoder = EncoderKind::AttnLstm;
+        c.run.episodes = 10_000;
+        let line = expected_duration(&c).expect("limiter on");
+        assert!(line.contains("about 4 d 15 h"), "{line}");
+        assert!(
+            line.contains("more than a day") && line.contains("--episodes"),
+            "{line}"
+        );
+        c.replay.samples_per_insert = 0.0;
+        assert!(
+            expected_duration(&c).is_none(),
+            "no estimate with the limiter off"
+        );
+    }
 }
