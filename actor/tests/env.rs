@@ -516,3 +516,59 @@ fn the_relative_observation_is_the_papers_with_positions_taken_from_the_hand() {
         }
     }
 }
+
+#[test]
+fn the_nearest_link_observation_gives_each_obstacle_from_the_arm_point_nearest_to_it() {
+    use alsac_common::config::ObservationKind;
+    let relative = TaskConfig {
+        observation: ObservationKind::Relative,
+        ..TaskConfig::default()
+    };
+    let nearest = TaskConfig {
+        observation: ObservationKind::NearestLink,
+        ..TaskConfig::default()
+    };
+    let (mut a, mut b) = (env_with(&relative, 8), env_with(&nearest, 8));
+    let (mut oa, mut ob) = ([0.0; OBS_DIM], [0.0; OBS_DIM]);
+    let radii = nearest.obstacle_radii_m;
+    let mut not_the_hand = 0;
+    for step in 0..40 {
+        let a_ = [0.6, -0.4, -0.3];
+        a.step(a_, &mut oa).expect("steps");
+        let out = b.step(a_, &mut ob).expect("steps");
+        // The hand, the target and every velocity are relative's floats.
+        for i in (0..12).chain([15, 16, 17, 21, 22, 23, 27, 28, 29]) {
+            assert_eq!(oa[i], ob[i], "step {step}, float {i}");
+        }
+        let mut nearest_surface = f32::INFINITY;
+        for (k, r) in radii.iter().enumerate() {
+            let s = 12 + 6 * k;
+            let v = glam_len(&ob[s..s + 3]);
+            // The vector reaches from the arm to the centre: its length less the radius is
+            // that obstacle's clearance, never more than the hand's.
+            let clearance = v - r;
+            assert!(
+                clearance <= glam_len(&oa[s..s + 3]) - r + 1e-4,
+                "step {step}"
+            );
+            nearest_surface = nearest_surface.min(clearance.max(0.0));
+            if glam_len(&oa[s..s + 3]) - v > 0.05 {
+                not_the_hand += 1;
+            }
+        }
+        // The nearest obstacle's clearance is the step's arm-to-obstacle distance.
+        assert!(
+            (nearest_surface - out.distance_to_obstacles_m).abs() < 2e-3,
+            "step {step}: {nearest_surface} vs {}",
+            out.distance_to_obstacles_m
+        );
+    }
+    assert!(
+        not_the_hand > 0,
+        "some obstacle was nearer another link than the hand"
+    );
+}
+
+fn glam_len(v: &[f32]) -> f32 {
+    (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
+}

@@ -13,6 +13,9 @@ use super::ik::{Chain, IkOptions};
 use super::model::{Frame, JointKind, RobotModel};
 use super::SimError;
 
+/// How far [`Arm::nearest_point_to_sphere`] looks, m: beyond any scene the arm reaches.
+pub const NEAREST_SEARCH_M: f32 = 10.0;
+
 /// Joint motor gains: acceleration-based, critically damped at `OMEGA` rad/s.
 const OMEGA: f32 = 200.0;
 const STIFFNESS: f32 = OMEGA * OMEGA;
@@ -540,6 +543,30 @@ impl Arm {
             let d = parry3d::query::distance(pose, s.shape.as_ref(), &ball_pose, &ball)
                 .map_or(0.0, |d| d.distance);
             best = best.min(d.max(0.0));
+        }
+        best
+    }
+
+    /// The point of the arm's shapes nearest to a sphere (world frame) and its distance to
+    /// the sphere's surface (negative when they overlap: the depth). `None` only if no shape
+    /// lies within [`NEAREST_SEARCH_M`] (never in the task's scene).
+    pub fn nearest_point_to_sphere(&self, center: Vector, radius: f32) -> Option<(Vector, f32)> {
+        let ball = Ball::new(radius);
+        let ball_pose = Pose::from_translation(center);
+        let mut best: Option<(Vector, f32)> = None;
+        for (s, pose) in self.shapes.iter().zip(&self.shape_poses) {
+            let c = parry3d::query::contact(
+                pose,
+                s.shape.as_ref(),
+                &ball_pose,
+                &ball,
+                NEAREST_SEARCH_M,
+            );
+            if let Ok(Some(c)) = c {
+                if best.is_none_or(|b| c.dist < b.1) {
+                    best = Some((c.point1, c.dist));
+                }
+            }
         }
         best
     }

@@ -277,14 +277,22 @@ impl PandaEnv {
         obs[0..3].copy_from_slice(&tcp.to_array());
         obs[3..6].copy_from_slice(&v.to_array());
         // Positions of the other entities in the world frame, or relative to the hand.
-        let origin = match self.cfg.observation {
+        let kind = self.cfg.observation;
+        let origin = match kind {
             ObservationKind::Paper => Vec3::ZERO,
-            ObservationKind::Relative => tcp,
+            ObservationKind::Relative | ObservationKind::NearestLink => tcp,
         };
         obs[6..9].copy_from_slice(&(self.target - origin).to_array());
         obs[9..12].copy_from_slice(&self.target_velocity.to_array());
         for (i, o) in self.obstacles.iter().enumerate() {
-            obs[12 + 6 * i..15 + 6 * i].copy_from_slice(&(o.position - origin).to_array());
+            let from = match kind {
+                ObservationKind::NearestLink => self
+                    .arm
+                    .nearest_point_to_sphere(o.position, o.radius)
+                    .map_or(tcp, |(p, _)| p),
+                _ => origin,
+            };
+            obs[12 + 6 * i..15 + 6 * i].copy_from_slice(&(o.position - from).to_array());
             obs[15 + 6 * i..18 + 6 * i].copy_from_slice(&o.velocity.to_array());
         }
     }

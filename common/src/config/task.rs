@@ -80,6 +80,10 @@ pub enum ObservationKind {
     /// every velocity stay in the world frame. The same information, linearly re-expressed:
     /// SAC learns to track from it about three times faster (RESULTS.md).
     Relative,
+    /// As `relative` for the target; each obstacle's position is given from the point of the
+    /// arm nearest to it (any link, not only the hand), so that the policy sees which part of
+    /// the arm an obstacle threatens. The same 30 floats and order; velocities unchanged.
+    NearestLink,
 }
 
 /// The reward's constants in force: the preset's, with the config's overrides.
@@ -151,8 +155,9 @@ pub struct TaskConfig {
     /// name `dense-diff` is accepted) or `euclidean-sparse` (the paper's baseline). The
     /// `reward_*` keys below override single constants of it. Default `additive`.
     pub reward: RewardVariant,
-    /// `paper` (world positions, eq. 9) or `relative` (target and obstacle positions relative
-    /// to the end effector, same layout). Default `paper`.
+    /// `paper` (world positions, eq. 9), `relative` (target and obstacle positions relative
+    /// to the end effector) or `nearest-link` (the target from the end effector, each
+    /// obstacle from the arm's point nearest to it); the same layout. Default `paper`.
     pub observation: ObservationKind,
     /// URDF of the arm, relative to the working directory or absolute.
     /// Default `assets/panda/panda.urdf`.
