@@ -15,6 +15,15 @@ fn panda() -> RobotModel {
         .expect("the shipped Panda loads")
 }
 
+/// The default task with the paper's world-frame observation, which these tests read
+/// positions from (the default observation is `relative`).
+fn paper_frame() -> TaskConfig {
+    TaskConfig {
+        observation: alsac_common::config::ObservationKind::Paper,
+        ..TaskConfig::default()
+    }
+}
+
 fn env_with(cfg: &TaskConfig, seed: u64) -> PandaEnv {
     let mut env = PandaEnv::new(cfg, &panda(), seed, ActorId(0), EnvId(0)).expect("env builds");
     let mut obs = [0.0; OBS_DIM];
@@ -33,7 +42,7 @@ fn far_obstacles() -> [Obstacle; 3] {
 fn paper() -> TaskConfig {
     TaskConfig {
         reward: RewardVariant::Paper,
-        ..TaskConfig::default()
+        ..paper_frame()
     }
 }
 
@@ -62,7 +71,7 @@ fn reward_branches_match_hand_computed_values() {
 
 #[test]
 fn the_additive_reward_pays_every_term_on_every_step() {
-    let cfg = TaskConfig::default();
+    let cfg = paper_frame();
     assert_eq!(cfg.reward, RewardVariant::Additive);
     let w = cfg.reward_weights();
     let shaped = |d_t: f64, d_prev: f64, d_o: f64| {
@@ -97,7 +106,7 @@ fn the_additive_reward_pays_every_term_on_every_step() {
     // An override replaces one constant of the preset.
     let heavier = TaskConfig {
         reward_collision: Some(-4.0),
-        ..TaskConfig::default()
+        ..paper_frame()
     };
     close(reward(&heavier, 0.3, 0.3, 0.0), shaped(0.3, 0.3, 0.0) - 4.0);
 }
@@ -107,7 +116,7 @@ fn measured_to_the_goal_ball_every_point_inside_it_pays_alike() {
     let cfg = TaskConfig {
         reward_distance_outside_goal: Some(true),
         reward_obstacle_weight: Some(0.0),
-        ..TaskConfig::default()
+        ..paper_frame()
     };
     let w = cfg.reward_weights();
     let delta = cfg.delta_m() as f64;
@@ -127,7 +136,7 @@ fn measured_to_the_goal_ball_every_point_inside_it_pays_alike() {
         w.goal as f64 + w.progress as f64 * (0.15 - delta),
     );
     // The default measures to the centre: the same two inside points pay differently.
-    let centre = TaskConfig::default();
+    let centre = paper_frame();
     assert!(reward(&centre, 0.02, 0.02, 0.5) > reward(&centre, 0.09, 0.09, 0.5));
 }
 
@@ -175,7 +184,7 @@ fn an_obstacle_touching_a_link_gives_zero_distance_and_the_collision_reward() {
 
 #[test]
 fn a_step_rewards_with_its_own_distances() {
-    let cfg = TaskConfig::default();
+    let cfg = paper_frame();
     let mut env = env_with(&cfg, 3);
     let mut obs = [0.0; OBS_DIM];
     let mut prev = {
@@ -203,7 +212,7 @@ fn a_step_rewards_with_its_own_distances() {
 
 #[test]
 fn target_and_obstacles_move_at_their_speed_and_stay_in_their_box() {
-    let cfg = TaskConfig::default();
+    let cfg = paper_frame();
     let mut env = env_with(&cfg, 11);
     let mut obs = [0.0; OBS_DIM];
     let mut rng = Rng::new(2);
@@ -249,7 +258,7 @@ fn target_and_obstacles_move_at_their_speed_and_stay_in_their_box() {
 }
 
 fn rollout(seed: u64, steps: usize) -> Vec<[f32; OBS_DIM]> {
-    let cfg = TaskConfig::default();
+    let cfg = paper_frame();
     let mut env = env_with(&cfg, seed);
     let mut rng = Rng::new(seed + 1);
     let mut obs = [0.0; OBS_DIM];
@@ -280,7 +289,7 @@ fn the_same_seed_gives_the_same_trajectory_bit_for_bit() {
 
 #[test]
 fn a_non_finite_action_is_an_error_naming_the_env_and_step() {
-    let cfg = TaskConfig::default();
+    let cfg = paper_frame();
     let mut env = PandaEnv::new(&cfg, &panda(), 0, ActorId(3), EnvId(2)).expect("env");
     let mut obs = [0.0; OBS_DIM];
     env.reset(&mut obs);
@@ -327,7 +336,7 @@ fn evaluate(
 
 #[test]
 fn random_actions_rarely_succeed_and_sometimes_collide_while_steering_at_the_target_succeeds() {
-    let cfg = TaskConfig::default();
+    let cfg = paper_frame();
     let mut rng = Rng::new(9);
     let (random_success, random_safety) = evaluate(&cfg, 100, |_| {
         [0, 1, 2].map(|_| rng.next_f64() as f32 * 2.0 - 1.0)
@@ -353,7 +362,7 @@ fn random_actions_rarely_succeed_and_sometimes_collide_while_steering_at_the_tar
 
 #[test]
 fn a_zero_action_holds_the_hand_still() {
-    let cfg = TaskConfig::default();
+    let cfg = paper_frame();
     let mut env = env_with(&cfg, 4);
     let start = env.arm().tcp_pose().translation;
     let mut obs = [0.0; OBS_DIM];
@@ -369,7 +378,7 @@ fn a_zero_action_holds_the_hand_still() {
 
 #[test]
 fn a_diverged_simulation_is_detected_reported_and_counted() {
-    let cfg = TaskConfig::default();
+    let cfg = paper_frame();
     let mut env = env_with(&cfg, 8);
     let mut obs = [0.0; OBS_DIM];
     env.step([0.1, 0.0, 0.0], &mut obs).expect("steps");
@@ -396,7 +405,7 @@ fn vec_env_steps_all_envs_into_one_buffer_and_resets_finished_ones() {
     use alsac_actor::sim::VecEnv;
     let cfg = TaskConfig {
         episode_steps: 5,
-        ..TaskConfig::default()
+        ..paper_frame()
     };
     let mut venv = VecEnv::new(&cfg, &panda(), 3, 1, ActorId(2)).expect("vec env");
     assert_eq!(venv.obs.len(), 3 * OBS_DIM);
@@ -424,7 +433,7 @@ fn vec_env_steps_all_envs_into_one_buffer_and_resets_finished_ones() {
 fn terminate_on_collision_ends_the_episode_as_a_true_terminal() {
     let cfg = TaskConfig {
         terminate_on_collision: true,
-        ..TaskConfig::default()
+        ..paper_frame()
     };
     let mut env = env_with(&cfg, 1);
     let tcp = env.arm().tcp_pose().translation;
@@ -453,7 +462,7 @@ fn terminate_on_collision_ends_the_episode_as_a_true_terminal() {
 fn steering_still_tracks_after_seventy_random_actions() {
     let cfg = TaskConfig {
         obstacle_radii_m: [0.001; 3],
-        ..TaskConfig::default()
+        ..paper_frame()
     };
     let mut env = env_with(&cfg, 3);
     let mut rng = Rng::new(1);
@@ -492,11 +501,15 @@ fn steering_still_tracks_after_seventy_random_actions() {
 #[test]
 fn the_relative_observation_is_the_papers_with_positions_taken_from_the_hand() {
     use alsac_common::config::ObservationKind;
-    let paper = TaskConfig::default();
+    let paper = TaskConfig {
+        observation: ObservationKind::Paper,
+        ..paper_frame()
+    };
     let relative = TaskConfig {
         observation: ObservationKind::Relative,
-        ..TaskConfig::default()
+        ..paper_frame()
     };
+    assert_eq!(TaskConfig::default().observation, ObservationKind::Relative);
     let (mut a, mut b) = (env_with(&paper, 8), env_with(&relative, 8));
     let (mut oa, mut ob) = ([0.0; OBS_DIM], [0.0; OBS_DIM]);
     for step in 0..5 {
@@ -522,11 +535,11 @@ fn the_nearest_link_observation_gives_each_obstacle_from_the_arm_point_nearest_t
     use alsac_common::config::ObservationKind;
     let relative = TaskConfig {
         observation: ObservationKind::Relative,
-        ..TaskConfig::default()
+        ..paper_frame()
     };
     let nearest = TaskConfig {
         observation: ObservationKind::NearestLink,
-        ..TaskConfig::default()
+        ..paper_frame()
     };
     let (mut a, mut b) = (env_with(&relative, 8), env_with(&nearest, 8));
     let (mut oa, mut ob) = ([0.0; OBS_DIM], [0.0; OBS_DIM]);

@@ -38,8 +38,8 @@ pub enum RewardVariant {
     EuclideanSparse,
     /// Ours: every term on every step, added: `r_t + r_diff + r_o`, plus `r_g` inside the
     /// goal and plus `r_c` in collision. A colliding step always pays less than the same step
-    /// without the collision. Its own constants (see [`RewardWeights::preset`]), chosen by
-    /// experiment (RESULTS.md).
+    /// without the collision. Its own constants (see [`RewardWeights::preset`]: goal +1,
+    /// collision -1, w1 -5/m, w3 +10/m, no proximity term), chosen by experiment (RESULTS.md).
     Additive,
 }
 
@@ -129,12 +129,14 @@ impl RewardWeights {
                 progress: 0.0,
                 ..paper
             },
+            // RESULTS.md: the proximity term (w2 -1) kept SAC in a haven away from the target
+            // (16.3% success); without it SAC learns to track (93.2% / 57.6%).
             RewardVariant::Additive => Self {
                 additive: true,
                 goal: 1.0,
                 collision: -1.0,
                 distance: -5.0,
-                obstacle: -1.0,
+                obstacle: 0.0,
                 progress: 10.0,
                 obstacle_exponent: 35.0,
                 distance_outside_goal: false,
@@ -157,7 +159,9 @@ pub struct TaskConfig {
     pub reward: RewardVariant,
     /// `paper` (world positions, eq. 9), `relative` (target and obstacle positions relative
     /// to the end effector) or `nearest-link` (the target from the end effector, each
-    /// obstacle from the arm's point nearest to it); the same layout. Default `paper`.
+    /// obstacle from the arm's point nearest to it); the same layout. Default `relative`: the
+    /// paper's own floats re-expressed, with which SAC learned (RESULTS.md); `paper` for
+    /// reproduction.
     pub observation: ObservationKind,
     /// URDF of the arm, relative to the working directory or absolute.
     /// Default `assets/panda/panda.urdf`.
@@ -218,7 +222,7 @@ pub struct TaskConfig {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reward_distance_weight: Option<f32>,
     /// w2, weight of the obstacle term `w2 * (1 / (1 + d_o))^p`. Default: the preset's (paper
-    /// -25, additive -1).
+    /// -25, additive 0: the proximity term made SAC hide, RESULTS.md).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reward_obstacle_weight: Option<f32>,
     /// w3, weight of the progress term `w3 * (d_{t-1} - d_t)`, per m. Default: the preset's
@@ -247,7 +251,7 @@ impl Default for TaskConfig {
             task: Task::Env1,
             goal_threshold_m: 0.0,
             reward: RewardVariant::Additive,
-            observation: ObservationKind::Paper,
+            observation: ObservationKind::Relative,
             urdf: PathBuf::from("assets/panda/panda.urdf"),
             episode_steps: 100,
             physics_dt_secs: 1.0 / 240.0,
