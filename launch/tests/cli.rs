@@ -194,3 +194,40 @@ fn resume_refuses_a_run_whose_every_checkpoint_is_damaged() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The shipped policy still tracks: a change to the observation, the networks or the policy
+/// folder's format that breaks it fails here (random actions succeed on about 1% of steps).
+#[test]
+fn the_shipped_sac_policy_tracks_the_target_on_fresh_scenes() {
+    let dir = std::env::temp_dir().join(format!("alsac-shipped-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    let json = dir.join("eval.json");
+    let policy = concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/policies/sac-env1");
+    let out = alsac(&[
+        "eval",
+        "--policy-dir",
+        policy,
+        "--episodes",
+        "6",
+        "--seed",
+        "900001",
+        "--threads",
+        "2",
+        "--json",
+        json.to_str().expect("utf-8 path"),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("eval.json")).expect("json");
+    assert_eq!(report["episodes"], 6, "{report}");
+    let success = report["success"].as_f64().expect("success");
+    assert!(
+        success > 0.6,
+        "the shipped policy no longer tracks: {report}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
