@@ -547,6 +547,21 @@ impl Arm {
         best
     }
 
+    /// Per arm body, the shortest distance from its shapes to a sphere (0 when they overlap)
+    /// into `out` (one entry per body; infinity for a body without shapes).
+    pub fn body_distances_to_sphere(&self, center: Vector, radius: f32, out: &mut [f32]) {
+        out.fill(f32::INFINITY);
+        let ball = Ball::new(radius);
+        let ball_pose = Pose::from_translation(center);
+        for (s, pose) in self.shapes.iter().zip(&self.shape_poses) {
+            let d = parry3d::query::distance(pose, s.shape.as_ref(), &ball_pose, &ball)
+                .map_or(0.0, |d| d.distance);
+            if let Some(o) = out.get_mut(s.body) {
+                *o = o.min(d.max(0.0));
+            }
+        }
+    }
+
     /// The point of the arm's shapes nearest to a sphere (world frame) and its distance to
     /// the sphere's surface (negative when they overlap: the depth). `None` only if no shape
     /// lies within [`NEAREST_SEARCH_M`] (never in the task's scene).
