@@ -2,7 +2,6 @@
 #![warn(missing_docs)]
 
 pub mod bench;
-pub mod bench_system;
 pub mod children;
 pub mod episode_plot;
 pub mod episodes;

@@ -507,10 +507,11 @@ fn main() -> Result<()> {
                 };
             }
             if !single {
-                let suite = alsac_launch::bench_system::learner_suite(&config, seconds, &threads)?;
-                return alsac_launch::bench_system::report_suite(&suite, json.as_ref());
+                let suite =
+                    alsac_launch::bench::learner::learner_suite(&config, seconds, &threads)?;
+                return alsac_launch::bench::learner::report_suite(&suite, json.as_ref());
             }
-            let r = alsac_launch::bench_system::learner(&config, seconds)?;
+            let r = alsac_launch::bench::learner::learner(&config, seconds)?;
             println!(
                 "{}: {:.2} updates/s ({:.1} ms per update, batch {}, K {}, {} threads, {} updates)",
                 r.algorithm,
@@ -546,8 +547,8 @@ fn main() -> Result<()> {
                 envs_per_actor,
                 ..Default::default()
             })?;
-            let r = alsac_launch::bench_system::system(&config, seconds, repeats)?;
-            alsac_launch::bench_system::report_system(&r, json.as_ref())
+            let r = alsac_launch::bench::system::system(&config, seconds, repeats)?;
+            alsac_launch::bench::system::report_system(&r, json.as_ref())
         }
         Command::Bench {
             command: BenchCommand::Replay { seconds, json },

@@ -3,6 +3,9 @@
 //! `alsac bench transport` measures the iceoryx2 transport between two real processes: this
 //! process publishes, a child `alsac transport-probe` receives (or serves sample requests).
 
+pub mod learner;
+pub mod system;
+
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
