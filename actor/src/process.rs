@@ -249,8 +249,8 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
         } else {
             acting.version.unwrap_or(0)
         });
-        if config.env.reward_collision_final.is_some() {
-            envs.set_collision_reward(config.env.collision_reward_at(version.0));
+        if config.env.reward_ramps() {
+            envs.set_reward_at(version.0);
         }
         prev_obs.copy_from_slice(&envs.obs);
         for (p, env) in positions.iter_mut().zip(envs.envs()) {

@@ -114,17 +114,33 @@ fn reward_presets_resolve_and_the_collision_ramp_runs_from_start_to_end() {
     assert_eq!(resolved.reward_collision, Some(-1.0));
     assert_eq!(resolved.reward_goal, Some(1.0));
     assert_eq!(resolved.reward_weights(), e.reward_weights());
+    // The proximity weight ramps over the same window (the new key name), evaluations use
+    // its end, and a resolved config keeps its start.
+    let c = parse("[env]\nreward_obstacle_weight_final = -1.0\nreward_ramp_updates = [0, 1000]\n")
+        .expect("valid");
+    let e = &c.env;
+    assert!(e.reward_ramps());
+    assert_eq!(e.obstacle_weight_at(0), 0.0);
+    assert_eq!(e.obstacle_weight_at(250), -0.25);
+    assert_eq!(e.obstacle_weight_at(5_000), -1.0);
+    assert_eq!(
+        e.collision_reward_at(5_000),
+        -1.0,
+        "the collision cost stays"
+    );
+    assert_eq!(e.reward_weights().obstacle, -1.0);
+    let mut resolved = e.clone();
+    resolved.resolve_reward();
+    assert_eq!(resolved.reward_obstacle_weight, Some(0.0));
+    assert_eq!(resolved.reward_weights(), e.reward_weights());
+    assert!(!RunConfig::default().env.reward_ramps());
     // The old name of the paper's preset still parses.
     let p = parse("[env]\nreward = \"dense-diff\"\n").expect("valid");
     assert_eq!(p.env.reward, RewardVariant::Paper);
     assert_eq!(p.env.reward_weights().distance, -800.0);
     // A ramp that ends before it starts, and a non-finite constant, are refused by name.
     let err = parse("[env]\nreward_collision_ramp_updates = [5, 1]\n").expect_err("bad ramp");
-    assert!(
-        err.to_string()
-            .contains("env.reward_collision_ramp_updates"),
-        "{err}"
-    );
+    assert!(err.to_string().contains("env.reward_ramp_updates"), "{err}");
     let err = parse("[env]\nreward_goal = nan\n").expect_err("nan");
     assert!(err.to_string().contains("env.reward_goal"), "{err}");
     let err = parse("[env]\nobservation = \"egocentric\"\n").expect_err("unknown kind");

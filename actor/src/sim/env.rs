@@ -201,6 +201,13 @@ impl PandaEnv {
         self.weights.collision = r_c;
     }
 
+    /// Sets the ramped constants of the following steps for a policy of `updates` learner
+    /// updates (`TaskConfig::reward_collision_final`, `reward_obstacle_weight_final`).
+    pub fn set_reward_at(&mut self, updates: u64) {
+        self.weights.collision = self.cfg.collision_reward_at(updates);
+        self.weights.obstacle = self.cfg.obstacle_weight_at(updates);
+    }
+
     /// Restarts the scene generator from `seed`: the next [`PandaEnv::reset`] draws the
     /// scene an env created with `seed` would draw first.
     pub fn reseed(&mut self, seed: u64) {
@@ -586,6 +593,13 @@ impl VecEnv {
     pub fn set_collision_reward(&mut self, r_c: f32) {
         for env in &mut self.envs {
             env.set_collision_reward(r_c);
+        }
+    }
+
+    /// Sets every environment's ramped reward constants for a policy of `updates` updates.
+    pub fn set_reward_at(&mut self, updates: u64) {
+        for env in &mut self.envs {
+            env.set_reward_at(updates);
         }
     }
 

@@ -519,6 +519,10 @@ impl RunConfig {
             ("env.reward_goal", e.reward_goal),
             ("env.reward_collision", e.reward_collision),
             ("env.reward_collision_final", e.reward_collision_final),
+            (
+                "env.reward_obstacle_weight_final",
+                e.reward_obstacle_weight_final,
+            ),
             ("env.reward_distance_weight", e.reward_distance_weight),
             ("env.reward_obstacle_weight", e.reward_obstacle_weight),
             ("env.reward_progress_weight", e.reward_progress_weight),
@@ -528,10 +532,10 @@ impl RunConfig {
                 return Err(invalid(field, format!("must be a finite number, got {v}")));
             }
         }
-        let [ramp_a, ramp_b] = e.reward_collision_ramp_updates;
+        let [ramp_a, ramp_b] = e.reward_ramp_updates;
         if ramp_a > ramp_b {
             return Err(invalid(
-                "env.reward_collision_ramp_updates",
+                "env.reward_ramp_updates",
                 format!("must be [start, end] with start <= end, got [{ramp_a}, {ramp_b}]"),
             ));
         }

@@ -210,13 +210,20 @@ pub struct TaskConfig {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reward_collision: Option<f32>,
     /// If set, the collision cost moves linearly from `reward_collision` to this over
-    /// `reward_collision_ramp_updates` (a curriculum: SAC first learns to reach the target,
-    /// then to give way; RESULTS.md). Evaluations use this final value. Default: none.
+    /// `reward_ramp_updates` (a curriculum: SAC first learns to reach the target, then to give
+    /// way; RESULTS.md). Evaluations use this final value. Default: none.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reward_collision_final: Option<f32>,
-    /// The learner updates (the policy version the actor acts with) over which the collision
-    /// cost moves to `reward_collision_final`: [start, end]. Default [0, 0].
-    pub reward_collision_ramp_updates: [u64; 2],
+    /// If set, w2 (the proximity term's weight) moves linearly from `reward_obstacle_weight`
+    /// to this over `reward_ramp_updates`, as `reward_collision_final` does for the collision
+    /// cost. Evaluations use this final value. Default: none.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reward_obstacle_weight_final: Option<f32>,
+    /// The learner updates (the policy version the actor acts with) over which the ramped
+    /// constants (`reward_collision_final`, `reward_obstacle_weight_final`) move: [start, end].
+    /// The old name `reward_collision_ramp_updates` is accepted. Default [0, 0].
+    #[serde(alias = "reward_collision_ramp_updates")]
+    pub reward_ramp_updates: [u64; 2],
     /// w1, weight of the distance term `w1 * d_t`, per m. Default: the preset's (paper -800,
     /// additive -5).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -282,7 +289,8 @@ impl Default for TaskConfig {
             reward_goal: None,
             reward_collision: None,
             reward_collision_final: None,
-            reward_collision_ramp_updates: [0, 0],
+            reward_obstacle_weight_final: None,
+            reward_ramp_updates: [0, 0],
             reward_distance_weight: None,
             reward_obstacle_weight: None,
             reward_progress_weight: None,
@@ -306,7 +314,10 @@ impl TaskConfig {
                 .or(self.reward_collision)
                 .unwrap_or(p.collision),
             distance: self.reward_distance_weight.unwrap_or(p.distance),
-            obstacle: self.reward_obstacle_weight.unwrap_or(p.obstacle),
+            obstacle: self
+                .reward_obstacle_weight_final
+                .or(self.reward_obstacle_weight)
+                .unwrap_or(p.obstacle),
             progress: self.reward_progress_weight.unwrap_or(p.progress),
             obstacle_exponent: self.reward_obstacle_exponent.unwrap_or(p.obstacle_exponent),
             distance_outside_goal: self
@@ -321,10 +332,28 @@ impl TaskConfig {
         let start = self
             .reward_collision
             .unwrap_or(RewardWeights::preset(self.reward).collision);
-        let Some(end) = self.reward_collision_final else {
+        self.ramp(start, self.reward_collision_final, updates)
+    }
+
+    /// w2 in force for a policy of `updates` learner updates: the ramp of
+    /// `reward_obstacle_weight_final`, or the constant weight.
+    pub fn obstacle_weight_at(&self, updates: u64) -> f32 {
+        let start = self
+            .reward_obstacle_weight
+            .unwrap_or(RewardWeights::preset(self.reward).obstacle);
+        self.ramp(start, self.reward_obstacle_weight_final, updates)
+    }
+
+    /// True when a constant of the reward changes with the learner's updates.
+    pub fn reward_ramps(&self) -> bool {
+        self.reward_collision_final.is_some() || self.reward_obstacle_weight_final.is_some()
+    }
+
+    fn ramp(&self, start: f32, end: Option<f32>, updates: u64) -> f32 {
+        let Some(end) = end else {
             return start;
         };
-        let [a, b] = self.reward_collision_ramp_updates;
+        let [a, b] = self.reward_ramp_updates;
         if updates <= a {
             start
         } else if updates >= b {
@@ -343,7 +372,7 @@ impl TaskConfig {
         // The start of a ramp, or the constant cost (`w.collision` is a ramp's end).
         self.reward_collision = Some(self.collision_reward_at(0));
         self.reward_distance_weight = Some(w.distance);
-        self.reward_obstacle_weight = Some(w.obstacle);
+        self.reward_obstacle_weight = Some(self.obstacle_weight_at(0));
         self.reward_progress_weight = Some(w.progress);
         self.reward_obstacle_exponent = Some(w.obstacle_exponent);
         self.reward_distance_outside_goal = Some(w.distance_outside_goal);
