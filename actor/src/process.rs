@@ -26,6 +26,19 @@ use crate::sim::SimError;
 /// How often (in vectorised steps) the loop looks for new weights.
 pub const WEIGHTS_CHECK_STEPS: u64 = 10;
 
+/// Whether the next step's actions are uniform random: before any weights arrived, and in
+/// the warm-up of a fresh run. The random warm-up fills a fresh run's replay; a resumed
+/// learner's first weights carry its update count (`first_version` > 0), and a trained policy
+/// needs no warm-up.
+pub fn acts_randomly(
+    first_version: Option<u64>,
+    version: Option<u64>,
+    env_steps: u64,
+    warmup_steps: u64,
+) -> bool {
+    version.is_none() || (first_version == Some(0) && env_steps < warmup_steps)
+}
+
 /// What an actor needs to run.
 #[derive(Debug, Clone)]
 pub struct ActorSettings {
@@ -226,11 +239,12 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
                 None => {}
             }
         }
-        // Random warm-up fills a fresh run's replay; a resumed learner's first weights carry
-        // its update count, and a trained policy needs no warm-up.
-        let warming =
-            first_version.is_some_and(|v| v == 0) && report.env_steps < config.actor.warmup_steps;
-        let random = warming || acting.version.is_none();
+        let random = acts_randomly(
+            first_version,
+            acting.version,
+            report.env_steps,
+            config.actor.warmup_steps,
+        );
         if random {
             for a in actions.iter_mut() {
                 *a = rng.next_f64() as f32 * 2.0 - 1.0;
@@ -323,4 +337,22 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
     transitions.close(Duration::from_millis(500))?;
     report.policy_version = acting.version;
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::acts_randomly;
+
+    #[test]
+    fn a_fresh_run_warms_up_and_a_resumed_one_acts_with_its_policy_at_once() {
+        // No weights yet: random, fresh or resumed.
+        assert!(acts_randomly(None, None, 10_000, 2_500));
+        // A fresh run (the learner's first weights are version 0): random until the warm-up
+        // is over, even once newer weights arrive.
+        assert!(acts_randomly(Some(0), Some(0), 0, 2_500));
+        assert!(acts_randomly(Some(0), Some(300), 2_499, 2_500));
+        assert!(!acts_randomly(Some(0), Some(300), 2_500, 2_500));
+        // A resumed run (first weights from a checkpoint): the policy from the first step.
+        assert!(!acts_randomly(Some(50_000), Some(50_000), 0, 2_500));
+    }
 }
