@@ -403,6 +403,11 @@ fn supervise(
         });
     }
     for c in &mut children {
+        // Ctrl-C or SIGTERM while children start: start no more, stop those started.
+        if stop.load(Ordering::Relaxed) {
+            event("stop requested while starting the children");
+            break;
+        }
         c.spawn()?;
         event(&format!("started {} (pid {:?})", c.name, c.pid()));
     }
