@@ -16,6 +16,9 @@
 //! | [`PriorityUpdate`] | `priorities` | `[PriorityUpdate]` |
 //! | [`ReplayStats`] | `replay_stats` | one value, latest wins |
 //! | [`LearnerStats`] | `learner_stats` | one value, latest wins |
+//!
+//! Over 600 lines: ids, header, messages, weights and batch in one file; the split along
+//! those seams (issue 17) is still to do.
 
 use bytemuck::{Pod, Zeroable};
 

@@ -1,4 +1,7 @@
 //! `alsac`: the one command users run.
+//!
+//! Over 600 lines: the clap definitions of every subcommand and their dispatch; moving each
+//! subcommand's arguments next to its module is the seam.
 
 use std::path::PathBuf;
 

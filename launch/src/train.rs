@@ -2,6 +2,9 @@
 //! learner, N actors) and their supervision, progress, and a clean stop. The run directory,
 //! the checks before any child starts and the episode metrics live in `run_dir`,
 //! `preflight` and `episodes`.
+//!
+//! Over 600 lines: `supervise` is one loop (children, metrics, progress, stop); a `Children
+//! { replay, learner, actors }` struct and a progress module (issue 17) are the next seams.
 
 use std::collections::VecDeque;
 use std::fs;

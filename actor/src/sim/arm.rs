@@ -532,32 +532,39 @@ impl Arm {
         }
     }
 
-    /// Shortest distance from any arm shape to a sphere, 0 when they overlap (parry queries).
-    pub fn distance_to_sphere(&self, center: Vector, radius: f32) -> f32 {
+    /// Each arm shape's body and its distance to a sphere, 0 when they overlap (parry
+    /// queries). An unsupported shape pair is impossible here (primitives and convex hulls
+    /// against a ball); it counts as touching rather than as far away.
+    fn shape_distances(
+        &self,
+        center: Vector,
+        radius: f32,
+    ) -> impl Iterator<Item = (usize, f32)> + '_ {
         let ball = Ball::new(radius);
         let ball_pose = Pose::from_translation(center);
-        let mut best = f32::INFINITY;
-        for (s, pose) in self.shapes.iter().zip(&self.shape_poses) {
-            // An unsupported shape pair is impossible here (primitives and convex hulls against
-            // a ball); treat it as touching rather than as far away.
-            let d = parry3d::query::distance(pose, s.shape.as_ref(), &ball_pose, &ball)
-                .map_or(0.0, |d| d.distance);
-            best = best.min(d.max(0.0));
-        }
-        best
+        self.shapes
+            .iter()
+            .zip(&self.shape_poses)
+            .map(move |(s, pose)| {
+                let d = parry3d::query::distance(pose, s.shape.as_ref(), &ball_pose, &ball)
+                    .map_or(0.0, |d| d.distance);
+                (s.body, d.max(0.0))
+            })
+    }
+
+    /// Shortest distance from any arm shape to a sphere, 0 when they overlap.
+    pub fn distance_to_sphere(&self, center: Vector, radius: f32) -> f32 {
+        self.shape_distances(center, radius)
+            .fold(f32::INFINITY, |best, (_, d)| best.min(d))
     }
 
     /// Per arm body, the shortest distance from its shapes to a sphere (0 when they overlap)
     /// into `out` (one entry per body; infinity for a body without shapes).
     pub fn body_distances_to_sphere(&self, center: Vector, radius: f32, out: &mut [f32]) {
         out.fill(f32::INFINITY);
-        let ball = Ball::new(radius);
-        let ball_pose = Pose::from_translation(center);
-        for (s, pose) in self.shapes.iter().zip(&self.shape_poses) {
-            let d = parry3d::query::distance(pose, s.shape.as_ref(), &ball_pose, &ball)
-                .map_or(0.0, |d| d.distance);
-            if let Some(o) = out.get_mut(s.body) {
-                *o = o.min(d.max(0.0));
+        for (body, d) in self.shape_distances(center, radius) {
+            if let Some(o) = out.get_mut(body) {
+                *o = o.min(d);
             }
         }
     }

@@ -1,5 +1,8 @@
 //! The paper's dynamic tracking task (SPEC.md section 2): the Panda's tool centre point follows
 //! a target moving along world Y among three moving obstacle spheres.
+//!
+//! Just over 600 lines: the scene, observation, reward and metrics of one step read best
+//! together; `VecEnv` at the end is the seam to move out when it grows.
 
 use alsac_common::config::{ObservationKind, RewardWeights, TaskConfig};
 use alsac_common::rng::Rng;
@@ -193,12 +196,6 @@ impl PandaEnv {
             q: vec![0.0; dofs],
             q_target: vec![0.0; dofs],
         })
-    }
-
-    /// Sets the collision cost `r_c` of the following steps (the curriculum of
-    /// `TaskConfig::reward_collision_final`).
-    pub fn set_collision_reward(&mut self, r_c: f32) {
-        self.weights.collision = r_c;
     }
 
     /// Sets the ramped constants of the following steps for a policy of `updates` learner
@@ -587,13 +584,6 @@ impl VecEnv {
     /// The environments.
     pub fn envs(&self) -> &[PandaEnv] {
         &self.envs
-    }
-
-    /// Sets the collision cost of every environment.
-    pub fn set_collision_reward(&mut self, r_c: f32) {
-        for env in &mut self.envs {
-            env.set_collision_reward(r_c);
-        }
     }
 
     /// Sets every environment's ramped reward constants for a policy of `updates` updates.

@@ -5,6 +5,9 @@
 //! are the paper's (SPEC.md); they are compiled in ([`RunConfig::default`]) and shipped as
 //! `assets/configs/env1.toml`. [`RunConfig::from_toml_file`] parses and validates once, at the
 //! edge, and every error names the file, the field and the reason.
+//!
+//! Over 600 lines: `validate` holds every section's range rules in one place; its split into
+//! one file per section, each with its own `validate` (issue 17), is still to do.
 
 use std::path::{Path, PathBuf};
 

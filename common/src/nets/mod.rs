@@ -8,6 +8,9 @@
 //!
 //! Inputs are windows: `states` `[B, K, 30]` (oldest first, the current state last) and `mask`
 //! `[B, K]` (1 for real states, 0 for the zero padding before an episode's start).
+//!
+//! Just over 600 lines: the three encoders and the policy and critic heads share the masking
+//! helpers here; moving each encoder to its own file is the seam when it grows.
 
 pub mod adam;
 

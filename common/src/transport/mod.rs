@@ -16,6 +16,9 @@
 //! - Late joiners of a service with history get the stored sample when the publisher updates
 //!   its connections: [`SlicePublisher::update_connections`] is called from the publisher's loop.
 //! - Every run uses its own iceoryx2 prefix (`alsac_<run id>_`), so two runs never meet.
+//!
+//! Over 600 lines: the node, endpoints, outlet, inlet and request/response live together;
+//! their split into files (issue 17) is still to do.
 
 pub mod topology;
 

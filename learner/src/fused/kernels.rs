@@ -8,6 +8,9 @@
 //! Each forward pass computes exactly what the candle composition in `common::nets` computes
 //! (same formulas, same order of the big reductions where it matters), so the two agree to float
 //! rounding; `learner/tests/fused.rs` checks that, gradient by gradient.
+//!
+//! Over 600 lines: one file per layer plus the element-wise math (issue 17) is the planned
+//! split.
 
 use super::layout::{Layout, LayoutError};
 

@@ -15,6 +15,9 @@
 //! Checkpoints and weights keep the reference's names and formats: the candle `VarMap`s of a
 //! [`Sac`] hold the names and shapes, and are written from the flat storage when the weights
 //! are broadcast or a checkpoint is taken.
+//!
+//! Over 600 lines: the update's phases share one workspace struct; the layer code is already in
+//! `kernels`.
 
 // Numeric kernels: index loops over several equal-length slices read more plainly than
 // zipped iterators, and layer passes take their tensors as arguments.
