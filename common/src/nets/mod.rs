@@ -13,6 +13,7 @@
 //! helpers here; moving each encoder to its own file is the seam when it grows.
 
 pub mod adam;
+pub mod onpolicy;
 
 /// candle itself, for the learner's algorithms (so that this module stays its only door).
 pub use candle_core as candle;

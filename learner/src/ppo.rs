@@ -1,0 +1,570 @@
+//! Proximal Policy Optimization (Schulman et al. 2017) with the details that decide whether it
+//! works (Huang et al. 2022, "The 37 implementation details of PPO"; Stable-Baselines3's
+//! defaults): the clipped surrogate, GAE(lambda), an optional clipped value loss, an entropy
+//! bonus, advantages normalised per minibatch, several epochs of shuffled minibatches over each
+//! rollout, the global gradient norm clipped, and an early stop when the approximate KL
+//! divergence from the collecting policy passes 1.5 x `target_kl`.
+//!
+//! The networks are `common::nets::onpolicy`'s (a diagonal Gaussian policy with a learned
+//! log-std, and a value network), each on its own encoder of `[nets]`, so PPO runs over the
+//! same `[B, K, 30]` windows as SAC: with the lstm and attn-lstm encoders the recurrent state
+//! is rebuilt from each step's window of K states within its episode (the mask zeroes what lies
+//! before the episode's start), never carried across episodes. Both networks live in one
+//! `VarMap` (`policy.*`, `value.*`), the weights an actor needs to act and to value its steps.
+//!
+//! Hyperparameters are [`PpoConfig`]'s defaults below (SB3's, with the exceptions named).
+
+use std::collections::{BTreeMap, HashMap};
+
+use alsac_common::config::NetsConfig;
+use alsac_common::nets::adam::Adam;
+use alsac_common::nets::candle::{backprop::GradStore, DType, Device, Tensor, Var};
+use alsac_common::nets::candle_nn::{VarBuilder, VarMap};
+use alsac_common::nets::onpolicy::{
+    diag_gaussian_entropy, diag_gaussian_log_prob, DiagGaussianPolicy, ValueNetwork,
+};
+use alsac_common::rng::Rng;
+use alsac_common::wire::{ACTION_DIM, OBS_DIM};
+
+use crate::algorithm::{
+    adam_states, check_vars, export, export_adam, finite, group, load_adams, load_vars,
+    normal_values, AlgorithmError, AlgorithmState, CandleError,
+};
+
+/// PPO's hyperparameters.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PpoConfig {
+    /// Adam's learning rate, for both networks. Default 3e-4.
+    pub learning_rate: f64,
+    /// Discount. Default 0.99.
+    pub gamma: f64,
+    /// GAE's lambda. Default 0.95.
+    pub gae_lambda: f64,
+    /// The surrogate's clip epsilon. Default 0.2.
+    pub clip_range: f64,
+    /// The value loss's clip around the collecting value (None: unclipped). Default None, as in
+    /// SB3: Andrychowicz et al. 2021 ("What matters in on-policy RL") found value clipping
+    /// hurts, and with returns of tens of reward units a clip of 0.2 lets the value move only
+    /// 0.2 an iteration.
+    pub clip_range_vf: Option<f64>,
+    /// Weight of the entropy bonus. Default 0 (SB3).
+    pub ent_coef: f64,
+    /// Weight of the value loss. Default 0.5.
+    pub vf_coef: f64,
+    /// Passes over each rollout. Default 10.
+    pub epochs: u32,
+    /// Minibatch size. Default 64.
+    pub minibatch_size: usize,
+    /// The global gradient norm's bound. Default 0.5.
+    pub max_grad_norm: f64,
+    /// Stop an iteration's epochs once the approximate KL passes 1.5 x this (None: never).
+    /// Default Some(0.015) (SB3 has none by default; the issue asks for the stop).
+    pub target_kl: Option<f64>,
+    /// The policy's initial log-std. Default 0 (std 1).
+    pub log_std_init: f64,
+    /// Normalise the advantages within each minibatch. Default true.
+    pub normalize_advantages: bool,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        Self {
+            learning_rate: 3e-4,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            clip_range: 0.2,
+            clip_range_vf: None,
+            ent_coef: 0.0,
+            vf_coef: 0.5,
+            epochs: 10,
+            minibatch_size: 64,
+            max_grad_norm: 0.5,
+            target_kl: Some(0.015),
+            log_std_init: 0.0,
+            normalize_advantages: true,
+        }
+    }
+}
+
+/// One iteration's data: N segments of T consecutive steps of one env each, collected by the
+/// policy whose log-probabilities and values they carry. Every column is segment-major.
+#[derive(Debug, Clone, Copy)]
+pub struct RolloutBatch<'a> {
+    /// N.
+    pub segments: usize,
+    /// T.
+    pub steps: usize,
+    /// K.
+    pub history_len: usize,
+    /// `[N][T][K][30]`: the window each action was chosen from.
+    pub states: &'a [f32],
+    /// `[N][T][K]`.
+    pub mask: &'a [f32],
+    /// `[N][T][3]`: the sampled actions, before the env clips them.
+    pub actions: &'a [f32],
+    /// `[N][T]`: their log-probabilities under the collecting policy.
+    pub log_probs: &'a [f32],
+    /// `[N][T]`: the collecting value of each state.
+    pub values: &'a [f32],
+    /// `[N][T]`.
+    pub rewards: &'a [f32],
+    /// `[N][T]`: 1 where the step ended its episode in a terminal state (no bootstrap).
+    pub terminals: &'a [f32],
+    /// `[N][T]`: 1 where the step ended its episode at the time limit (bootstrap from
+    /// `next_values`).
+    pub truncated: &'a [f32],
+    /// `[N][T]`: V of the state after the step, read where `truncated` is 1.
+    pub next_values: &'a [f32],
+    /// `[N]`: V of the state after each segment's last step (read unless that step ended the
+    /// episode).
+    pub bootstrap: &'a [f32],
+}
+
+impl RolloutBatch<'_> {
+    /// Fails unless every column has the length N, T and K imply.
+    pub fn check(&self) -> Result<(), AlgorithmError> {
+        let (n, t, k) = (self.segments, self.steps, self.history_len);
+        if n == 0 || t == 0 || k == 0 {
+            return Err(AlgorithmError::Batch {
+                what: "segments, steps and history_len",
+                len: 0,
+                want: 1,
+            });
+        }
+        let columns: [(&'static str, usize, usize); 10] = [
+            ("states", self.states.len(), n * t * k * OBS_DIM),
+            ("mask", self.mask.len(), n * t * k),
+            ("actions", self.actions.len(), n * t * ACTION_DIM),
+            ("log_probs", self.log_probs.len(), n * t),
+            ("values", self.values.len(), n * t),
+            ("rewards", self.rewards.len(), n * t),
+            ("terminals", self.terminals.len(), n * t),
+            ("truncated", self.truncated.len(), n * t),
+            ("next_values", self.next_values.len(), n * t),
+            ("bootstrap", self.bootstrap.len(), n),
+        ];
+        for (what, len, want) in columns {
+            if len != want {
+                return Err(AlgorithmError::Batch { what, len, want });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Generalised advantage estimation over one segment of T steps, written into `advantages` and
+/// `returns` (advantage + value). An episode's end cuts the recursion: after a terminal the next
+/// value is 0, after a truncation it is `next_values[t]`, and after the segment's last step it
+/// is `bootstrap`.
+#[allow(clippy::too_many_arguments)]
+pub fn gae(
+    rewards: &[f32],
+    values: &[f32],
+    terminals: &[f32],
+    truncated: &[f32],
+    next_values: &[f32],
+    bootstrap: f32,
+    gamma: f64,
+    lambda: f64,
+    advantages: &mut [f32],
+    returns: &mut [f32],
+) {
+    let t_len = rewards.len();
+    let mut carry = 0.0f64;
+    for t in (0..t_len).rev() {
+        let (next_value, continues) = if terminals[t] > 0.5 {
+            (0.0, false)
+        } else if truncated[t] > 0.5 {
+            (f64::from(next_values[t]), false)
+        } else if t + 1 == t_len {
+            (f64::from(bootstrap), false)
+        } else {
+            (f64::from(values[t + 1]), true)
+        };
+        let delta = f64::from(rewards[t]) + gamma * next_value - f64::from(values[t]);
+        carry = delta
+            + if continues {
+                gamma * lambda * carry
+            } else {
+                0.0
+            };
+        advantages[t] = carry as f32;
+        returns[t] = (carry + f64::from(values[t])) as f32;
+    }
+}
+
+/// The clipped surrogate loss, `-mean(min(r A, clip(r, 1 - eps, 1 + eps) A))`, over `[B]`
+/// tensors of ratios and advantages.
+pub fn clipped_surrogate_loss(
+    ratio: &Tensor,
+    advantages: &Tensor,
+    clip: f64,
+) -> Result<Tensor, CandleError> {
+    let unclipped = (ratio * advantages)?;
+    let clipped = (ratio.clamp(1.0 - clip, 1.0 + clip)? * advantages)?;
+    unclipped.minimum(&clipped)?.mean_all()?.neg()
+}
+
+/// The value loss, `0.5 mean((v - R)^2)`, or with a clip `c` around the collecting value,
+/// `0.5 mean(max((v - R)^2, (v_old + clip(v - v_old, -c, c) - R)^2))`.
+pub fn value_loss(
+    values: &Tensor,
+    old_values: &Tensor,
+    returns: &Tensor,
+    clip: Option<f64>,
+) -> Result<Tensor, CandleError> {
+    let unclipped = (values - returns)?.sqr()?;
+    let per_item = match clip {
+        None => unclipped,
+        Some(c) => {
+            let clipped_v = (old_values + (values - old_values)?.clamp(-c, c)?)?;
+            unclipped.maximum(&(clipped_v - returns)?.sqr()?)?
+        }
+    };
+    per_item.mean_all()? * 0.5
+}
+
+/// What one iteration's epochs measured (means over the minibatches that stepped).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PpoStats {
+    /// The clipped surrogate loss.
+    pub policy_loss: f32,
+    /// The value loss.
+    pub value_loss: f32,
+    /// The policy's entropy.
+    pub entropy: f32,
+    /// The approximate KL from the collecting policy, `mean((r - 1) - ln r)`, of the last
+    /// minibatch looked at.
+    pub approx_kl: f32,
+    /// Share of items whose ratio left [1 - eps, 1 + eps].
+    pub clip_fraction: f32,
+    /// Optimiser steps this iteration.
+    pub minibatch_steps: u32,
+    /// Epochs begun (fewer than configured after a KL stop).
+    pub epochs: u32,
+    /// Whether the KL stop ended the iteration early.
+    pub kl_stopped: bool,
+    /// `1 - Var(R - V) / Var(R)` of the collecting values.
+    pub explained_variance: f32,
+}
+
+/// An action drawn for each window, with what the rollout must keep.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Acted {
+    /// `[B][3]`: the sampled actions (unclipped).
+    pub actions: Vec<f32>,
+    /// `[B]`: their log-probabilities.
+    pub log_probs: Vec<f32>,
+    /// `[B]`: V of each window.
+    pub values: Vec<f32>,
+}
+
+/// The PPO learner state.
+pub struct Ppo {
+    device: Device,
+    vars: VarMap,
+    policy: DiagGaussianPolicy,
+    value: ValueNetwork,
+    opt: Adam,
+    cfg: PpoConfig,
+    rng: Rng,
+    iterations: u64,
+    // Reused per iteration.
+    advantages: Vec<f32>,
+    returns: Vec<f32>,
+    order: Vec<u32>,
+    noise: Vec<f32>,
+}
+
+impl Ppo {
+    /// Fresh networks (seeded; the mean head scaled by 0.01 so the first actions centre on 0,
+    /// as SB3's orthogonal init with gain 0.01 does) and optimiser.
+    pub fn new(cfg: &PpoConfig, nets: &NetsConfig, seed: u64) -> Result<Self, CandleError> {
+        let device = Device::Cpu;
+        let vars = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vars, DType::F32, &device);
+        let policy = DiagGaussianPolicy::new(nets, vb.pp("policy"), cfg.log_std_init)?;
+        let value = ValueNetwork::new(nets, vb.pp("value"))?;
+        alsac_common::nets::init_seeded(&vars, seed ^ 0x9907)?;
+        {
+            let data = vars
+                .data()
+                .lock()
+                .map_err(|_| CandleError::Msg("VarMap lock poisoned".into()))?;
+            let get = |name: &str| {
+                data.get(name)
+                    .ok_or_else(|| CandleError::Msg(format!("PPO policy has no {name}")))
+            };
+            let log_std = get("policy.log_std")?;
+            log_std.set(
+                &log_std
+                    .as_tensor()
+                    .ones_like()?
+                    .affine(0.0, cfg.log_std_init)?,
+            )?;
+            let w = get("policy.mean.weight")?;
+            w.set(&(w.as_tensor() * 0.01)?)?;
+            let b = get("policy.mean.bias")?;
+            b.set(&b.as_tensor().zeros_like()?)?;
+        }
+        Ok(Self {
+            opt: Adam::new(&vars, cfg.learning_rate)?,
+            device,
+            vars,
+            policy,
+            value,
+            cfg: cfg.clone(),
+            rng: Rng::new(seed),
+            iterations: 0,
+            advantages: Vec::new(),
+            returns: Vec::new(),
+            order: Vec::new(),
+            noise: Vec::new(),
+        })
+    }
+
+    /// `ppo`.
+    pub fn name(&self) -> &'static str {
+        "ppo"
+    }
+
+    /// Iterations done.
+    pub fn iterations(&self) -> u64 {
+        self.iterations
+    }
+
+    /// The hyperparameters.
+    pub fn config(&self) -> &PpoConfig {
+        &self.cfg
+    }
+
+    /// Both networks' variables: the weights an actor needs.
+    pub fn vars(&self) -> &VarMap {
+        &self.vars
+    }
+
+    /// The deterministic action of each window `[B, K, 30]`, `[B, K]` -> `[B, 3]` (the mean,
+    /// clipped to the action box).
+    pub fn act(&self, states: &Tensor, mask: &Tensor) -> Result<Tensor, AlgorithmError> {
+        Ok(self.policy.act(states, mask)?)
+    }
+
+    /// V of each window, `[B]`.
+    pub fn value(&self, states: &Tensor, mask: &Tensor) -> Result<Tensor, AlgorithmError> {
+        Ok(self.value.value(states, mask)?)
+    }
+
+    /// An action for each window drawn from this learner's generator, with its log-probability
+    /// and the window's value.
+    pub fn explore(&mut self, states: &Tensor, mask: &Tensor) -> Result<Acted, AlgorithmError> {
+        let (mean, log_std) = self.policy.distribution(states, mask)?;
+        let rows = mean.dims()[0];
+        normal_values(&mut self.rng, rows, 1.0, &mut self.noise);
+        let noise = Tensor::from_slice(&self.noise, (rows, ACTION_DIM), &self.device)?;
+        let actions = (&mean + noise.broadcast_mul(&log_std.exp()?)?)?;
+        let log_probs = diag_gaussian_log_prob(&mean, &log_std, &actions)?;
+        Ok(Acted {
+            actions: actions.flatten_all()?.to_vec1()?,
+            log_probs: log_probs.to_vec1()?,
+            values: self.value.value(states, mask)?.to_vec1()?,
+        })
+    }
+
+    /// One iteration: advantages of the whole rollout, then `epochs` passes of shuffled
+    /// minibatches, stopped early by the KL bound.
+    pub fn update(&mut self, batch: &RolloutBatch) -> Result<PpoStats, AlgorithmError> {
+        batch.check()?;
+        let (n, t, k) = (batch.segments, batch.steps, batch.history_len);
+        let total = n * t;
+        self.advantages.resize(total, 0.0);
+        self.returns.resize(total, 0.0);
+        for s in 0..n {
+            let r = s * t..(s + 1) * t;
+            gae(
+                &batch.rewards[r.clone()],
+                &batch.values[r.clone()],
+                &batch.terminals[r.clone()],
+                &batch.truncated[r.clone()],
+                &batch.next_values[r.clone()],
+                batch.bootstrap[s],
+                self.cfg.gamma,
+                self.cfg.gae_lambda,
+                &mut self.advantages[r.clone()],
+                &mut self.returns[r],
+            );
+        }
+        let mut stats = PpoStats {
+            explained_variance: explained_variance(&self.returns, batch.values),
+            ..PpoStats::default()
+        };
+        let dev = &self.device.clone();
+        let states = Tensor::from_slice(batch.states, (total, k, OBS_DIM), dev)?;
+        let mask = Tensor::from_slice(batch.mask, (total, k), dev)?;
+        let actions = Tensor::from_slice(batch.actions, (total, ACTION_DIM), dev)?;
+        let old_log_probs = Tensor::from_slice(batch.log_probs, total, dev)?;
+        let old_values = Tensor::from_slice(batch.values, total, dev)?;
+        let advantages = Tensor::from_slice(&self.advantages, total, dev)?;
+        let returns = Tensor::from_slice(&self.returns, total, dev)?;
+        let mb = self.cfg.minibatch_size.clamp(1, total);
+        let clip = self.cfg.clip_range;
+        let (mut policy_sum, mut value_sum, mut entropy_sum, mut clipped_sum) =
+            (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+        'epochs: for _ in 0..self.cfg.epochs {
+            stats.epochs += 1;
+            self.shuffle(total);
+            for chunk in self.order.chunks(mb) {
+                let idx = Tensor::from_slice(chunk, chunk.len(), dev)?;
+                let s = states.index_select(&idx, 0)?;
+                let m = mask.index_select(&idx, 0)?;
+                let (mean, log_std) = self.policy.distribution(&s, &m)?;
+                let log_prob =
+                    diag_gaussian_log_prob(&mean, &log_std, &actions.index_select(&idx, 0)?)?;
+                let log_ratio = (log_prob - old_log_probs.index_select(&idx, 0)?)?;
+                let ratio = log_ratio.exp()?;
+                let kl = ((&ratio - 1.0)? - &log_ratio)?
+                    .mean_all()?
+                    .to_scalar::<f32>()?;
+                stats.approx_kl = finite(kl, "PPO's approximate KL", self.iterations)?;
+                if let Some(target) = self.cfg.target_kl {
+                    if f64::from(kl) > 1.5 * target {
+                        stats.kl_stopped = true;
+                        break 'epochs;
+                    }
+                }
+                let mut adv = advantages.index_select(&idx, 0)?;
+                if self.cfg.normalize_advantages && chunk.len() > 1 {
+                    let mu = adv.mean_all()?;
+                    let centred = adv.broadcast_sub(&mu)?;
+                    let std = (centred.sqr()?.sum_all()? / (chunk.len() - 1) as f64)?.sqrt()?;
+                    adv = centred.broadcast_div(&(std + 1e-8)?)?;
+                }
+                let policy_loss = clipped_surrogate_loss(&ratio, &adv, clip)?;
+                let v = self.value.value(&s, &m)?;
+                let v_loss = value_loss(
+                    &v,
+                    &old_values.index_select(&idx, 0)?,
+                    &returns.index_select(&idx, 0)?,
+                    self.cfg.clip_range_vf,
+                )?;
+                let entropy = diag_gaussian_entropy(&log_std)?;
+                let loss = ((&policy_loss - (&entropy * self.cfg.ent_coef)?)?
+                    + (&v_loss * self.cfg.vf_coef)?)?;
+                let loss_value = loss.to_scalar::<f32>()?;
+                finite(loss_value, "PPO's loss", self.iterations)?;
+                let mut grads = loss.backward()?;
+                clip_grad_norm(&self.vars, &mut grads, self.cfg.max_grad_norm)?;
+                self.opt.step(&grads)?;
+                stats.minibatch_steps += 1;
+                policy_sum += f64::from(policy_loss.to_scalar::<f32>()?);
+                value_sum += f64::from(v_loss.to_scalar::<f32>()?);
+                entropy_sum += f64::from(entropy.to_scalar::<f32>()?);
+                let outside = (ratio - 1.0)?
+                    .abs()?
+                    .gt(clip)?
+                    .to_dtype(DType::F32)?
+                    .mean_all()?
+                    .to_scalar::<f32>()?;
+                clipped_sum += f64::from(outside);
+            }
+        }
+        let steps = f64::from(stats.minibatch_steps.max(1));
+        stats.policy_loss = (policy_sum / steps) as f32;
+        stats.value_loss = (value_sum / steps) as f32;
+        stats.entropy = (entropy_sum / steps) as f32;
+        stats.clip_fraction = (clipped_sum / steps) as f32;
+        self.iterations += 1;
+        Ok(stats)
+    }
+
+    /// A fresh permutation of `0..total` (Fisher-Yates from the learner's generator).
+    fn shuffle(&mut self, total: usize) {
+        self.order.clear();
+        self.order.extend(0..total as u32);
+        for i in (1..total).rev() {
+            let j = self.rng.below(i as u64 + 1) as usize;
+            self.order.swap(i, j);
+        }
+    }
+
+    /// Everything needed to continue exactly: `policy` (both networks), `optimizer`, the
+    /// iteration count and the generator.
+    pub fn state(&self) -> Result<AlgorithmState, AlgorithmError> {
+        let mut groups = BTreeMap::new();
+        let mut policy = HashMap::new();
+        export(&self.vars, "", &mut policy)?;
+        groups.insert("policy".to_string(), policy);
+        let mut opt = HashMap::new();
+        export_adam(&[("", &self.opt)], &mut opt)?;
+        groups.insert("optimizer".to_string(), opt);
+        Ok(AlgorithmState {
+            algorithm: self.name().into(),
+            groups,
+            updates: self.iterations,
+            rng: self.rng.state(),
+            log_alpha: None,
+        })
+    }
+
+    /// Continues from `state`; nothing changes unless every tensor fits.
+    pub fn restore(&mut self, state: &AlgorithmState) -> Result<(), AlgorithmError> {
+        if state.algorithm != self.name() {
+            return Err(AlgorithmError::WrongAlgorithm {
+                expected: self.name(),
+                found: state.algorithm.clone(),
+            });
+        }
+        let policy = group(state, "policy")?;
+        check_vars("policy", policy, &[("", &self.vars)])?;
+        let opt = adam_states(group(state, "optimizer")?, &[""]);
+        load_adams(&mut [("", &mut self.opt)], &opt)?;
+        load_vars(policy, &[("", &self.vars)])?;
+        self.iterations = state.updates;
+        self.rng = Rng::from_state(state.rng);
+        Ok(())
+    }
+}
+
+/// Scales every gradient of `vars` so that their global L2 norm is at most `max_norm`;
+/// returns the norm before clipping.
+pub fn clip_grad_norm(
+    vars: &VarMap,
+    grads: &mut GradStore,
+    max_norm: f64,
+) -> Result<f64, CandleError> {
+    let all: Vec<Var> = vars.all_vars();
+    let mut sq = 0.0f64;
+    for v in &all {
+        if let Some(g) = grads.get(v.as_tensor()) {
+            sq += f64::from(g.sqr()?.sum_all()?.to_scalar::<f32>()?);
+        }
+    }
+    let norm = sq.sqrt();
+    if norm > max_norm && norm.is_finite() {
+        let scale = max_norm / (norm + 1e-6);
+        for v in &all {
+            if let Some(g) = grads.remove(v.as_tensor()) {
+                grads.insert(v.as_tensor(), (g * scale)?);
+            }
+        }
+    }
+    Ok(norm)
+}
+
+/// `1 - Var(y - x) / Var(y)`; 0 when `y` does not vary.
+pub fn explained_variance(y: &[f32], x: &[f32]) -> f32 {
+    let n = y.len().min(x.len());
+    if n < 2 {
+        return 0.0;
+    }
+    let var = |v: &mut dyn Iterator<Item = f64>| {
+        let items: Vec<f64> = v.collect();
+        let mean = items.iter().sum::<f64>() / items.len() as f64;
+        items.iter().map(|a| (a - mean).powi(2)).sum::<f64>() / items.len() as f64
+    };
+    let vy = var(&mut y[..n].iter().map(|a| f64::from(*a)));
+    if vy <= 0.0 {
+        return 0.0;
+    }
+    let vd = var(&mut y[..n].iter().zip(&x[..n]).map(|(a, b)| f64::from(a - b)));
+    (1.0 - vd / vy) as f32
+}

@@ -1,0 +1,428 @@
+//! PPO: the advantage, the losses and the densities against values computed by hand, the KL
+//! stop, exact continuation from a saved state, and learning the small task of the SAC tests.
+
+use alsac_common::config::{EncoderKind, NetsConfig};
+use alsac_common::nets::candle::{Device, Tensor};
+use alsac_common::nets::onpolicy::{diag_gaussian_entropy, diag_gaussian_log_prob};
+use alsac_common::rng::Rng;
+use alsac_common::wire::OBS_DIM;
+use alsac_learner::ppo::{
+    clipped_surrogate_loss, explained_variance, gae, value_loss, Ppo, PpoConfig, RolloutBatch,
+};
+
+mod common;
+use common::{evaluate, window, PointToGoal};
+
+fn close(a: f32, b: f64, what: &str) {
+    assert!(
+        (f64::from(a) - b).abs() < 1e-5 * (1.0 + b.abs()),
+        "{what}: {a} vs {b}"
+    );
+}
+
+fn t1(v: &[f32]) -> Tensor {
+    Tensor::from_slice(v, v.len(), &Device::Cpu).expect("tensor")
+}
+
+#[test]
+fn gae_cuts_at_terminals_truncations_and_the_segment_end() {
+    // Steps 0-1 end in a terminal at 1; steps 2-3 end in a truncation at 3 (next value 5);
+    // step 4 is cut by the segment's end (bootstrap 7).
+    let rewards = [1.0, 2.0, 3.0, 4.0, 5.0];
+    let values = [0.5, 1.5, 2.5, 3.5, 4.5];
+    let terminals = [0.0, 1.0, 0.0, 0.0, 0.0];
+    let truncated = [0.0, 0.0, 0.0, 1.0, 0.0];
+    let next_values = [9.0, 9.0, 9.0, 5.0, 9.0];
+    let (g, l) = (0.9f64, 0.8f64);
+    let (mut adv, mut ret) = ([0.0f32; 5], [0.0f32; 5]);
+    gae(
+        &rewards,
+        &values,
+        &terminals,
+        &truncated,
+        &next_values,
+        7.0,
+        g,
+        l,
+        &mut adv,
+        &mut ret,
+    );
+    let d4 = 5.0 + g * 7.0 - 4.5;
+    let d3 = 4.0 + g * 5.0 - 3.5;
+    let d2 = 3.0 + g * 3.5 - 2.5;
+    let d1 = 2.0 - 1.5;
+    let d0 = 1.0 + g * 1.5 - 0.5;
+    let want = [d0 + g * l * d1, d1, d2 + g * l * d3, d3, d4];
+    for (t, w) in want.iter().enumerate() {
+        close(adv[t], *w, &format!("advantage {t}"));
+        close(ret[t], *w + f64::from(values[t]), &format!("return {t}"));
+    }
+}
+
+#[test]
+fn the_clipped_surrogate_and_value_losses_match_hand_values() {
+    let ratio = t1(&[0.5, 1.1, 1.5, 0.7]);
+    let adv = t1(&[1.0, -2.0, 3.0, -1.0]);
+    // min(rA, clip(r) A): 0.5 (0.8 clipped is larger), -2.2, 3.6 (1.2 clipped), -0.8 (clip 0.8).
+    let want = -(0.5 - 2.2 + 3.6 - 0.8) / 4.0;
+    let got = clipped_surrogate_loss(&ratio, &adv, 0.2)
+        .and_then(|t| t.to_scalar::<f32>())
+        .expect("loss");
+    close(got, want, "surrogate");
+
+    let v = t1(&[1.0, 3.0]);
+    let old = t1(&[0.0, 2.9]);
+    let ret = t1(&[2.0, 0.0]);
+    let plain = value_loss(&v, &old, &ret, None)
+        .and_then(|t| t.to_scalar::<f32>())
+        .expect("plain");
+    close(plain, 0.5 * (1.0 + 9.0) / 2.0, "unclipped value loss");
+    // Clipped to old +- 0.5: 0.5 (error 1.5^2 > 1^2) and 3.0 (within: 9): max each.
+    let clipped = value_loss(&v, &old, &ret, Some(0.5))
+        .and_then(|t| t.to_scalar::<f32>())
+        .expect("clipped");
+    close(clipped, 0.5 * (2.25 + 9.0) / 2.0, "clipped value loss");
+}
+
+#[test]
+fn the_gaussian_density_and_entropy_match_their_formulas() {
+    let dev = Device::Cpu;
+    let mean = Tensor::from_slice(&[0.1f32, -0.2, 0.3, 0.0, 0.5, -1.0], (2, 3), &dev).expect("m");
+    let log_std = t1(&[-0.5, 0.0, 0.7]);
+    let a = Tensor::from_slice(&[0.4f32, 0.4, -0.6, 1.2, 0.5, 0.0], (2, 3), &dev).expect("a");
+    let got: Vec<f32> = diag_gaussian_log_prob(&mean, &log_std, &a)
+        .and_then(|t| t.to_vec1())
+        .expect("log prob");
+    let (m, s, x) = (
+        [[0.1, -0.2, 0.3], [0.0, 0.5, -1.0]],
+        [-0.5f64, 0.0, 0.7],
+        [[0.4, 0.4, -0.6], [1.2, 0.5, 0.0]],
+    );
+    for row in 0..2 {
+        let want: f64 = (0..3)
+            .map(|j| {
+                let z = (x[row][j] - m[row][j]) / s[j].exp();
+                -0.5 * z * z - s[j] - 0.5 * std::f64::consts::TAU.ln()
+            })
+            .sum();
+        close(got[row], want, "log prob");
+    }
+    let h = diag_gaussian_entropy(&log_std)
+        .and_then(|t| t.to_scalar::<f32>())
+        .expect("entropy");
+    let want: f64 = s
+        .iter()
+        .map(|l| l + 0.5 * (std::f64::consts::TAU * std::f64::consts::E).ln())
+        .sum();
+    close(h, want, "entropy");
+    close(
+        explained_variance(&[1.0, 2.0, 3.0], &[1.0, 2.0, 3.0]),
+        1.0,
+        "ev",
+    );
+}
+
+fn nets(encoder: EncoderKind, k: u32) -> NetsConfig {
+    NetsConfig {
+        encoder,
+        history_len: k,
+        embed_dim: 32,
+        lstm_hidden: 32,
+        hidden: vec![64, 64],
+        ..NetsConfig::default()
+    }
+}
+
+/// A rollout's columns, segment-major, as [`RolloutBatch`] borrows them.
+#[derive(Default, Clone)]
+struct Rollout {
+    segments: usize,
+    steps: usize,
+    k: usize,
+    states: Vec<f32>,
+    mask: Vec<f32>,
+    actions: Vec<f32>,
+    log_probs: Vec<f32>,
+    values: Vec<f32>,
+    rewards: Vec<f32>,
+    terminals: Vec<f32>,
+    truncated: Vec<f32>,
+    next_values: Vec<f32>,
+    bootstrap: Vec<f32>,
+}
+
+impl Rollout {
+    fn batch(&self) -> RolloutBatch<'_> {
+        RolloutBatch {
+            segments: self.segments,
+            steps: self.steps,
+            history_len: self.k,
+            states: &self.states,
+            mask: &self.mask,
+            actions: &self.actions,
+            log_probs: &self.log_probs,
+            values: &self.values,
+            rewards: &self.rewards,
+            terminals: &self.terminals,
+            truncated: &self.truncated,
+            next_values: &self.next_values,
+            bootstrap: &self.bootstrap,
+        }
+    }
+}
+
+fn windows(histories: &[Vec<[f32; OBS_DIM]>], k: usize) -> (Tensor, Tensor) {
+    let n = histories.len();
+    let (mut s, mut m) = (vec![0.0f32; n * k * OBS_DIM], vec![0.0f32; n * k]);
+    for (i, h) in histories.iter().enumerate() {
+        window(
+            h,
+            k,
+            &mut s[i * k * OBS_DIM..(i + 1) * k * OBS_DIM],
+            &mut m[i * k..(i + 1) * k],
+        );
+    }
+    let dev = Device::Cpu;
+    (
+        Tensor::from_vec(s, (n, k, OBS_DIM), &dev).expect("s"),
+        Tensor::from_vec(m, (n, k), &dev).expect("m"),
+    )
+}
+
+/// Collects one rollout of `steps` steps from each env with the current policy.
+fn collect(
+    ppo: &mut Ppo,
+    envs: &mut [PointToGoal],
+    histories: &mut [Vec<[f32; OBS_DIM]>],
+    steps: usize,
+    k: usize,
+) -> Rollout {
+    let n = envs.len();
+    let mut per_env: Vec<Rollout> = vec![Rollout::default(); n];
+    for _ in 0..steps {
+        let (s, m) = windows(histories, k);
+        let acted = ppo.explore(&s, &m).expect("explore");
+        let (sv, mv) = (
+            s.flatten_all().and_then(|t| t.to_vec1::<f32>()).expect("s"),
+            m.flatten_all().and_then(|t| t.to_vec1::<f32>()).expect("m"),
+        );
+        for i in 0..n {
+            let r = &mut per_env[i];
+            r.states
+                .extend_from_slice(&sv[i * k * OBS_DIM..(i + 1) * k * OBS_DIM]);
+            r.mask.extend_from_slice(&mv[i * k..(i + 1) * k]);
+            let a = &acted.actions[i * 3..i * 3 + 3];
+            r.actions.extend_from_slice(a);
+            r.log_probs.push(acted.log_probs[i]);
+            r.values.push(acted.values[i]);
+            let (next, reward, done) = envs[i].step([a[0], a[1], a[2]]);
+            histories[i].push(next);
+            r.rewards.push(reward);
+            r.terminals.push(0.0);
+            r.truncated.push(if done { 1.0 } else { 0.0 });
+            let next_value = if done {
+                let (fs, fm) = windows(std::slice::from_ref(&histories[i]), k);
+                let v = ppo.value(&fs, &fm).and_then(|t| Ok(t.to_vec1::<f32>()?));
+                histories[i] = vec![envs[i].reset()];
+                v.expect("value")[0]
+            } else {
+                0.0
+            };
+            r.next_values.push(next_value);
+        }
+    }
+    let (s, m) = windows(histories, k);
+    let boot: Vec<f32> = ppo.value(&s, &m).expect("v").to_vec1().expect("v");
+    let mut out = Rollout {
+        segments: n,
+        steps,
+        k,
+        bootstrap: boot,
+        ..Rollout::default()
+    };
+    for r in per_env {
+        out.states.extend(r.states);
+        out.mask.extend(r.mask);
+        out.actions.extend(r.actions);
+        out.log_probs.extend(r.log_probs);
+        out.values.extend(r.values);
+        out.rewards.extend(r.rewards);
+        out.terminals.extend(r.terminals);
+        out.truncated.extend(r.truncated);
+        out.next_values.extend(r.next_values);
+    }
+    out
+}
+
+fn deterministic_return(ppo: &Ppo, k: usize) -> f32 {
+    evaluate(
+        |h| {
+            let (s, m) = windows(&[h.to_vec()], k);
+            let a: Vec<f32> = ppo
+                .act(&s, &m)
+                .expect("act")
+                .flatten_all()
+                .and_then(|t| t.to_vec1())
+                .expect("a");
+            [a[0], a[1], a[2]]
+        },
+        20,
+    )
+}
+
+fn config() -> PpoConfig {
+    PpoConfig {
+        learning_rate: 1e-3,
+        gamma: 0.95,
+        ..PpoConfig::default()
+    }
+}
+
+/// Trains PPO from `seed` for `iterations` rollouts of 8 envs x 64 steps; returns the learned
+/// deterministic return.
+fn train(encoder: EncoderKind, k: u32, seed: u64, iterations: usize) -> f32 {
+    let mut ppo = Ppo::new(&config(), &nets(encoder, k), seed).expect("ppo");
+    let mut envs: Vec<PointToGoal> = (0..8).map(|i| PointToGoal::new(100 + i)).collect();
+    let mut histories: Vec<Vec<[f32; OBS_DIM]>> =
+        envs.iter_mut().map(|e| vec![e.reset()]).collect();
+    for _ in 0..iterations {
+        let rollout = collect(&mut ppo, &mut envs, &mut histories, 64, k as usize);
+        let stats = ppo.update(&rollout.batch()).expect("update");
+        assert!(
+            stats.minibatch_steps > 0,
+            "an iteration that never stepped: {stats:?}"
+        );
+    }
+    deterministic_return(&ppo, k as usize)
+}
+
+/// The random policy averages about -32 per episode; PPO's deterministic policy must at least
+/// halve what it leaves, as the SAC and TD3 tests ask.
+#[test]
+fn ppo_learns_the_point_to_goal_task_and_the_same_seed_learns_the_same() {
+    let mut random = Rng::new(4);
+    let random_return = evaluate(
+        |_| [0, 1, 2].map(|_| random.next_f64() as f32 * 2.0 - 1.0),
+        20,
+    );
+    let learned = train(EncoderKind::Mlp, 1, 7, 40);
+    eprintln!("PPO: random {random_return}, learned {learned}");
+    assert!(
+        learned > 0.5 * random_return,
+        "PPO: learned {learned} vs random {random_return}"
+    );
+    let again = train(EncoderKind::Mlp, 1, 7, 40);
+    assert_eq!(
+        learned.to_bits(),
+        again.to_bits(),
+        "a fixed seed gives a fixed result"
+    );
+}
+
+#[test]
+fn ppo_with_the_lstm_encoder_runs_over_windows() {
+    let mut ppo = Ppo::new(&config(), &nets(EncoderKind::Lstm, 3), 3).expect("ppo");
+    let mut envs: Vec<PointToGoal> = (0..2).map(PointToGoal::new).collect();
+    let mut histories: Vec<Vec<[f32; OBS_DIM]>> =
+        envs.iter_mut().map(|e| vec![e.reset()]).collect();
+    let rollout = collect(&mut ppo, &mut envs, &mut histories, 30, 3);
+    let stats = ppo.update(&rollout.batch()).expect("update");
+    assert!(
+        stats.minibatch_steps > 0 && stats.entropy.is_finite(),
+        "{stats:?}"
+    );
+}
+
+fn all_values(ppo: &Ppo) -> Vec<(String, Vec<u32>)> {
+    let data = ppo.vars().data().lock().expect("lock");
+    let mut out: Vec<(String, Vec<u32>)> = data
+        .iter()
+        .map(|(k, v)| {
+            let vals: Vec<f32> = v
+                .as_tensor()
+                .flatten_all()
+                .and_then(|t| t.to_vec1())
+                .expect("v");
+            (k.clone(), vals.iter().map(|x| x.to_bits()).collect())
+        })
+        .collect();
+    out.sort();
+    out
+}
+
+#[test]
+fn a_restored_state_continues_bit_for_bit() {
+    let k = 1;
+    let mut ppo = Ppo::new(&config(), &nets(EncoderKind::Mlp, 1), 11).expect("ppo");
+    let mut envs: Vec<PointToGoal> = (0..4).map(|i| PointToGoal::new(40 + i)).collect();
+    let mut histories: Vec<Vec<[f32; OBS_DIM]>> =
+        envs.iter_mut().map(|e| vec![e.reset()]).collect();
+    for _ in 0..2 {
+        let r = collect(&mut ppo, &mut envs, &mut histories, 32, k);
+        ppo.update(&r.batch()).expect("update");
+    }
+    let r = collect(&mut ppo, &mut envs, &mut histories, 32, k);
+    let saved = ppo.state().expect("state");
+    let mut resumed = Ppo::new(&config(), &nets(EncoderKind::Mlp, 1), 999).expect("other");
+    assert_ne!(
+        all_values(&ppo),
+        all_values(&resumed),
+        "another seed differs"
+    );
+    resumed.restore(&saved).expect("restore");
+    assert_eq!(resumed.iterations(), 2);
+    assert_eq!(all_values(&ppo), all_values(&resumed), "restored weights");
+    let a = ppo.update(&r.batch()).expect("original");
+    let b = resumed.update(&r.batch()).expect("resumed");
+    assert_eq!(a, b, "the same iteration's statistics");
+    assert!(a.minibatch_steps > 0);
+    assert_eq!(
+        all_values(&ppo),
+        all_values(&resumed),
+        "the same weights after it"
+    );
+    let (s, m) = windows(&histories, k);
+    assert_eq!(
+        ppo.explore(&s, &m).expect("a"),
+        resumed.explore(&s, &m).expect("b"),
+        "the same generator"
+    );
+}
+
+#[test]
+fn a_kl_bound_stops_the_epochs_and_a_state_of_another_algorithm_is_refused() {
+    let mut ppo = Ppo::new(
+        &PpoConfig {
+            target_kl: Some(1e-6),
+            ..config()
+        },
+        &nets(EncoderKind::Mlp, 1),
+        2,
+    )
+    .expect("ppo");
+    let mut envs: Vec<PointToGoal> = (0..2).map(PointToGoal::new).collect();
+    let mut histories: Vec<Vec<[f32; OBS_DIM]>> =
+        envs.iter_mut().map(|e| vec![e.reset()]).collect();
+    let mut r = collect(&mut ppo, &mut envs, &mut histories, 64, 1);
+    // Collected by a policy far from this one: the first minibatch's KL is over the bound.
+    for lp in &mut r.log_probs {
+        *lp -= 1.0;
+    }
+    let before = all_values(&ppo);
+    let stats = ppo.update(&r.batch()).expect("update");
+    assert!(
+        stats.kl_stopped && stats.minibatch_steps == 0 && stats.epochs == 1,
+        "{stats:?}"
+    );
+    assert_eq!(before, all_values(&ppo), "nothing stepped");
+
+    let mut state = ppo.state().expect("state");
+    state.algorithm = "sac".into();
+    let err = ppo.restore(&state).expect_err("another algorithm's state");
+    assert!(err.to_string().contains("sac"), "{err}");
+
+    let mut short = r.clone();
+    short.rewards.pop();
+    let err = ppo.update(&short.batch()).expect_err("a short column");
+    assert!(err.to_string().contains("rewards"), "{err}");
+}
