@@ -2,5 +2,6 @@
 //! steps it with the newest policy and publishes transitions.
 #![warn(missing_docs)]
 
+pub mod onpolicy;
 pub mod process;
 pub mod sim;

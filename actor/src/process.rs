@@ -92,6 +92,9 @@ pub enum ActorError {
         /// The weights version.
         version: u64,
     },
+    /// A rollout segment buffer does not fit its layout (a bug, never user input).
+    #[error("actor: rollout segment: {0}")]
+    Segment(alsac_common::wire::WireError),
 }
 
 /// The seed of actor `actor` in a run seeded `seed`.
@@ -99,22 +102,29 @@ pub fn actor_seed(seed: u64, actor: ActorId) -> u64 {
     seed ^ 0xa5a5_0000_0000_0000 ^ (u64::from(actor.0) + 1).wrapping_mul(0xd134_2543_de82_ef95)
 }
 
-/// The policy and its K-step windows for E environments.
-struct Acting {
-    varmap: VarMap,
-    policy: ActingPolicy,
-    version: Option<u64>,
-    k: usize,
+/// The last K observations of each of E environments, oldest first, with their masks (0 for
+/// the zero padding before an episode's start): what the policy reads.
+#[derive(Debug, Clone)]
+pub(crate) struct Windows {
+    pub(crate) k: usize,
     /// `[E][K][30]`, oldest first.
-    window: Vec<f32>,
+    pub(crate) window: Vec<f32>,
     /// `[E][K]`.
-    mask: Vec<f32>,
-    noise: Vec<f32>,
+    pub(crate) mask: Vec<f32>,
 }
 
-impl Acting {
+impl Windows {
+    /// Windows of `k` states for `e` environments, all padding.
+    pub(crate) fn new(e: usize, k: usize) -> Self {
+        Self {
+            k,
+            window: vec![0.0; e * k * OBS_DIM],
+            mask: vec![0.0; e * k],
+        }
+    }
+
     /// Starts env `i`'s window at `obs` (an episode start).
-    fn restart(&mut self, i: usize, obs: &[f32]) {
+    pub(crate) fn restart(&mut self, i: usize, obs: &[f32]) {
         let (k, w) = (self.k, &mut self.window);
         w[i * k * OBS_DIM..(i + 1) * k * OBS_DIM].fill(0.0);
         w[(i * k + k - 1) * OBS_DIM..(i * k + k) * OBS_DIM].copy_from_slice(obs);
@@ -123,7 +133,7 @@ impl Acting {
     }
 
     /// Appends `obs` to env `i`'s window.
-    fn push(&mut self, i: usize, obs: &[f32]) {
+    pub(crate) fn push(&mut self, i: usize, obs: &[f32]) {
         let k = self.k;
         let w = &mut self.window[i * k * OBS_DIM..(i + 1) * k * OBS_DIM];
         w.copy_within(OBS_DIM.., 0);
@@ -133,6 +143,26 @@ impl Acting {
         m[k - 1] = 1.0;
     }
 
+    /// Env `i`'s window and mask.
+    pub(crate) fn of(&self, i: usize) -> (&[f32], &[f32]) {
+        let k = self.k;
+        (
+            &self.window[i * k * OBS_DIM..(i + 1) * k * OBS_DIM],
+            &self.mask[i * k..(i + 1) * k],
+        )
+    }
+}
+
+/// The policy and its K-step windows for E environments.
+struct Acting {
+    varmap: VarMap,
+    policy: ActingPolicy,
+    version: Option<u64>,
+    windows: Windows,
+    noise: Vec<f32>,
+}
+
+impl Acting {
     fn actions(&mut self, e: usize, rng: &mut Rng, out: &mut [f32]) -> Result<(), ActorError> {
         for v in self.noise.iter_mut() {
             let u1 = rng.next_f64().max(1e-12);
@@ -140,8 +170,9 @@ impl Acting {
             *v = ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32;
         }
         let dev = Device::Cpu;
-        let states = Tensor::from_slice(&self.window, (e, self.k, OBS_DIM), &dev)?;
-        let mask = Tensor::from_slice(&self.mask, (e, self.k), &dev)?;
+        let w = &self.windows;
+        let states = Tensor::from_slice(&w.window, (e, w.k, OBS_DIM), &dev)?;
+        let mask = Tensor::from_slice(&w.mask, (e, w.k), &dev)?;
         let noise = Tensor::from_slice(&self.noise, (e, ACTION_DIM), &dev)?;
         let a = self
             .policy
@@ -155,6 +186,9 @@ impl Acting {
 
 /// Steps the environments until `shutdown` is triggered (or `max_env_steps`).
 pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, ActorError> {
+    if settings.config.learner.algorithm == alsac_common::config::AlgorithmKind::Ppo {
+        return crate::onpolicy::run(settings, shutdown);
+    }
     let config = &settings.config;
     let actor = settings.actor;
     let e = config.actor.envs_per_actor as usize;
@@ -188,13 +222,13 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
         varmap,
         policy,
         version: None,
-        k,
-        window: vec![0.0; e * k * OBS_DIM],
-        mask: vec![0.0; e * k],
+        windows: Windows::new(e, k),
         noise: vec![0.0; e * ACTION_DIM],
     };
     for i in 0..e {
-        acting.restart(i, &envs.obs[i * OBS_DIM..(i + 1) * OBS_DIM]);
+        acting
+            .windows
+            .restart(i, &envs.obs[i * OBS_DIM..(i + 1) * OBS_DIM]);
     }
 
     let batch_len = config.actor.publish_batch_transitions.max(1) as usize;
@@ -300,9 +334,9 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
             if let Some(summary) = envs.finished[i] {
                 episodes.publish(summary, version)?;
                 report.episodes += 1;
-                acting.restart(i, obs);
+                acting.windows.restart(i, obs);
             } else {
-                acting.push(i, obs);
+                acting.windows.push(i, obs);
             }
         }
         if batch.len() >= batch_len {

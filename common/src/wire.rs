@@ -16,11 +16,15 @@
 //! | [`PriorityUpdate`] | `priorities` | `[PriorityUpdate]` |
 //! | [`ReplayStats`] | `replay_stats` | one value, latest wins |
 //! | [`LearnerStats`] | `learner_stats` | one value, latest wins |
+//! | [`RolloutSegment`] (PPO) | `rollouts` | `[f32]` laid out by [`SegmentLayout`], header [`RolloutHeader`] |
 //!
 //! Over 600 lines: ids, header, messages, weights and batch in one file; the split along
 //! those seams (issue 17) is still to do.
 
 use bytemuck::{Pod, Zeroable};
+
+pub mod rollout;
+pub use rollout::{RolloutHeader, RolloutSegment, RolloutSegmentMut, SegmentLayout};
 
 use crate::transport::ZeroCopySend;
 
@@ -86,6 +90,22 @@ pub enum WireError {
     /// A payload section is not aligned for its element type.
     #[error("{message}: payload is misaligned for its layout")]
     Misaligned {
+        /// Which message.
+        message: &'static str,
+    },
+    /// The header announces a shape the receiver cannot take.
+    #[error("{message}: shape (steps {}, history {}) but the receiver takes steps 1..={} and history {}", found.0, found.1, expected.0, expected.1)]
+    BadShape {
+        /// Which message.
+        message: &'static str,
+        /// (steps, history) announced.
+        found: (usize, usize),
+        /// (most steps, history) accepted.
+        expected: (usize, usize),
+    },
+    /// A float is NaN or infinite, or a flag is not 0 or 1.
+    #[error("{message}: a value is NaN or infinite")]
+    NonFinite {
         /// Which message.
         message: &'static str,
     },
@@ -174,6 +194,8 @@ pub enum MessageKind {
     ReplayStats = 7,
     /// [`LearnerStats`].
     LearnerStats = 8,
+    /// A [`RolloutSegment`] (PPO).
+    RolloutSegment = 9,
 }
 
 /// The guard in front of every message.

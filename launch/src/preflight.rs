@@ -68,7 +68,12 @@ pub fn check_resources(config: &RunConfig) -> Result<()> {
 pub fn preflight(config: &RunConfig, dir: &RunDir, from_scratch: bool) -> Result<PathBuf> {
     let urdf = resolve_asset(&config.env.urdf).context("env.urdf")?;
     RobotModel::from_file(&urdf).with_context(|| format!("env.urdf = {}", urdf.display()))?;
-    let (_, resumed, warnings) = alsac_learner::process::prepare(config, &dir.checkpoints())
+    let prepared = if config.learner.algorithm == alsac_common::config::AlgorithmKind::Ppo {
+        alsac_learner::ppo_process::prepare(config, &dir.checkpoints()).map(|(_, c, w)| (c, w))
+    } else {
+        alsac_learner::process::prepare(config, &dir.checkpoints()).map(|(_, c, w)| (c, w))
+    };
+    let (resumed, warnings) = prepared
         .map_err(|e| anyhow::anyhow!("{e}"))
         .context("the run's checkpoints do not fit its config")?;
     if resumed.is_none() && !warnings.is_empty() && !from_scratch {

@@ -41,6 +41,8 @@ pub enum Algo {
     AlSac,
     /// TD3 with the MLP encoder.
     Td3,
+    /// PPO with the MLP encoder (on-policy: no replay server).
+    Ppo,
 }
 
 /// The tasks as `--env` names them.
@@ -96,6 +98,7 @@ pub fn resolve_config(opts: &TrainOptions) -> Result<RunConfig> {
             Algo::LstmSac => (AlgorithmKind::Sac, EncoderKind::Lstm),
             Algo::AlSac => (AlgorithmKind::Sac, EncoderKind::AttnLstm),
             Algo::Td3 => (AlgorithmKind::Td3, EncoderKind::Mlp),
+            Algo::Ppo => (AlgorithmKind::Ppo, EncoderKind::Mlp),
         };
         config.learner.algorithm = algorithm;
         config.nets.encoder = encoder;
@@ -124,6 +127,9 @@ pub fn resolve_config(opts: &TrainOptions) -> Result<RunConfig> {
 fn algo_name(config: &RunConfig) -> &'static str {
     match (config.learner.algorithm, config.nets.encoder) {
         (AlgorithmKind::Td3, _) => "td3",
+        (AlgorithmKind::Ppo, EncoderKind::Mlp) => "ppo",
+        (AlgorithmKind::Ppo, EncoderKind::Lstm) => "lstm-ppo",
+        (AlgorithmKind::Ppo, EncoderKind::AttnLstm) => "al-ppo",
         (AlgorithmKind::Sac, EncoderKind::Mlp) => "sac",
         (AlgorithmKind::Sac, EncoderKind::Lstm) => "lstm-sac",
         (AlgorithmKind::Sac, EncoderKind::AttnLstm) => "al-sac",
@@ -260,7 +266,7 @@ fn updates_per_sec_here(encoder: EncoderKind) -> f64 {
 /// the rate limiter sets the pace (it does by default); `None` with the limiter off.
 pub fn expected_duration(config: &RunConfig) -> Option<String> {
     let spi = config.replay.samples_per_insert;
-    if spi <= 0.0 {
+    if spi <= 0.0 || config.learner.algorithm == AlgorithmKind::Ppo {
         return None;
     }
     let steps = config.run.episodes * u64::from(config.env.episode_steps);
@@ -359,7 +365,9 @@ fn supervise(
     let mut children = Vec::new();
     let mut replay_cmd = common("child-replay");
     replay_cmd.extend([os("--snapshot-dir"), dir.replay().into_os_string()]);
-    children.push(Supervised {
+    // PPO is on-policy: its segments go from the actors to the learner, no replay server.
+    let on_policy = config.learner.algorithm == AlgorithmKind::Ppo;
+    children.extend((!on_policy).then(|| Supervised {
         name: "replay".into(),
         arg0: "alsac-replay".into(),
         command: replay_cmd,
@@ -368,7 +376,7 @@ fn supervise(
         child: None,
         restarts: 0,
         restart_at: None,
-    });
+    }));
     let mut learner_cmd = common("child-learner");
     learner_cmd.extend([
         os("--checkpoint-dir"),

@@ -170,6 +170,9 @@ pub enum AlgorithmError {
         /// The update.
         update: u64,
     },
+    /// PPO asked of the off-policy loop.
+    #[error("ppo is on-policy: it learns from the actors' rollout segments (learner::ppo_process), not from replay batches")]
+    OnPolicy,
     /// candle failed.
     #[error(transparent)]
     Candle(#[from] CandleError),
@@ -247,6 +250,7 @@ pub fn build(
             LearnerEngine::Candle => Box::new(Sac::new(learner, nets, seed)?),
         },
         AlgorithmKind::Td3 => Box::new(Td3::new(learner, nets, seed)?),
+        AlgorithmKind::Ppo => return Err(AlgorithmError::OnPolicy),
     })
 }
 

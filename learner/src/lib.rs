@@ -7,7 +7,9 @@ pub mod algorithm;
 pub mod checkpoint;
 pub mod fused;
 pub mod ppo;
+pub mod ppo_process;
 pub mod process;
+pub mod rollout_queue;
 pub mod sac;
 pub mod td3;
 

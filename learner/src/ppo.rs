@@ -12,11 +12,15 @@
 //! before the episode's start), never carried across episodes. Both networks live in one
 //! `VarMap` (`policy.*`, `value.*`), the weights an actor needs to act and to value its steps.
 //!
-//! Hyperparameters are [`PpoConfig`]'s defaults below (SB3's, with the exceptions named).
+//! Hyperparameters: `[ppo]` ([`PpoConfig`], re-exported here): SB3's PPO defaults (learning
+//! rate 3e-4, gamma 0.99, lambda 0.95, clip 0.2, 10 epochs of minibatches of 64, value weight
+//! 0.5, gradient norm 0.5, entropy weight 0, log-std 0 at the start) plus a KL stop at 0.015
+//! and the value clip off by default (its field says why).
 
 use std::collections::{BTreeMap, HashMap};
 
 use alsac_common::config::NetsConfig;
+pub use alsac_common::config::PpoConfig;
 use alsac_common::nets::adam::Adam;
 use alsac_common::nets::candle::{backprop::GradStore, DType, Device, Tensor, Var};
 use alsac_common::nets::candle_nn::{VarBuilder, VarMap};
@@ -30,61 +34,6 @@ use crate::algorithm::{
     adam_states, check_vars, export, export_adam, finite, group, load_adams, load_vars,
     normal_values, AlgorithmError, AlgorithmState, CandleError,
 };
-
-/// PPO's hyperparameters.
-#[derive(Debug, Clone, PartialEq)]
-pub struct PpoConfig {
-    /// Adam's learning rate, for both networks. Default 3e-4.
-    pub learning_rate: f64,
-    /// Discount. Default 0.99.
-    pub gamma: f64,
-    /// GAE's lambda. Default 0.95.
-    pub gae_lambda: f64,
-    /// The surrogate's clip epsilon. Default 0.2.
-    pub clip_range: f64,
-    /// The value loss's clip around the collecting value (None: unclipped). Default None, as in
-    /// SB3: Andrychowicz et al. 2021 ("What matters in on-policy RL") found value clipping
-    /// hurts, and with returns of tens of reward units a clip of 0.2 lets the value move only
-    /// 0.2 an iteration.
-    pub clip_range_vf: Option<f64>,
-    /// Weight of the entropy bonus. Default 0 (SB3).
-    pub ent_coef: f64,
-    /// Weight of the value loss. Default 0.5.
-    pub vf_coef: f64,
-    /// Passes over each rollout. Default 10.
-    pub epochs: u32,
-    /// Minibatch size. Default 64.
-    pub minibatch_size: usize,
-    /// The global gradient norm's bound. Default 0.5.
-    pub max_grad_norm: f64,
-    /// Stop an iteration's epochs once the approximate KL passes 1.5 x this (None: never).
-    /// Default Some(0.015) (SB3 has none by default; the issue asks for the stop).
-    pub target_kl: Option<f64>,
-    /// The policy's initial log-std. Default 0 (std 1).
-    pub log_std_init: f64,
-    /// Normalise the advantages within each minibatch. Default true.
-    pub normalize_advantages: bool,
-}
-
-impl Default for PpoConfig {
-    fn default() -> Self {
-        Self {
-            learning_rate: 3e-4,
-            gamma: 0.99,
-            gae_lambda: 0.95,
-            clip_range: 0.2,
-            clip_range_vf: None,
-            ent_coef: 0.0,
-            vf_coef: 0.5,
-            epochs: 10,
-            minibatch_size: 64,
-            max_grad_norm: 0.5,
-            target_kl: Some(0.015),
-            log_std_init: 0.0,
-            normalize_advantages: true,
-        }
-    }
-}
 
 /// One iteration's data: N segments of T consecutive steps of one env each, collected by the
 /// policy whose log-probabilities and values they carry. Every column is segment-major.
@@ -405,7 +354,7 @@ impl Ppo {
         let old_values = Tensor::from_slice(batch.values, total, dev)?;
         let advantages = Tensor::from_slice(&self.advantages, total, dev)?;
         let returns = Tensor::from_slice(&self.returns, total, dev)?;
-        let mb = self.cfg.minibatch_size.clamp(1, total);
+        let mb = (self.cfg.minibatch_size as usize).clamp(1, total);
         let clip = self.cfg.clip_range;
         let (mut policy_sum, mut value_sum, mut entropy_sum, mut clipped_sum) =
             (0.0f64, 0.0f64, 0.0f64, 0.0f64);
@@ -486,13 +435,15 @@ impl Ppo {
         }
     }
 
-    /// Everything needed to continue exactly: `policy` (both networks), `optimizer`, the
+    /// Everything needed to continue exactly: `actor` (both networks), `optimizer`, the
     /// iteration count and the generator.
     pub fn state(&self) -> Result<AlgorithmState, AlgorithmError> {
         let mut groups = BTreeMap::new();
         let mut policy = HashMap::new();
         export(&self.vars, "", &mut policy)?;
-        groups.insert("policy".to_string(), policy);
+        // `actor`, like SAC's and TD3's actor group, so that evaluation and shipped policy
+        // folders read `actor.safetensors` whatever the algorithm.
+        groups.insert("actor".to_string(), policy);
         let mut opt = HashMap::new();
         export_adam(&[("", &self.opt)], &mut opt)?;
         groups.insert("optimizer".to_string(), opt);
@@ -513,8 +464,8 @@ impl Ppo {
                 found: state.algorithm.clone(),
             });
         }
-        let policy = group(state, "policy")?;
-        check_vars("policy", policy, &[("", &self.vars)])?;
+        let policy = group(state, "actor")?;
+        check_vars("actor", policy, &[("", &self.vars)])?;
         let opt = adam_states(group(state, "optimizer")?, &[""]);
         load_adams(&mut [("", &mut self.opt)], &opt)?;
         load_vars(policy, &[("", &self.vars)])?;

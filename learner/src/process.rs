@@ -209,6 +209,9 @@ impl LocalBatch {
 
 /// Trains until `shutdown` is triggered (or `max_updates`), then writes a final checkpoint.
 pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerReport, LearnerError> {
+    if settings.config.learner.algorithm == alsac_common::config::AlgorithmKind::Ppo {
+        return crate::ppo_process::run(settings, shutdown);
+    }
     let config = &settings.config;
     let learner = &config.learner;
     let nets_hash = config_hash(&config.nets);

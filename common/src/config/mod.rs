@@ -13,7 +13,9 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+mod ppo;
 mod task;
+pub use ppo::PpoConfig;
 pub use task::{ObservationKind, RewardVariant, RewardWeights, Task, TaskConfig};
 
 /// Why a config was refused.
@@ -70,6 +72,8 @@ pub struct RunConfig {
     pub nets: NetsConfig,
     /// The iceoryx2 services (`[transport]`).
     pub transport: TransportConfig,
+    /// PPO and its on-policy data path (`[ppo]`), read when `learner.algorithm = "ppo"`.
+    pub ppo: PpoConfig,
 }
 
 /// `[run]`: identity and size of the run.
@@ -196,6 +200,9 @@ pub enum AlgorithmKind {
     Sac,
     /// Twin Delayed DDPG.
     Td3,
+    /// Proximal Policy Optimization, on-policy (`[ppo]`): no replay server, the actors' rollout
+    /// segments go straight to the learner.
+    Ppo,
 }
 
 /// How the learner computes SAC's updates.
@@ -213,7 +220,7 @@ pub enum LearnerEngine {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LearnerConfig {
-    /// `sac` or `td3`. Default `sac`.
+    /// `sac`, `td3` or `ppo`. Default `sac`.
     pub algorithm: AlgorithmKind,
     /// Actor learning rate. Default 5e-4.
     pub actor_lr: f64,
@@ -600,6 +607,7 @@ impl RunConfig {
             }
         }
 
+        self.ppo.validate(origin)?;
         let l = &self.learner;
         positive("learner.actor_lr", l.actor_lr)?;
         positive("learner.critic_lr", l.critic_lr)?;

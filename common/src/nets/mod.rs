@@ -574,6 +574,9 @@ pub enum ActingPolicy {
     Gaussian(GaussianPolicy),
     /// TD3: explores with Gaussian noise of this std on the deterministic action.
     Deterministic(DeterministicPolicy, f64),
+    /// PPO: the diagonal Gaussian (`policy.*`) and its value network (`value.*`, part of the
+    /// weights PPO broadcasts); explores by sampling, clipped to the action box.
+    Ppo(onpolicy::DiagGaussianPolicy, onpolicy::ValueNetwork),
 }
 
 impl ActingPolicy {
@@ -592,6 +595,10 @@ impl ActingPolicy {
             crate::config::AlgorithmKind::Td3 => {
                 ActingPolicy::Deterministic(DeterministicPolicy::new(cfg, vb)?, exploration_std)
             }
+            crate::config::AlgorithmKind::Ppo => ActingPolicy::Ppo(
+                onpolicy::DiagGaussianPolicy::new(cfg, vb.pp("policy"), 0.0)?,
+                onpolicy::ValueNetwork::new(cfg, vb.pp("value"))?,
+            ),
         })
     }
 
@@ -602,6 +609,10 @@ impl ActingPolicy {
             ActingPolicy::Deterministic(p, std) => {
                 (p.act(states, mask)? + (noise * *std)?)?.clamp(-1.0, 1.0)
             }
+            ActingPolicy::Ppo(p, _) => {
+                let (mean, log_std) = p.distribution(states, mask)?;
+                (mean + noise.broadcast_mul(&log_std.exp()?)?)?.clamp(-1.0, 1.0)
+            }
         }
     }
 
@@ -610,6 +621,7 @@ impl ActingPolicy {
         match self {
             ActingPolicy::Gaussian(p) => p.act(states, mask),
             ActingPolicy::Deterministic(p, _) => p.act(states, mask),
+            ActingPolicy::Ppo(p, _) => p.act(states, mask),
         }
     }
 }

@@ -47,6 +47,7 @@ use crate::wire::{
     PolicyWeightsHeader, PriorityUpdate, ReplayStats, SampleRequest, SampleStatus, SampledBatch,
     SampledBatchHeader, SampledBatchMut, SenderId, Transition, WireError, WireHeader,
 };
+use crate::wire::{RolloutHeader, SegmentLayout};
 use crate::{RunId, Shutdown};
 use topology::{Overflow, Pattern, ServiceSpec, Topology};
 
@@ -444,6 +445,27 @@ impl Transport {
         self.slice_inlet(&self.topology.transitions, MessageKind::Transitions)
     }
 
+    /// PPO's actors publish rollout segments here; a send blocked by a full queue gives up
+    /// once `stop` is raised, like [`Transport::transitions_publisher_until`].
+    pub fn rollouts_publisher(
+        &self,
+        sender: SenderId,
+        stop: &Shutdown,
+    ) -> Result<RolloutsPublisher, TransportError> {
+        self.slice_outlet(
+            &self.topology.rollouts,
+            MessageKind::RolloutSegment,
+            sender,
+            Some(stop.clone()),
+        )
+        .map(SlicePublisher)
+    }
+
+    /// PPO's learner takes rollout segments from every actor here.
+    pub fn rollouts_subscriber(&self) -> Result<RolloutsSubscriber, TransportError> {
+        self.slice_inlet(&self.topology.rollouts, MessageKind::RolloutSegment)
+    }
+
     /// Actors publish a summary at each episode end.
     pub fn episodes_publisher(
         &self,
@@ -778,6 +800,30 @@ impl SlicePublisher<Transition, Header> {
     }
 }
 
+impl SlicePublisher<f32, RolloutHeader> {
+    /// Sends one segment (`floats` laid out by `layout`) collected with `policy` by `actor`'s
+    /// env `env`, with the value of the state after its last step.
+    pub fn publish(
+        &mut self,
+        layout: SegmentLayout,
+        ids: (crate::wire::ActorId, crate::wire::EnvId),
+        policy: PolicyVersion,
+        bootstrap_value: f32,
+        floats: &[f32],
+    ) -> Result<u64, TransportError> {
+        let header = RolloutHeader {
+            header: Header::new(MessageKind::RolloutSegment, SenderId(0), 0, policy),
+            actor: ids.0,
+            env: ids.1,
+            steps: layout.steps as u32,
+            history_len: layout.history_len as u32,
+            bootstrap_value,
+            reserved: 0,
+        };
+        self.publish_with(header, floats)
+    }
+}
+
 impl SlicePublisher<PriorityUpdate, Header> {
     /// Sends new priorities computed at `policy`.
     pub fn publish(
@@ -1079,6 +1125,10 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> ValueSubscriber<T> {
 pub type TransitionsPublisher = SlicePublisher<Transition, Header>;
 /// See [`TransitionsPublisher`].
 pub type TransitionsSubscriber = SliceSubscriber<Transition, Header>;
+/// PPO's rollout segments, actor -> learner.
+pub type RolloutsPublisher = SlicePublisher<f32, RolloutHeader>;
+/// See [`RolloutsPublisher`].
+pub type RolloutsSubscriber = SliceSubscriber<f32, RolloutHeader>;
 /// Episode summaries, actor -> launcher.
 pub type EpisodesPublisher = ValuePublisher<EpisodeSummary>;
 /// See [`EpisodesPublisher`].

@@ -69,6 +69,8 @@ pub struct Topology {
     pub replay_stats: ServiceSpec,
     /// Learner statistics, learner -> launcher.
     pub learner_stats: ServiceSpec,
+    /// PPO's rollout segments, actors -> learner (blocking, no drops).
+    pub rollouts: ServiceSpec,
 }
 
 impl Topology {
@@ -167,12 +169,31 @@ impl Topology {
                 initial_slice_len: 0,
                 require_subscriber: false,
             },
+            rollouts: ServiceSpec {
+                name: "rollouts",
+                pattern: Pattern::PublishSubscribe,
+                max_publishers: actor_slots,
+                max_subscribers: singleton,
+                // Two rounds of one segment per env: an actor publishes a round while the
+                // learner trains on the last, then waits.
+                subscriber_buffer: (config.actor.envs_per_actor as usize * 2).max(2),
+                history: 0,
+                overflow: Overflow::Block,
+                max_nodes: nodes,
+                initial_slice_len: crate::wire::SegmentLayout {
+                    steps: config.ppo.segment_steps as usize,
+                    history_len: config.nets.history_len as usize,
+                }
+                .float_len(),
+                require_subscriber: true,
+            },
         }
     }
 
     /// Every service, for listing and cleanup.
-    pub fn services(&self) -> [&ServiceSpec; 7] {
+    pub fn services(&self) -> [&ServiceSpec; 8] {
         [
+            &self.rollouts,
             &self.transitions,
             &self.episodes,
             &self.weights,

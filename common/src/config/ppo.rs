@@ -1,0 +1,176 @@
+//! `[ppo]`: PPO's hyperparameters and its on-policy data path (used when `learner.algorithm =
+//! "ppo"`). The defaults are Stable-Baselines3's PPO defaults, with the exceptions named on the
+//! fields; `learner::ppo` documents the algorithm.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use super::ConfigError;
+
+/// `[ppo]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PpoConfig {
+    /// Adam's learning rate, for both networks. Default 3e-4.
+    pub learning_rate: f64,
+    /// Discount. Default 0.99.
+    pub gamma: f64,
+    /// GAE's lambda. Default 0.95.
+    pub gae_lambda: f64,
+    /// The surrogate's clip epsilon. Default 0.2.
+    pub clip_range: f64,
+    /// The value loss's clip around the collecting value (absent: unclipped). Default absent,
+    /// as in SB3: Andrychowicz et al. 2021 ("What matters in on-policy RL") found value
+    /// clipping hurts, and with returns of tens of reward units a clip of 0.2 lets the value
+    /// move only 0.2 an iteration.
+    pub clip_range_vf: Option<f64>,
+    /// Weight of the entropy bonus. Default 0 (SB3).
+    pub ent_coef: f64,
+    /// Weight of the value loss. Default 0.5.
+    pub vf_coef: f64,
+    /// Passes over each rollout. Default 10.
+    pub epochs: u32,
+    /// Minibatch size. Default 64.
+    pub minibatch_size: u32,
+    /// The global gradient norm's bound. Default 0.5.
+    pub max_grad_norm: f64,
+    /// Stop an iteration's epochs once the approximate KL passes 1.5 x this (absent: never).
+    /// Default 0.015 (SB3 has none by default).
+    pub target_kl: Option<f64>,
+    /// The policy's initial log-std. Default 0 (std 1).
+    pub log_std_init: f64,
+    /// Normalise the advantages within each minibatch. Default true.
+    pub normalize_advantages: bool,
+    /// Steps of one env in one rollout segment (T). Default 256.
+    pub segment_steps: u32,
+    /// Segments per iteration (N); 0 means one per env of every actor. Default 0 (8 segments
+    /// of 256 steps with 2 actors x 4 envs: 2,048 steps, SB3's `n_steps` per iteration).
+    pub segments_per_iteration: u32,
+    /// Segments collected by a policy more than this many iterations older than the learner's
+    /// are dropped (and counted). Default 1: the actors collect the next segment while the
+    /// learner runs its epochs on the last.
+    pub max_policy_lag: u64,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        Self {
+            learning_rate: 3e-4,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            clip_range: 0.2,
+            clip_range_vf: None,
+            ent_coef: 0.0,
+            vf_coef: 0.5,
+            epochs: 10,
+            minibatch_size: 64,
+            max_grad_norm: 0.5,
+            target_kl: Some(0.015),
+            log_std_init: 0.0,
+            normalize_advantages: true,
+            segment_steps: 256,
+            segments_per_iteration: 0,
+            max_policy_lag: 1,
+        }
+    }
+}
+
+impl PpoConfig {
+    /// Segments per iteration for `actors` actors of `envs` envs each.
+    pub fn segments(&self, actors: u32, envs: u32) -> u32 {
+        if self.segments_per_iteration == 0 {
+            actors.saturating_mul(envs).max(1)
+        } else {
+            self.segments_per_iteration
+        }
+    }
+
+    /// Range checks, each error naming `ppo.<field>`.
+    pub fn validate(&self, origin: &Path) -> Result<(), ConfigError> {
+        let invalid = |field: &str, reason: String| ConfigError::Invalid {
+            path: origin.to_path_buf(),
+            field: format!("ppo.{field}"),
+            reason,
+        };
+        let in_open_unit = |field: &str, v: f64, upper_inclusive: bool| {
+            let ok = v.is_finite() && v > 0.0 && (v < 1.0 || (upper_inclusive && v == 1.0));
+            if ok {
+                Ok(())
+            } else {
+                Err(invalid(
+                    field,
+                    format!(
+                        "must lie in (0, 1{}, got {v}",
+                        if upper_inclusive { "]" } else { ")" }
+                    ),
+                ))
+            }
+        };
+        let positive = |field: &str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(invalid(
+                    field,
+                    format!("must be a positive number, got {v}"),
+                ))
+            }
+        };
+        let non_negative = |field: &str, v: f64| {
+            if v.is_finite() && v >= 0.0 {
+                Ok(())
+            } else {
+                Err(invalid(
+                    field,
+                    format!("must be a finite number >= 0, got {v}"),
+                ))
+            }
+        };
+        positive("learning_rate", self.learning_rate)?;
+        in_open_unit("gamma", self.gamma, true)?;
+        in_open_unit("gae_lambda", self.gae_lambda, true)?;
+        in_open_unit("clip_range", self.clip_range, false)?;
+        if let Some(c) = self.clip_range_vf {
+            positive("clip_range_vf", c)?;
+        }
+        non_negative("ent_coef", self.ent_coef)?;
+        non_negative("vf_coef", self.vf_coef)?;
+        positive("max_grad_norm", self.max_grad_norm)?;
+        if let Some(k) = self.target_kl {
+            positive("target_kl", k)?;
+        }
+        if !self.log_std_init.is_finite() {
+            return Err(invalid(
+                "log_std_init",
+                format!("must be finite, got {}", self.log_std_init),
+            ));
+        }
+        let count = |field: &str, v: u32, max: u32| {
+            if (1..=max).contains(&v) {
+                Ok(())
+            } else {
+                Err(invalid(field, format!("must lie in 1..={max}, got {v}")))
+            }
+        };
+        count("epochs", self.epochs, 1_000)?;
+        count("minibatch_size", self.minibatch_size, 1 << 20)?;
+        count("segment_steps", self.segment_steps, 100_000)?;
+        if self.segments_per_iteration > 4_096 {
+            return Err(invalid(
+                "segments_per_iteration",
+                format!(
+                    "must lie in 0..=4096 (0: one per env), got {}",
+                    self.segments_per_iteration
+                ),
+            ));
+        }
+        if self.max_policy_lag > 1_000 {
+            return Err(invalid(
+                "max_policy_lag",
+                format!("must lie in 0..=1000, got {}", self.max_policy_lag),
+            ));
+        }
+        Ok(())
+    }
+}
