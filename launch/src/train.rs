@@ -242,7 +242,7 @@ pub struct RunOutcome {
     pub interrupted: bool,
     /// Restarts of children, by name.
     pub restarts: Vec<(String, u32)>,
-    /// The replay server's final report line.
+    /// The replay server's final report line (None for PPO, which runs none).
     pub replay: Option<serde_json::Value>,
     /// The learner's final report line.
     pub learner: Option<serde_json::Value>,
@@ -637,10 +637,17 @@ fn supervise(
             .iter()
             .map(|c| (c.name.clone(), c.restarts))
             .collect(),
-        replay: last_json_line(&children[0].log),
-        learner: last_json_line(&children[1].log),
-        actors: children[2..]
+        replay: children
             .iter()
+            .find(|c| c.name == "replay")
+            .and_then(|c| last_json_line(&c.log)),
+        learner: children
+            .iter()
+            .find(|c| c.name == "learner")
+            .and_then(|c| last_json_line(&c.log)),
+        actors: children
+            .iter()
+            .filter(|c| c.name.starts_with("actor-"))
             .map(|c| last_json_line(&c.log))
             .collect(),
     };

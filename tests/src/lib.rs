@@ -1,6 +1,8 @@
 //! Helpers for the end-to-end tests: the real binaries, child processes that never outlive a
 //! test, and unique run ids.
 
+pub mod run;
+
 use std::io::{BufRead, BufReader};
 use std::path::PathBuf;
 use std::process::{Child, ChildStdout, Command, Stdio};

@@ -1,0 +1,93 @@
+//! Helpers for the tests that drive whole runs: scratch folders, polling, the run's `pids`
+//! file and checkpoints, signals, JSON fields.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Result};
+use serde_json::Value;
+
+/// A fresh folder under the system temp dir for one test's run directory.
+pub fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!(
+        "alsac-e2e-{name}-{}-{}",
+        std::process::id(),
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.subsec_nanos())
+            .unwrap_or(0)
+    ));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("scratch dir");
+    d
+}
+
+/// Polls `f` every 50 ms until it returns Some, or fails after `timeout` saying `what`.
+pub fn wait_for<T>(what: &str, timeout: Duration, mut f: impl FnMut() -> Option<T>) -> Result<T> {
+    let start = Instant::now();
+    loop {
+        if let Some(v) = f() {
+            return Ok(v);
+        }
+        if start.elapsed() > timeout {
+            bail!("timed out after {timeout:?} waiting for {what}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+pub fn read(path: &Path) -> String {
+    std::fs::read_to_string(path).unwrap_or_default()
+}
+
+/// The pid of child `name` from the run's `pids` file (0 while it waits for a restart).
+pub fn pid_of(run_dir: &Path, name: &str) -> Option<i32> {
+    read(&run_dir.join("pids")).lines().find_map(|l| {
+        let (n, p) = l.split_once(' ')?;
+        (n == name).then(|| p.trim().parse().ok()).flatten()
+    })
+}
+
+pub fn alive(pid: i32) -> bool {
+    // Not a zombie and still there.
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .map(|s| !s.contains(") Z "))
+        .unwrap_or(false)
+}
+
+pub fn sigkill(pid: i32) {
+    // SAFETY: kill(2) with a pid read from the run's own pids file.
+    unsafe {
+        libc::kill(pid, libc::SIGKILL);
+    }
+}
+
+pub fn sigint(pid: i32) {
+    // SAFETY: as above.
+    unsafe {
+        libc::kill(pid, libc::SIGINT);
+    }
+}
+
+/// Update counts of the complete checkpoints, newest first.
+pub fn checkpoints(run_dir: &Path) -> Vec<u64> {
+    let mut v: Vec<u64> = std::fs::read_dir(run_dir.join("checkpoints"))
+        .map(|d| {
+            d.flatten()
+                .filter(|e| e.path().join("COMPLETE").is_file())
+                .filter_map(|e| e.file_name().to_str()?.strip_prefix("ckpt-")?.parse().ok())
+                .collect()
+        })
+        .unwrap_or_default();
+    v.sort_unstable_by(|a, b| b.cmp(a));
+    v
+}
+
+/// The unsigned integer at `path` in `v` (panics, naming the path, when it is not one).
+pub fn u(v: &Value, path: &[&str]) -> u64 {
+    let mut x = v;
+    for p in path {
+        x = &x[*p];
+    }
+    x.as_u64().unwrap_or_else(|| panic!("{path:?} in {v}"))
+}
