@@ -28,6 +28,16 @@ use crate::process::{actor_seed, ActorError, ActorReport, ActorSettings, Windows
 use crate::sim::env::VecEnv;
 use crate::sim::model::RobotModel;
 
+/// What one step's sampling gives for each env.
+struct Sampled {
+    /// `[E][3]`, unclipped.
+    actions: Vec<f32>,
+    /// `[E]`.
+    log_probs: Vec<f32>,
+    /// `[E]`.
+    values: Vec<f32>,
+}
+
 /// PPO's policy and value network on one `VarMap` (`policy.*`, `value.*`), as the learner
 /// broadcasts them.
 struct OnPolicyNets {
@@ -60,22 +70,17 @@ impl OnPolicyNets {
     }
 
     /// Sampled actions (unclipped), their log-probabilities and the values of `w`'s windows.
-    fn explore(
-        &self,
-        w: &Windows,
-        rows: usize,
-        noise: &[f32],
-    ) -> Result<(Vec<f32>, Vec<f32>, Vec<f32>), ActorError> {
+    fn explore(&self, w: &Windows, rows: usize, noise: &[f32]) -> Result<Sampled, ActorError> {
         let (s, m) = Self::tensors(w, rows)?;
         let (mean, log_std) = self.policy.distribution(&s, &m)?;
         let noise = Tensor::from_slice(noise, (rows, ACTION_DIM), &Device::Cpu)?;
         let actions = (&mean + noise.broadcast_mul(&log_std.exp()?)?)?;
         let log_probs = diag_gaussian_log_prob(&mean, &log_std, &actions)?;
-        Ok((
-            actions.flatten_all()?.to_vec1()?,
-            log_probs.to_vec1()?,
-            self.value.value(&s, &m)?.to_vec1()?,
-        ))
+        Ok(Sampled {
+            actions: actions.flatten_all()?.to_vec1()?,
+            log_probs: log_probs.to_vec1()?,
+            values: self.value.value(&s, &m)?.to_vec1()?,
+        })
     }
 
     fn values(&self, w: &Windows, rows: usize) -> Result<Vec<f32>, ActorError> {
@@ -169,7 +174,11 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
                 let u2 = rng.next_f64();
                 *v = ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32;
             }
-            let (actions, log_probs, values) = nets.explore(&windows, e, &noise)?;
+            let Sampled {
+                actions,
+                log_probs,
+                values,
+            } = nets.explore(&windows, e, &noise)?;
             if actions.iter().any(|a| !a.is_finite()) {
                 return Err(ActorError::NonFiniteAction {
                     actor: actor.0,

@@ -574,9 +574,10 @@ pub enum ActingPolicy {
     Gaussian(GaussianPolicy),
     /// TD3: explores with Gaussian noise of this std on the deterministic action.
     Deterministic(DeterministicPolicy, f64),
-    /// PPO: the diagonal Gaussian (`policy.*`) and its value network (`value.*`, part of the
-    /// weights PPO broadcasts); explores by sampling, clipped to the action box.
-    Ppo(onpolicy::DiagGaussianPolicy, onpolicy::ValueNetwork),
+    /// PPO: the diagonal Gaussian (`policy.*`); explores by sampling, clipped to the action
+    /// box. Its value network's variables (`value.*`, part of the weights PPO broadcasts) are
+    /// created in the same `VarMap` so that the weights load, and not kept.
+    Ppo(onpolicy::DiagGaussianPolicy),
 }
 
 impl ActingPolicy {
@@ -595,10 +596,14 @@ impl ActingPolicy {
             crate::config::AlgorithmKind::Td3 => {
                 ActingPolicy::Deterministic(DeterministicPolicy::new(cfg, vb)?, exploration_std)
             }
-            crate::config::AlgorithmKind::Ppo => ActingPolicy::Ppo(
-                onpolicy::DiagGaussianPolicy::new(cfg, vb.pp("policy"), 0.0)?,
-                onpolicy::ValueNetwork::new(cfg, vb.pp("value"))?,
-            ),
+            crate::config::AlgorithmKind::Ppo => {
+                onpolicy::ValueNetwork::new(cfg, vb.pp("value"))?;
+                ActingPolicy::Ppo(onpolicy::DiagGaussianPolicy::new(
+                    cfg,
+                    vb.pp("policy"),
+                    0.0,
+                )?)
+            }
         })
     }
 
@@ -609,7 +614,7 @@ impl ActingPolicy {
             ActingPolicy::Deterministic(p, std) => {
                 (p.act(states, mask)? + (noise * *std)?)?.clamp(-1.0, 1.0)
             }
-            ActingPolicy::Ppo(p, _) => {
+            ActingPolicy::Ppo(p) => {
                 let (mean, log_std) = p.distribution(states, mask)?;
                 (mean + noise.broadcast_mul(&log_std.exp()?)?)?.clamp(-1.0, 1.0)
             }
@@ -621,7 +626,7 @@ impl ActingPolicy {
         match self {
             ActingPolicy::Gaussian(p) => p.act(states, mask),
             ActingPolicy::Deterministic(p, _) => p.act(states, mask),
-            ActingPolicy::Ppo(p, _) => p.act(states, mask),
+            ActingPolicy::Ppo(p) => p.act(states, mask),
         }
     }
 }
