@@ -7,6 +7,7 @@
 //! continued with `alsac resume`, evaluations and baselines already written are not redone.
 //! A Ctrl-C stops the current run cleanly (the launcher's stop) and the experiment with it.
 
+use std::collections::BTreeMap;
 use std::fs;
 use std::path::{Path, PathBuf};
 
@@ -33,7 +34,10 @@ pub struct ExperimentConfig {
     pub config: Option<PathBuf>,
     /// Env steps per run (all actors together). Default 200_000.
     pub env_steps: u64,
-    /// `sac`, `lstm-sac`, `al-sac`, `td3`. Default `["sac"]`.
+    /// Env steps per run of an algorithm, overriding `env_steps` for it (`[budgets]`, e.g.
+    /// `al-sac = 20000`). Default none.
+    pub budgets: BTreeMap<String, u64>,
+    /// `sac`, `lstm-sac`, `al-sac`, `td3`, `ppo`. Default `["sac"]`.
     pub algos: Vec<String>,
     /// `env1`, `env2`. Default `["env1"]`.
     pub envs: Vec<String>,
@@ -59,6 +63,7 @@ impl Default for ExperimentConfig {
             out_dir: PathBuf::from("experiments"),
             config: None,
             env_steps: 200_000,
+            budgets: BTreeMap::new(),
             algos: vec!["sac".into()],
             envs: vec!["env1".into()],
             rewards: vec!["additive".into()],
@@ -118,9 +123,28 @@ pub fn env_name(e: EnvName) -> String {
 impl ExperimentConfig {
     /// Reads and checks an experiment file.
     pub fn from_file(path: &Path) -> Result<Self> {
-        let text =
-            fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let c: Self = toml::from_str(&text).with_context(|| format!("{}", path.display()))?;
+        Ok(Self::load(path)?.0)
+    }
+
+    /// Reads and checks `arg`: an experiment file, or the name of a preset shipped with alsac
+    /// (`table2`, the paper's Table 2) when no such file exists. Returns the experiment and
+    /// its text.
+    pub fn load(arg: &Path) -> Result<(Self, String)> {
+        let text = match PRESETS.iter().find(|(name, _)| Path::new(name) == arg) {
+            Some((_, text)) if !arg.exists() => (*text).to_string(),
+            _ => fs::read_to_string(arg).with_context(|| {
+                format!(
+                    "reading {} (not a file, nor a preset: {})",
+                    arg.display(),
+                    PRESETS.map(|(n, _)| n).join(", ")
+                )
+            })?,
+        };
+        Ok((Self::parse(&text, arg)?, text))
+    }
+
+    fn parse(text: &str, path: &Path) -> Result<Self> {
+        let c: Self = toml::from_str(text).with_context(|| format!("{}", path.display()))?;
         c.cells().with_context(|| format!("{}", path.display()))?;
         if c.name.is_empty()
             || !c
@@ -135,6 +159,20 @@ impl ExperimentConfig {
         }
         if c.env_steps == 0 {
             bail!("{}: field `env_steps`: must be positive", path.display());
+        }
+        for (algo, steps) in &c.budgets {
+            if Algo::from_str(algo, false).is_err() {
+                bail!(
+                    "{}: field `budgets.{algo}`: unknown algorithm",
+                    path.display()
+                );
+            }
+            if *steps == 0 {
+                bail!(
+                    "{}: field `budgets.{algo}`: must be positive",
+                    path.display()
+                );
+            }
         }
         if c.eval_episodes == 0 {
             bail!(
@@ -182,11 +220,25 @@ impl ExperimentConfig {
         Ok(out)
     }
 
+    /// Env steps of each run of `algo`: its budget, else `env_steps`.
+    pub fn env_steps_for(&self, algo: Algo) -> u64 {
+        self.budgets
+            .get(&algo_name(algo))
+            .copied()
+            .unwrap_or(self.env_steps)
+    }
+
     /// `<out_dir>/<name>`.
     pub fn root(&self) -> PathBuf {
         self.out_dir.join(&self.name)
     }
 }
+
+/// The experiments shipped with alsac, by name.
+pub const PRESETS: [(&str, &str); 1] = [(
+    "table2",
+    include_str!("../../assets/experiments/table2.toml"),
+)];
 
 /// The evaluation file of a run.
 const EVAL_FILE: &str = "eval.json";
@@ -194,11 +246,11 @@ const EVAL_FILE: &str = "eval.json";
 /// Runs (or continues) the experiment of `path`, then writes its report. Returns the
 /// report's folder.
 pub fn run(path: &Path) -> Result<PathBuf> {
-    let exp = ExperimentConfig::from_file(path)?;
+    let (exp, text) = ExperimentConfig::load(path)?;
     let root = exp.root();
     fs::create_dir_all(root.join("runs"))
         .with_context(|| format!("creating {}", root.display()))?;
-    fs::copy(path, root.join("experiment.toml"))
+    fs::write(root.join("experiment.toml"), text)
         .with_context(|| format!("copying {} into {}", path.display(), root.display()))?;
     let cells = exp.cells()?;
     let base = match &exp.config {
@@ -206,13 +258,13 @@ pub fn run(path: &Path) -> Result<PathBuf> {
         None => RunConfig::embedded(),
     };
     let episode_steps = u64::from(base.env.episode_steps.max(1));
-    let episodes = exp.env_steps.div_ceil(episode_steps);
+    let total: u64 = cells.iter().map(|c| exp.env_steps_for(c.algo)).sum();
     eprintln!(
-        "alsac experiment {}: {} runs of {} env steps ({} episodes each), report in {}",
+        "alsac experiment {}: {} runs, {} env steps in all ({} per run unless [budgets] says), report in {}",
         exp.name,
         cells.len(),
+        total,
         exp.env_steps,
-        episodes,
         root.display()
     );
     for (i, cell) in cells.iter().enumerate() {
@@ -223,6 +275,7 @@ pub fn run(path: &Path) -> Result<PathBuf> {
             cells.len(),
             cell.name()
         );
+        let episodes = exp.env_steps_for(cell.algo).div_ceil(episode_steps);
         if !finished(&dir, episodes) {
             let outcome = if dir.join("config.toml").is_file() {
                 crate::train::resume(&dir, false)?

@@ -91,7 +91,8 @@ enum Command {
     /// Run a grid of training runs (algorithm x env x reward x seed) with their evaluations
     /// and the baselines, resumably, and write its report (Table 2's form).
     Experiment {
-        /// The experiment file (TOML).
+        /// The experiment file (TOML), or a shipped preset's name (`table2`: the paper's
+        /// Table 2 with every algorithm, both envs, 3 seeds).
         file: PathBuf,
         /// Only rewrite the report from what the runs wrote so far.
         #[arg(long)]

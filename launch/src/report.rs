@@ -189,7 +189,8 @@ fn paper_name(algo: &str) -> &'static str {
         "lstm-sac" => "LSTM-SAC",
         "al-sac" => "AL-SAC",
         "td3" => "TD3",
-        _ => "PPO",
+        "ppo" => "PPO",
+        _ => "?",
     }
 }
 
@@ -207,6 +208,7 @@ pub fn write(exp: &ExperimentConfig, root: &Path) -> Result<()> {
     let json = serde_json::json!({
         "experiment": exp.name,
         "env_steps_budget": exp.env_steps,
+        "env_steps_budgets": exp.budgets,
         "eval_episodes": exp.eval_episodes,
         "eval_seed": exp.eval_seed,
         "convergence": format!(
@@ -295,11 +297,23 @@ fn markdown(
     let _ = writeln!(md, "# Experiment `{}`\n", exp.name);
     let _ = writeln!(
         md,
-        "{} env steps per run; final policies evaluated deterministically on {} fresh scenes \
+        "{} env steps per run{}; final policies evaluated deterministically on {} fresh scenes \
          (base seed {}). Convergence episode: the first episode after which the {WINDOW}-episode \
          mean training success stays within {} points of its final value; \"after convergence\" \
          averages the training episodes from there on. Rates are mean ± std over seeds.\n",
         exp.env_steps,
+        if exp.budgets.is_empty() {
+            String::new()
+        } else {
+            format!(
+                " ({})",
+                exp.budgets
+                    .iter()
+                    .map(|(a, s)| format!("{a}: {s}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )
+        },
         exp.eval_episodes,
         exp.eval_seed,
         100.0 * CONVERGENCE_BAND

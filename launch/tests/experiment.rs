@@ -42,6 +42,8 @@ fn a_bad_experiment_file_names_the_field() {
         ("name = \"x\"\nenv_steps = 0\n", "env_steps"),
         ("name = \"x\"\nbaselines = [\"apf:-2\"]\n", "baselines"),
         ("name = \"x\"\nepisodes = 3\n", "episodes"),
+        ("name = \"x\"\n[budgets]\nsac2 = 5\n", "budgets.sac2"),
+        ("name = \"x\"\n[budgets]\nppo = 0\n", "budgets.ppo"),
     ] {
         let path = dir.join("e.toml");
         fs::write(&path, text).expect("write");
@@ -149,4 +151,24 @@ fn a_report_shows_every_run_its_group_and_the_baselines() {
         "{md}"
     );
     assert!(root.join("curves/sac-env1-additive.png").is_file());
+}
+
+#[test]
+fn the_table2_preset_is_every_algorithm_on_both_envs_with_its_budgets() {
+    use alsac_launch::train::Algo;
+    let (exp, text) = ExperimentConfig::load(std::path::Path::new("table2")).expect("preset");
+    assert!(text.contains("[budgets]"));
+    assert_eq!(exp.name, "table2");
+    let cells = exp.cells().expect("cells");
+    assert_eq!(cells.len(), 5 * 2 * 3, "5 algorithms x 2 envs x 3 seeds");
+    assert_eq!(exp.env_steps_for(Algo::Sac), 200_000);
+    assert_eq!(exp.env_steps_for(Algo::Td3), 200_000);
+    assert_eq!(exp.env_steps_for(Algo::AlSac), 20_000);
+    assert_eq!(exp.env_steps_for(Algo::LstmSac), 50_000);
+    assert_eq!(exp.env_steps_for(Algo::Ppo), 400_000);
+    let err = format!(
+        "{:#}",
+        ExperimentConfig::load(std::path::Path::new("table3")).expect_err("no such preset")
+    );
+    assert!(err.contains("table3") && err.contains("table2"), "{err}");
 }
