@@ -80,9 +80,10 @@ fn fit(
 
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().collect();
-    let out = PathBuf::from(args.get(1).context(
-        "usage: clone_oracle OUT_DIR [WEIGHT] [EPISODES] [ROUNDS] [EPOCHS]",
-    )?);
+    let out = PathBuf::from(
+        args.get(1)
+            .context("usage: clone_oracle OUT_DIR [WEIGHT] [EPISODES] [ROUNDS] [EPOCHS]")?,
+    );
     let weight: f32 = args.get(2).map_or(Ok(1.0), |s| s.parse())?;
     let episodes: usize = args.get(3).map_or(Ok(20), |s| s.parse())?;
     let rounds: usize = args.get(4).map_or(Ok(4), |s| s.parse())?;
@@ -90,7 +91,10 @@ fn main() -> Result<()> {
 
     let config = RunConfig::embedded();
     if config.nets.encoder != EncoderKind::Mlp {
-        bail!("the clone is SAC's MLP actor; the embedded config names {:?}", config.nets.encoder);
+        bail!(
+            "the clone is SAC's MLP actor; the embedded config names {:?}",
+            config.nets.encoder
+        );
     }
     let k = config.nets.history_len as usize;
     let urdf = alsac_launch::tools::resolve_asset(&config.env.urdf)?;

@@ -526,6 +526,11 @@ fn main() -> Result<()> {
                 r.threads,
                 r.updates
             );
+            if let (Some(steps), Some(mb)) = (r.env_steps_per_sec, r.minibatch_steps_per_sec) {
+                println!(
+                    "  (PPO: an update is one iteration; {steps:.0} env steps/s consumed, {mb:.0} minibatch steps/s)"
+                );
+            }
             if let Some(path) = json {
                 std::fs::write(&path, serde_json::to_string_pretty(&r)?)
                     .with_context(|| format!("writing {}", path.display()))?;

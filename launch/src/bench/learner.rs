@@ -36,10 +36,19 @@ pub struct LearnerBench {
     pub flops_per_update: Option<f64>,
     /// Achieved GFLOP/s of the matrix work.
     pub gflops: Option<f64>,
+    /// PPO: env steps per second the learner consumes (a rollout per iteration).
+    #[serde(default)]
+    pub env_steps_per_sec: Option<f64>,
+    /// PPO: optimiser steps (minibatches) per second.
+    #[serde(default)]
+    pub minibatch_steps_per_sec: Option<f64>,
 }
 
 /// The learner's update rate on synthetic batches of the config's shape, in this process.
 pub fn learner(config: &RunConfig, seconds: f64) -> Result<LearnerBench> {
+    if config.learner.algorithm == AlgorithmKind::Ppo {
+        return crate::bench::ppo::ppo_learner(config, seconds);
+    }
     let b = config.learner.batch_size as usize;
     let k = config.nets.history_len as usize;
     let fused = config.learner.algorithm == AlgorithmKind::Sac
@@ -114,6 +123,8 @@ pub fn learner(config: &RunConfig, seconds: f64) -> Result<LearnerBench> {
         engine: if fused { "fused" } else { "candle" }.into(),
         flops_per_update: flops,
         gflops: flops.map(|f| f * median / 1e9),
+        env_steps_per_sec: None,
+        minibatch_steps_per_sec: None,
     })
 }
 

@@ -4,6 +4,7 @@
 //! process publishes, a child `alsac transport-probe` receives (or serves sample requests).
 
 pub mod learner;
+pub mod ppo;
 pub mod system;
 
 use std::io::{BufRead, BufReader};

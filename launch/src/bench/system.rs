@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::process::Child;
 use std::time::{Duration, Instant};
 
-use alsac_common::config::RunConfig;
+use alsac_common::config::{AlgorithmKind, RunConfig};
 use alsac_common::transport::topology::Topology;
 use alsac_common::transport::Transport;
 use anyhow::{Context, Result};
@@ -141,17 +141,21 @@ fn phase(
         os("--snapshot-dir"),
         phase_dir.join("replay").into_os_string(),
     ]);
-    kids.0.push((
-        "replay".into(),
-        spawn_child(
-            "replay",
-            "alsac-replay",
-            &cmd,
-            1,
-            &phase_dir.join("replay.log"),
-            with_learner,
-        )?,
-    ));
+    // PPO runs no replay server: its actors' segments go to the learner.
+    let on_policy = config.learner.algorithm == AlgorithmKind::Ppo;
+    if !on_policy {
+        kids.0.push((
+            "replay".into(),
+            spawn_child(
+                "replay",
+                "alsac-replay",
+                &cmd,
+                1,
+                &phase_dir.join("replay.log"),
+                with_learner,
+            )?,
+        ));
+    }
     if with_learner {
         let mut cmd = base("child-learner");
         cmd.extend([
@@ -300,7 +304,12 @@ pub fn system(config: &RunConfig, seconds: f64, repeats: usize) -> Result<System
     unlimited.replay.samples_per_insert = 0.0;
     let unlimited_path = dir.join("collection.toml");
     std::fs::write(&unlimited_path, unlimited.to_toml_string()?)?;
-    let collection = phase(&unlimited_path, &unlimited, &dir, false, seconds)?;
+    // PPO's actors collect only with the learner's newest policy: no collection-only phase.
+    let collection = if config.learner.algorithm == AlgorithmKind::Ppo {
+        Phase::default()
+    } else {
+        phase(&unlimited_path, &unlimited, &dir, false, seconds)?
+    };
 
     // The standalone learner as its own process with the same threads, then the full system,
     // back to back and `repeats` times: this VM's speed drifts by tens of percent within
