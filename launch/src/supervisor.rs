@@ -1,4 +1,4 @@
-//! The children of a run as the launcher supervises them: starting one (its argv[0], log,
+//! The children of a run as the launcher supervises them: starting one (its `argv[0]`, log,
 //! thread limit, core and death signal), signalling it, its final report line, and the `pids`
 //! file tools and tests read.
 
@@ -17,7 +17,7 @@ use crate::run_dir::RunDir;
 
 /// Restarts of one child before the run gives up on it.
 pub(crate) const MAX_RESTARTS: u32 = 5;
-/// The niceness actors run at (see [`spawn_child`]).
+/// The niceness actors run at (`spawn_child` sets it).
 pub const ACTOR_NICE: i32 = 19;
 
 /// One child of a run: how to start it again, and its restarts so far.

@@ -3,7 +3,7 @@
 //! - [`model`]: a robot read from URDF (primitives, or `.stl`/`.obj` meshes via `package://`).
 //! - [`arm`]: the arm as a rapier multibody with motors, IK and parry distance queries.
 //! - [`ik`]: damped-least-squares IK with joint limits and a null-space posture.
-//! - [`env`]: the task (SPEC.md section 2): scene, observation, reward, metrics; [`env::VecEnv`].
+//! - [`mod@env`]: the task (SPEC.md section 2): scene, observation, reward, metrics; [`env::VecEnv`].
 //! - [`baselines`]: random, scripted, potential-field and oracle policies.
 
 pub mod arm;

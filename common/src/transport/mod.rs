@@ -14,7 +14,7 @@
 //!   call [`Transport::cleanup_dead_nodes`] periodically.
 //! - Ports are `!Send`: a [`Transport`] and its endpoints live on the thread that made them.
 //! - Late joiners of a service with history get the stored sample when the publisher updates
-//!   its connections: [`SlicePublisher::update_connections`] is called from the publisher's loop.
+//!   its connections: [`Outlet::update_connections`] is called from the publisher's loop.
 //! - Every run uses its own iceoryx2 prefix (`alsac_<run id>_`), so two runs never meet.
 //!
 //! Over 600 lines: the node, endpoints, outlet, inlet and request/response live together;

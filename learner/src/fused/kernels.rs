@@ -1,7 +1,7 @@
 //! The layers of `common::nets` with hand-written backward passes over flat parameter storage.
 //!
 //! Every layer reads its parameters from one flat `&[f32]` (offsets found by name in a
-//! [`Layout`](super::layout::Layout)) and adds its gradients into a flat buffer of the same layout.
+//! [`super::layout::Layout`]) and adds its gradients into a flat buffer of the same layout.
 //! Activations live in tapes that keep their memory from one update to the next, so a hot loop
 //! allocates nothing after the first update. Rows are row-major; matrices are `[rows, cols]`.
 //!

@@ -576,7 +576,7 @@ impl Algorithm for FusedSac {
         if let Err(e) = self.sync_actor() {
             // Only a poisoned lock or an out-of-memory tensor can fail here; the broadcast
             // then carries the previous weights, and the next call tries again.
-            tracing::warn!("could not refresh the actor's weights: {e}");
+            eprintln!("learner: warning: could not refresh the actor's weights: {e}");
         }
         self.plain.actor_vars()
     }
