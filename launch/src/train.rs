@@ -553,7 +553,8 @@ fn supervise(
                 bar(episodes_done, target, 20),
                 episodes_done,
                 target,
-                replay_stats.inserted_total,
+                // From the episodes (PPO has no replay server to count them).
+                env_steps,
                 replay_stats.samples_per_sec,
             );
             if tty {
