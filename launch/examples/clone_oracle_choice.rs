@@ -172,7 +172,10 @@ fn main() -> Result<()> {
         env.reset(&mut obs);
         loop {
             let c = choose(&net, &obs).context("the clone")?;
-            if env.step(action_of(c, &obs, period, scale), &mut obs)?.done() {
+            if env
+                .step(action_of(c, &obs, period, scale), &mut obs)?
+                .done()
+            {
                 let s = env.summary();
                 success += f64::from(s.success_rate);
                 safety += f64::from(s.safety_rate);
