@@ -220,7 +220,9 @@ mod tests {
         assert_eq!(t.weights.history, 1);
         assert_eq!(t.weights.overflow, Overflow::ReplaceOldest);
         assert!(t.weights.max_subscribers >= 10);
+        assert!(t.rollouts.max_publishers >= 7 + 3);
+        assert_eq!(t.rollouts.overflow, Overflow::Block);
         let names: std::collections::HashSet<_> = t.services().iter().map(|s| s.name).collect();
-        assert_eq!(names.len(), 7, "service names are unique");
+        assert_eq!(names.len(), 8, "service names are unique");
     }
 }
