@@ -239,25 +239,9 @@ struct PpoMetrics {
 
 impl PpoMetrics {
     fn open(path: &Path) -> Result<Self, LearnerError> {
-        let err = |source| LearnerError::Metrics {
-            path: path.to_path_buf(),
-            source,
-        };
-        if let Some(parent) = path.parent() {
-            fs::create_dir_all(parent).map_err(err)?;
-        }
-        let fresh = fs::metadata(path).map(|m| m.len() == 0).unwrap_or(true);
-        let mut file = fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(path)
-            .map_err(err)?;
-        if fresh {
-            writeln!(file, "{PPO_METRICS_HEADER}").map_err(err)?;
-        }
         Ok(Self {
             path: path.to_path_buf(),
-            file,
+            file: crate::process::open_csv(path, PPO_METRICS_HEADER)?,
         })
     }
 

@@ -127,27 +127,33 @@ struct Metrics {
     file: fs::File,
 }
 
+/// Opens `path` for appending (its folder created), writing `header` first when the file is
+/// new or empty: `learner.csv` of either loop, continued across sessions.
+pub(crate) fn open_csv(path: &Path, header: &str) -> Result<fs::File, LearnerError> {
+    let err = |source| LearnerError::Metrics {
+        path: path.to_path_buf(),
+        source,
+    };
+    if let Some(parent) = path.parent() {
+        fs::create_dir_all(parent).map_err(err)?;
+    }
+    let fresh = fs::metadata(path).map(|m| m.len() == 0).unwrap_or(true);
+    let mut file = fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .map_err(err)?;
+    if fresh {
+        writeln!(file, "{header}").map_err(err)?;
+    }
+    Ok(file)
+}
+
 impl Metrics {
     fn open(path: &Path) -> Result<Self, LearnerError> {
-        let err = |source| LearnerError::Metrics {
-            path: path.to_path_buf(),
-            source,
-        };
-        if let Some(parent) = path.parent() {
-            fs::create_dir_all(parent).map_err(err)?;
-        }
-        let fresh = fs::metadata(path).map(|m| m.len() == 0).unwrap_or(true);
-        let mut file = fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(path)
-            .map_err(err)?;
-        if fresh {
-            writeln!(file, "{METRICS_HEADER}").map_err(err)?;
-        }
         Ok(Self {
             path: path.to_path_buf(),
-            file,
+            file: open_csv(path, METRICS_HEADER)?,
         })
     }
 

@@ -7,8 +7,9 @@ use alsac_common::nets::onpolicy::{diag_gaussian_entropy, diag_gaussian_log_prob
 use alsac_common::rng::Rng;
 use alsac_common::wire::OBS_DIM;
 use alsac_learner::ppo::{
-    clipped_surrogate_loss, explained_variance, gae, value_loss, Ppo, PpoConfig, RolloutBatch,
+    clipped_surrogate_loss, explained_variance, gae, value_loss, Ppo, PpoConfig,
 };
+use alsac_learner::rollout_queue::Rollout;
 
 mod common;
 use common::{evaluate, window, PointToGoal};
@@ -133,44 +134,6 @@ fn nets(encoder: EncoderKind, k: u32) -> NetsConfig {
     }
 }
 
-/// A rollout's columns, segment-major, as [`RolloutBatch`] borrows them.
-#[derive(Default, Clone)]
-struct Rollout {
-    segments: usize,
-    steps: usize,
-    k: usize,
-    states: Vec<f32>,
-    mask: Vec<f32>,
-    actions: Vec<f32>,
-    log_probs: Vec<f32>,
-    values: Vec<f32>,
-    rewards: Vec<f32>,
-    terminals: Vec<f32>,
-    truncated: Vec<f32>,
-    next_values: Vec<f32>,
-    bootstrap: Vec<f32>,
-}
-
-impl Rollout {
-    fn batch(&self) -> RolloutBatch<'_> {
-        RolloutBatch {
-            segments: self.segments,
-            steps: self.steps,
-            history_len: self.k,
-            states: &self.states,
-            mask: &self.mask,
-            actions: &self.actions,
-            log_probs: &self.log_probs,
-            values: &self.values,
-            rewards: &self.rewards,
-            terminals: &self.terminals,
-            truncated: &self.truncated,
-            next_values: &self.next_values,
-            bootstrap: &self.bootstrap,
-        }
-    }
-}
-
 fn windows(histories: &[Vec<[f32; OBS_DIM]>], k: usize) -> (Tensor, Tensor) {
     let n = histories.len();
     let (mut s, mut m) = (vec![0.0f32; n * k * OBS_DIM], vec![0.0f32; n * k]);
@@ -236,8 +199,9 @@ fn collect(
     let mut out = Rollout {
         segments: n,
         steps,
-        k,
+        history_len: k,
         bootstrap: boot,
+        versions: vec![0; n],
         ..Rollout::default()
     };
     for r in per_env {
