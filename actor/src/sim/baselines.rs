@@ -208,6 +208,24 @@ impl Controller {
             ControllerState::Oracle(planner, o) => planner.best(env, o)?,
         })
     }
+
+    /// The oracle's every candidate from `env`'s state: its first action and its score (the
+    /// action `act` returns is the first one with the highest score). `None` for the other
+    /// baselines, which score nothing. For research tools that ask how close the oracle's
+    /// decisions are.
+    pub fn oracle_scores(
+        &mut self,
+        env: &PandaEnv,
+    ) -> Result<Option<Vec<([f32; ACTION_DIM], f32)>>, SimError> {
+        match &mut self.state {
+            ControllerState::Oracle(planner, o) => {
+                let mut out = Vec::with_capacity(planner.candidates.len() + 1);
+                planner.score_all(env, o, |a, s| out.push((a, s)))?;
+                Ok(Some(out))
+            }
+            _ => Ok(None),
+        }
+    }
 }
 
 /// The potential field's push, in action units.
@@ -242,11 +260,27 @@ fn repulsion(env: &PandaEnv, apf: &Apf) -> Vec3 {
 impl Planner {
     /// Tries every candidate from `env`'s state and returns the first action of the best.
     fn best(&mut self, env: &PandaEnv, o: &OracleOptions) -> Result<[f32; ACTION_DIM], SimError> {
+        let mut best = (f32::NEG_INFINITY, clip(steer(env)));
+        self.score_all(env, o, |a, score| {
+            if score > best.0 {
+                best = (score, a);
+            }
+        })?;
+        Ok(best.1)
+    }
+
+    /// Simulates every candidate from `env`'s state and hands each first action (clipped) and
+    /// score to `seen`, steering first.
+    fn score_all(
+        &mut self,
+        env: &PandaEnv,
+        o: &OracleOptions,
+        mut seen: impl FnMut([f32; ACTION_DIM], f32),
+    ) -> Result<(), SimError> {
         env.save_state(&mut self.saved);
         let steer_now = steer(env);
         let delta = env.config().delta_m();
         let collision_m = env.config().collision_distance_m;
-        let mut best = (f32::NEG_INFINITY, clip(steer_now));
         let mut obs = [0.0f32; OBS_DIM];
         let steer_first = Candidate {
             first: steer_now,
@@ -275,10 +309,8 @@ impl Planner {
                     break;
                 }
             }
-            if score > best.0 {
-                best = (score, clip(c.first));
-            }
+            seen(clip(c.first), score);
         }
-        Ok(best.1)
+        Ok(())
     }
 }
