@@ -1,11 +1,12 @@
 //! The baselines: names parse, a copied env continues as the original does (what the oracle
 //! relies on), the potential field pushes away from a near obstacle, and the oracle, which sees
-//! the obstacles coming, collides less than steering does on the same scenes.
+//! the obstacles coming, collides less than steering does on the same scenes; a residual
+//! policy's zero action on `env.base_action` is its baseline, step for step.
 
 use alsac_actor::sim::baselines::{Apf, Baseline, Controller, OracleOptions};
 use alsac_actor::sim::env::{EnvState, Obstacle, PandaEnv};
 use alsac_actor::sim::model::RobotModel;
-use alsac_common::config::TaskConfig;
+use alsac_common::config::{BaseAction, TaskConfig};
 use alsac_common::rng::Rng;
 use alsac_common::wire::{ActorId, EnvId, OBS_DIM};
 use rapier3d::glamx::Vec3;
@@ -172,4 +173,63 @@ fn the_oracle_collides_less_than_steering_on_the_same_scenes() {
         oracle_success > 0.5,
         "the oracle still tracks: {oracle_success}"
     );
+}
+
+/// The summary and last observation of one episode of `cfg` from scene `seed`, acting with
+/// `act` (given the env before each step).
+fn episode(
+    cfg: &TaskConfig,
+    model: &RobotModel,
+    seed: u64,
+    mut act: impl FnMut(&PandaEnv) -> [f32; 3],
+) -> (f32, f32, [f32; OBS_DIM]) {
+    let mut env = PandaEnv::new(cfg, model, seed, ActorId(0), EnvId(0)).expect("env");
+    let mut obs = [0.0f32; OBS_DIM];
+    env.reset(&mut obs);
+    loop {
+        let a = act(&env);
+        if env.step(a, &mut obs).expect("step").done() {
+            let s = env.summary();
+            return (s.success_rate, s.safety_rate, obs);
+        }
+    }
+}
+
+#[test]
+fn a_zero_residual_on_a_base_action_is_that_baseline_step_for_step() {
+    let model = model();
+    let plain = TaskConfig::default();
+    for (base, kind) in [
+        (BaseAction::Steer, Baseline::Scripted),
+        (
+            BaseAction::Apf,
+            Baseline::Apf(Apf {
+                repulsion_gain: 2.0,
+                ..Apf::default()
+            }),
+        ),
+    ] {
+        let residual = TaskConfig {
+            base_action: base,
+            base_repulsion_gain: 2.0,
+            ..TaskConfig::default()
+        };
+        let seed = 41;
+        let probe = PandaEnv::new(&plain, &model, seed, ActorId(0), EnvId(0)).expect("env");
+        let mut ctl = Controller::new(kind, &probe, &model, 0).expect("ctl");
+        let by_baseline = episode(&plain, &model, seed, |env| ctl.act(env).expect("act"));
+        let by_residual = episode(&residual, &model, seed, |_| [0.0; 3]);
+        assert_eq!(by_baseline, by_residual, "{base:?}");
+        // And the residual acts: holding +1 on x on top of steering ends elsewhere.
+        let pushed = episode(&residual, &model, seed, |_| [1.0, 0.0, 0.0]);
+        assert_ne!(
+            pushed.2, by_residual.2,
+            "{base:?}: the residual must move the hand"
+        );
+        assert!(
+            by_residual.0 > 0.5,
+            "{base:?} tracks with a zero residual: success {}",
+            by_residual.0
+        );
+    }
 }

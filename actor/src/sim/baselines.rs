@@ -11,6 +11,7 @@ use alsac_common::wire::{ACTION_DIM, OBS_DIM};
 use rapier3d::glamx::Vec3;
 
 use super::env::{EnvState, PandaEnv};
+use super::fields::{self, clip};
 use super::model::RobotModel;
 use super::SimError;
 
@@ -83,7 +84,7 @@ impl Default for Apf {
     fn default() -> Self {
         Self {
             repulsion_gain: 1.0,
-            influence_m: 0.15,
+            influence_m: fields::INFLUENCE_M,
         }
     }
 }
@@ -107,18 +108,15 @@ impl Default for OracleOptions {
     }
 }
 
-/// Where the target will be after one control period.
+/// Steering at where the target will be after one control period.
 fn steer(env: &PandaEnv) -> Vec3 {
-    let cfg = env.config();
-    let period = cfg.physics_dt_secs * cfg.substeps as f32;
-    let ee = env.arm().tcp_pose().translation;
     let (target, _) = env.scene();
-    let target = target + env.target_velocity() * period;
-    (target - ee) / cfg.action_scale_m
-}
-
-fn clip(a: Vec3) -> [f32; ACTION_DIM] {
-    [a.x, a.y, a.z].map(|v| v.clamp(-1.0, 1.0))
+    fields::steer(
+        env.config(),
+        env.arm().tcp_pose().translation,
+        target,
+        env.target_velocity(),
+    )
 }
 
 /// A baseline bound to its state (random generator, planner env).
@@ -230,31 +228,13 @@ impl Controller {
 
 /// The potential field's push, in action units.
 fn repulsion(env: &PandaEnv, apf: &Apf) -> Vec3 {
-    let arm = env.arm();
-    let bodies = arm.body_count();
-    let mut points = vec![arm.tcp_pose().translation];
-    // The forearm and wrist bodies (joints 5-7) carry the links that meet the obstacles when
-    // the hand tracks a low target.
-    for b in bodies.saturating_sub(3)..bodies {
-        points.push(arm.body_pose(b).translation);
-    }
     let (_, obstacles) = env.scene();
-    let mut push = Vec3::ZERO;
-    for p in points {
-        for o in obstacles {
-            let away = p - o.position;
-            let centre = away.length();
-            if centre <= 1e-6 {
-                continue;
-            }
-            let surface = centre - o.radius;
-            if surface < apf.influence_m {
-                let strength = apf.repulsion_gain * (1.0 - surface.max(0.0) / apf.influence_m);
-                push += away / centre * strength;
-            }
-        }
-    }
-    push
+    fields::repulsion(
+        env.arm(),
+        obstacles.iter().map(|o| (o.position, o.radius)),
+        apf.repulsion_gain,
+        apf.influence_m,
+    )
 }
 
 impl Planner {

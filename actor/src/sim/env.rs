@@ -4,13 +4,14 @@
 //! Just over 600 lines: the scene, observation, reward and metrics of one step read best
 //! together; `VecEnv` at the end is the seam to move out when it grows.
 
-use alsac_common::config::{ObservationKind, RewardWeights, TaskConfig};
+use alsac_common::config::{BaseAction, ObservationKind, RewardWeights, TaskConfig};
 use alsac_common::rng::Rng;
 use alsac_common::wire::{ActorId, EnvId, EpisodeId, EpisodeSummary, ACTION_DIM, OBS_DIM};
 use rapier3d::glamx::{Quat, Vec3};
 use rapier3d::math::Pose;
 
 use super::arm::{Arm, ArmState};
+use super::fields;
 use super::model::RobotModel;
 use super::SimError;
 
@@ -354,8 +355,8 @@ impl PandaEnv {
         if !self.arm.is_finite() {
             return Ok(self.abandon(obs));
         }
+        let a = self.with_base(action).map(|v| v.clamp(-1.0, 1.0));
         let cfg = &self.cfg;
-        let a = action.map(|v| v.clamp(-1.0, 1.0));
         let tcp = self.arm.tcp_pose().translation;
         let mut goal = tcp + Vec3::from_array(a) * cfg.action_scale_m;
         for k in 0..3 {
@@ -403,6 +404,27 @@ impl PandaEnv {
             distance_to_obstacles_m: d_o,
             diverged: false,
         })
+    }
+
+    /// `action` added to the base action of `env.base_action` (clipped to the box, as the
+    /// baseline acts), or `action` itself.
+    fn with_base(&self, action: [f32; ACTION_DIM]) -> [f32; ACTION_DIM] {
+        let tcp = self.arm.tcp_pose().translation;
+        let steer = || fields::steer(&self.cfg, tcp, self.target, self.target_velocity);
+        let base = match self.cfg.base_action {
+            BaseAction::None => return action,
+            BaseAction::Steer => fields::clip(steer()),
+            BaseAction::Apf => fields::clip(
+                steer()
+                    + fields::repulsion(
+                        &self.arm,
+                        self.obstacles.iter().map(|o| (o.position, o.radius)),
+                        self.cfg.base_repulsion_gain,
+                        fields::INFLUENCE_M,
+                    ),
+            ),
+        };
+        [0, 1, 2].map(|k| base[k] + action[k])
     }
 
     /// Ends an episode whose simulation diverged: counted, reported, the last finite

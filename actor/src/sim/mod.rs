@@ -5,10 +5,13 @@
 //! - [`ik`]: damped-least-squares IK with joint limits and a null-space posture.
 //! - [`mod@env`]: the task (SPEC.md section 2): scene, observation, reward, metrics; [`env::VecEnv`].
 //! - [`baselines`]: random, scripted, potential-field and oracle policies.
+//! - [`fields`]: steering and the potential field's push, for the baselines and the residual
+//!   policies of `env.base_action`.
 
 pub mod arm;
 pub mod baselines;
 pub mod env;
+pub mod fields;
 pub mod ik;
 pub mod mesh;
 pub mod model;

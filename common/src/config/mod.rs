@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 mod ppo;
 mod task;
 pub use ppo::PpoConfig;
-pub use task::{ObservationKind, RewardVariant, RewardWeights, Task, TaskConfig};
+pub use task::{BaseAction, ObservationKind, RewardVariant, RewardWeights, Task, TaskConfig};
 
 /// Why a config was refused.
 #[derive(Debug, thiserror::Error)]
@@ -525,6 +525,12 @@ impl RunConfig {
             ));
         }
         positive("env.ik_damping", e.ik_damping as f64)?;
+        if !(0.0..=100.0).contains(&e.base_repulsion_gain) {
+            return Err(invalid(
+                "env.base_repulsion_gain",
+                format!("{} is not in [0, 100]", e.base_repulsion_gain),
+            ));
+        }
         for (field, v) in [
             ("env.reward_goal", e.reward_goal),
             ("env.reward_collision", e.reward_collision),

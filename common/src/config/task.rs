@@ -86,6 +86,22 @@ pub enum ObservationKind {
     NearestLink,
 }
 
+/// What the policy's action is added to (residual policy learning: Silver et al. 2018,
+/// "Residual Policy Learning"; Johannink et al. 2019, "Residual Reinforcement Learning for
+/// Robot Control"). The sum is clipped to the action box; the policy, its replay and its
+/// metrics see only its own action.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum BaseAction {
+    /// Nothing: the policy's action is the action (the paper's).
+    None,
+    /// Steering at the target's next position (the `scripted` baseline).
+    Steer,
+    /// The artificial potential field (the `apf` baseline) with gain
+    /// `base_repulsion_gain`.
+    Apf,
+}
+
 /// The reward's constants in force: the preset's, with the config's overrides.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RewardWeights {
@@ -249,6 +265,12 @@ pub struct TaskConfig {
     pub terminate_on_collision: bool,
     /// Damping of the damped-least-squares IK. Default 0.01 (rapier's 1.0 does not converge).
     pub ik_damping: f32,
+    /// What the policy's action is added to: `none` (the paper's), `steer` or `apf`
+    /// (a residual policy on a baseline; RESULTS.md). Default `none`.
+    pub base_action: BaseAction,
+    /// The potential field's repulsion gain (action units at contact) when `base_action` is
+    /// `apf`, as `alsac eval --policy apf:G`. Default 2.
+    pub base_repulsion_gain: f32,
 }
 
 impl Default for TaskConfig {
@@ -298,6 +320,8 @@ impl Default for TaskConfig {
             reward_distance_outside_goal: None,
             terminate_on_collision: false,
             ik_damping: 0.01,
+            base_action: BaseAction::None,
+            base_repulsion_gain: 2.0,
         }
     }
 }
