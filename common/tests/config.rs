@@ -76,6 +76,10 @@ fn out_of_range_values_name_the_field_and_reason() {
             "[env]\nworkspace_min_m = [0.9, -0.5, 0.05]\n",
             "env.workspace_max_m",
         ),
+        (
+            "[env]\nbase_action = \"apf\"\nbase_repulsion_gain = -1.0\n",
+            "env.base_repulsion_gain",
+        ),
     ] {
         let err = parse(text).expect_err(text);
         assert!(matches!(err, ConfigError::Invalid { .. }), "{text}: {err}");
