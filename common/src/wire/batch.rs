@@ -1,0 +1,323 @@
+//! The `samples` service's messages: [`SampleRequest`], [`SampleStatus`],
+//! [`SampledBatchHeader`], the sampled batch's column layout ([`BatchLayout`]) read and written
+//! in place ([`SampledBatch`], [`SampledBatchMut`]), and the [`PriorityUpdate`]s that come back
+//! for its keys.
+
+use super::{Header, WireError, WireHeader};
+use crate::transport::ZeroCopySend;
+
+/// Asks the replay server for a batch.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("alsac::SampleRequest")]
+pub struct SampleRequest {
+    /// The common header.
+    pub header: Header,
+    /// Transitions wanted.
+    pub batch_size: u32,
+    /// Importance-sampling exponent beta for prioritized replay (ignored by uniform sampling).
+    pub beta: f32,
+    /// How long the server may hold the request while the rate limiter blocks sampling, ms.
+    pub max_wait_ms: u32,
+    /// Reserved, zero.
+    pub reserved: u32,
+}
+
+/// How the replay server answered a [`SampleRequest`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum SampleStatus {
+    /// The payload holds the batch.
+    Ok = 0,
+    /// The table holds fewer items than its minimum size; try again later.
+    NotReady = 1,
+    /// The rate limiter kept the request waiting for `max_wait_ms`; try again.
+    RateLimited = 2,
+    /// The request asks for more than the table can ever hold, or for nothing.
+    BadRequest = 3,
+}
+
+impl SampleStatus {
+    /// Decodes the `status` field of a [`SampledBatchHeader`].
+    pub fn from_u32(v: u32) -> Option<Self> {
+        match v {
+            0 => Some(Self::Ok),
+            1 => Some(Self::NotReady),
+            2 => Some(Self::RateLimited),
+            3 => Some(Self::BadRequest),
+            _ => None,
+        }
+    }
+}
+
+/// The header of a sampled batch; the payload is laid out by [`BatchLayout`].
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[type_name("alsac::SampledBatchHeader")]
+pub struct SampledBatchHeader {
+    /// The common header.
+    pub header: Header,
+    /// A [`SampleStatus`] as `u32`.
+    pub status: u32,
+    /// Transitions in the batch (0 unless `status` is Ok).
+    pub batch_size: u32,
+    /// History length K: each item holds K + 1 consecutive states.
+    pub history_len: u32,
+    /// Floats per state.
+    pub obs_dim: u32,
+    /// Floats per action.
+    pub action_dim: u32,
+    /// Reserved, zero.
+    pub reserved: u32,
+    /// Items in the table when the batch was drawn.
+    pub table_size: u64,
+    /// Items the table must hold before it serves samples.
+    pub min_size: u64,
+}
+
+impl WireHeader for SampledBatchHeader {
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn header_mut(&mut self) -> &mut Header {
+        &mut self.header
+    }
+}
+
+impl WireHeader for SampleRequest {
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn header_mut(&mut self) -> &mut Header {
+        &mut self.header
+    }
+}
+
+/// Where each named column of a [`SampledBatch`] lies in the payload bytes.
+///
+/// Sections in order: `keys: u64[B]`, then f32 columns `states[B][K+1][D]`,
+/// `mask[B][K+1]`, `actions[B][A]`, `rewards[B]`, `terminals[B]`, `truncations[B]`,
+/// `weights[B]`. The keys come first so every section is aligned for its element type.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BatchLayout {
+    /// B: transitions in the batch.
+    pub batch_size: usize,
+    /// K: history length.
+    pub history_len: usize,
+    /// D: floats per state.
+    pub obs_dim: usize,
+    /// A: floats per action.
+    pub action_dim: usize,
+}
+
+impl BatchLayout {
+    /// States per item: the K states ending at t, and t + 1.
+    pub fn window(&self) -> usize {
+        self.history_len + 1
+    }
+
+    fn float_counts(&self) -> [usize; 7] {
+        let b = self.batch_size;
+        [
+            b * self.window() * self.obs_dim,
+            b * self.window(),
+            b * self.action_dim,
+            b,
+            b,
+            b,
+            b,
+        ]
+    }
+
+    /// Total payload bytes.
+    pub fn byte_len(&self) -> usize {
+        self.batch_size * 8 + self.float_counts().iter().sum::<usize>() * 4
+    }
+
+    /// The layout a header announces.
+    pub fn of(header: &SampledBatchHeader) -> Self {
+        Self {
+            batch_size: header.batch_size as usize,
+            history_len: header.history_len as usize,
+            obs_dim: header.obs_dim as usize,
+            action_dim: header.action_dim as usize,
+        }
+    }
+}
+
+/// A sampled batch, borrowed from shared memory: named columns, never a tuple.
+///
+/// Item `i`'s window is `states[i]`, K + 1 states `s_{t-K+1} .. s_t, s_{t+1}`; the state window
+/// is its first K, the next-state window its last K. `mask` is 1 for real states and 0 for the
+/// zero padding before an episode's start.
+#[derive(Debug, Clone, Copy)]
+pub struct SampledBatch<'a> {
+    /// The shape of every column.
+    pub layout: BatchLayout,
+    /// Table keys of the items, for priority updates.
+    pub keys: &'a [u64],
+    /// `[B][K+1][D]` state windows.
+    pub states: &'a [f32],
+    /// `[B][K+1]`: 1 for a real state, 0 for padding.
+    pub mask: &'a [f32],
+    /// `[B][A]` actions taken at `s_t`.
+    pub actions: &'a [f32],
+    /// `[B]` rewards.
+    pub rewards: &'a [f32],
+    /// `[B]` 1.0 where `s_{t+1}` is terminal.
+    pub terminals: &'a [f32],
+    /// `[B]` 1.0 where the episode was truncated after `t`.
+    pub truncations: &'a [f32],
+    /// `[B]` importance-sampling weights (all 1 for uniform sampling).
+    pub weights: &'a [f32],
+}
+
+/// The writable form of a [`SampledBatch`], over the server's loaned response memory.
+#[derive(Debug)]
+pub struct SampledBatchMut<'a> {
+    /// The shape of every column.
+    pub layout: BatchLayout,
+    /// See [`SampledBatch::keys`].
+    pub keys: &'a mut [u64],
+    /// See [`SampledBatch::states`].
+    pub states: &'a mut [f32],
+    /// See [`SampledBatch::mask`].
+    pub mask: &'a mut [f32],
+    /// See [`SampledBatch::actions`].
+    pub actions: &'a mut [f32],
+    /// See [`SampledBatch::rewards`].
+    pub rewards: &'a mut [f32],
+    /// See [`SampledBatch::terminals`].
+    pub terminals: &'a mut [f32],
+    /// See [`SampledBatch::truncations`].
+    pub truncations: &'a mut [f32],
+    /// See [`SampledBatch::weights`].
+    pub weights: &'a mut [f32],
+}
+
+impl BatchLayout {
+    /// Checks that `len` payload bytes fit this layout; the byte offset of the float columns.
+    fn check(&self, len: usize) -> Result<usize, WireError> {
+        let expected = self.byte_len();
+        if len != expected {
+            return Err(WireError::BadLength {
+                message: "SampledBatch",
+                found: len,
+                expected,
+            });
+        }
+        Ok(self.batch_size * 8)
+    }
+
+    /// Ends of the float columns in the float section: states, mask, actions, rewards,
+    /// terminals, truncations (weights run to the end).
+    fn float_ends(&self) -> [usize; 6] {
+        let c = self.float_counts();
+        let mut ends = [0; 6];
+        let mut at = 0;
+        for (e, n) in ends.iter_mut().zip(c) {
+            at += n;
+            *e = at;
+        }
+        ends
+    }
+}
+
+const MISALIGNED: WireError = WireError::Misaligned {
+    message: "SampledBatch",
+};
+
+impl<'a> SampledBatch<'a> {
+    /// Reads the columns out of payload bytes laid out by `layout`.
+    pub fn parse(layout: BatchLayout, bytes: &'a [u8]) -> Result<Self, WireError> {
+        let (key_bytes, rest) = bytes.split_at(layout.check(bytes.len())?);
+        let keys: &[u64] = bytemuck::try_cast_slice(key_bytes).map_err(|_| MISALIGNED)?;
+        let floats: &[f32] = bytemuck::try_cast_slice(rest).map_err(|_| MISALIGNED)?;
+        let [e0, e1, e2, e3, e4, e5] = layout.float_ends();
+        Ok(Self {
+            layout,
+            keys,
+            states: &floats[..e0],
+            mask: &floats[e0..e1],
+            actions: &floats[e1..e2],
+            rewards: &floats[e2..e3],
+            terminals: &floats[e3..e4],
+            truncations: &floats[e4..e5],
+            weights: &floats[e5..],
+        })
+    }
+}
+
+impl<'a> SampledBatchMut<'a> {
+    /// Splits payload bytes laid out by `layout` into writable columns.
+    pub fn parse(layout: BatchLayout, bytes: &'a mut [u8]) -> Result<Self, WireError> {
+        let (key_bytes, rest) = bytes.split_at_mut(layout.check(bytes.len())?);
+        let keys: &mut [u64] = bytemuck::try_cast_slice_mut(key_bytes).map_err(|_| MISALIGNED)?;
+        let floats: &mut [f32] = bytemuck::try_cast_slice_mut(rest).map_err(|_| MISALIGNED)?;
+        let [e0, e1, e2, e3, e4, e5] = layout.float_ends();
+        let (states, rest) = floats.split_at_mut(e0);
+        let (mask, rest) = rest.split_at_mut(e1 - e0);
+        let (actions, rest) = rest.split_at_mut(e2 - e1);
+        let (rewards, rest) = rest.split_at_mut(e3 - e2);
+        let (terminals, rest) = rest.split_at_mut(e4 - e3);
+        let (truncations, weights) = rest.split_at_mut(e5 - e4);
+        Ok(Self {
+            layout,
+            keys,
+            states,
+            mask,
+            actions,
+            rewards,
+            terminals,
+            truncations,
+            weights,
+        })
+    }
+}
+
+/// A new priority for one sampled item (prioritized replay).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("alsac::PriorityUpdate")]
+pub struct PriorityUpdate {
+    /// The item's table key, from [`SampledBatch::keys`].
+    pub key: u64,
+    /// The new priority (typically |TD error| + epsilon), before the exponent alpha.
+    pub priority: f32,
+    /// Reserved, zero.
+    pub reserved: u32,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::wire::{ACTION_DIM, OBS_DIM};
+
+    #[test]
+    fn batch_layout_round_trips_named_columns() {
+        let layout = BatchLayout {
+            batch_size: 3,
+            history_len: 2,
+            obs_dim: OBS_DIM,
+            action_dim: ACTION_DIM,
+        };
+        let mut storage = vec![0u64; layout.byte_len().div_ceil(8)];
+        let bytes = &mut bytemuck::cast_slice_mut::<u64, u8>(&mut storage)[..layout.byte_len()];
+        {
+            let b = SampledBatchMut::parse(layout, bytes).expect("layout fits");
+            assert_eq!(b.states.len(), 3 * 3 * OBS_DIM);
+            assert_eq!(b.mask.len(), 9);
+            b.keys[2] = u64::MAX - 5;
+            b.weights[2] = 0.25;
+            b.actions[8] = -1.0;
+        }
+        let b = SampledBatch::parse(layout, bytes).expect("layout fits");
+        assert_eq!(b.keys[2], u64::MAX - 5);
+        assert_eq!(b.weights[2], 0.25);
+        assert_eq!(b.actions[8], -1.0);
+        assert!(matches!(
+            SampledBatch::parse(layout, &bytes[..bytes.len() - 4]),
+            Err(WireError::BadLength { .. })
+        ));
+    }
+}
