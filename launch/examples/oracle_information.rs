@@ -78,13 +78,13 @@ fn standardise(samples: &[&Sample], dim: usize) -> (Vec<f32>, Vec<f32>) {
     let mut mean = vec![0.0f32; dim];
     let mut var = vec![0.0f32; dim];
     for s in samples {
-        for k in 0..dim {
-            mean[k] += s.features[k] / n;
+        for (m, f) in mean.iter_mut().zip(&s.features) {
+            *m += f / n;
         }
     }
     for s in samples {
-        for k in 0..dim {
-            var[k] += (s.features[k] - mean[k]).powi(2) / n;
+        for ((v, m), f) in var.iter_mut().zip(&mean).zip(&s.features) {
+            *v += (f - m).powi(2) / n;
         }
     }
     (mean, var.iter().map(|v| v.sqrt().max(1e-6)).collect())

@@ -119,6 +119,9 @@ fn steer(env: &PandaEnv) -> Vec3 {
     )
 }
 
+/// Each of the oracle's candidates: its first action (clipped) and its score.
+pub type OracleScores = Vec<([f32; ACTION_DIM], f32)>;
+
 /// A baseline bound to its state (random generator, planner env).
 pub struct Controller {
     kind: Baseline,
@@ -211,10 +214,7 @@ impl Controller {
     /// action `act` returns is the first one with the highest score). `None` for the other
     /// baselines, which score nothing. For research tools that ask how close the oracle's
     /// decisions are.
-    pub fn oracle_scores(
-        &mut self,
-        env: &PandaEnv,
-    ) -> Result<Option<Vec<([f32; ACTION_DIM], f32)>>, SimError> {
+    pub fn oracle_scores(&mut self, env: &PandaEnv) -> Result<Option<OracleScores>, SimError> {
         match &mut self.state {
             ControllerState::Oracle(planner, o) => {
                 let mut out = Vec::with_capacity(planner.candidates.len() + 1);
