@@ -5,6 +5,7 @@
 //! - [`ik`]: damped-least-squares IK with joint limits and a null-space posture.
 //! - [`mod@env`]: the task (SPEC.md section 2): scene, observation, reward, metrics; [`env::VecEnv`].
 //! - [`baselines`]: random, scripted, potential-field and oracle policies.
+//! - [`reward`]: the reward of one step from the distances (the presets' terms).
 //! - [`fields`]: steering and the potential field's push, for the baselines and the residual
 //!   policies of `env.base_action`.
 
@@ -15,6 +16,7 @@ pub mod fields;
 pub mod ik;
 pub mod mesh;
 pub mod model;
+pub mod reward;
 
 use std::path::PathBuf;
 
