@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use alsac_actor::sim::baselines::{Baseline, Controller};
 use alsac_actor::sim::env::PandaEnv;
 use alsac_actor::sim::model::RobotModel;
-use alsac_common::config::{embedded_origin, RunConfig, Task};
+use alsac_common::config::{embedded_origin, BaseAction, RunConfig, Task};
 use alsac_common::nets::candle::{Device, Tensor};
 use alsac_common::nets::candle_nn::VarMap;
 use alsac_common::nets::{import_safetensors, ActingPolicy};
@@ -301,6 +301,10 @@ pub fn eval(opts: &EvalOptions) -> Result<EvalReport> {
             EnvName::Env1 => Task::Env1,
             EnvName::Env2 => Task::Env2,
         };
+    }
+    if matches!(opts.source, PolicySource::Baseline(_)) {
+        // A baseline is a whole policy, never a residual on the config's base action.
+        config.env.base_action = BaseAction::None;
     }
     let urdf = resolve_asset(&config.env.urdf).context("env.urdf")?;
     let model = RobotModel::from_file(&urdf)?;

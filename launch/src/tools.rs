@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use alsac_actor::sim::baselines::{Baseline, Controller};
 use alsac_actor::sim::{PandaEnv, RobotModel};
-use alsac_common::config::RunConfig;
+use alsac_common::config::{BaseAction, RunConfig, TaskConfig};
 use alsac_common::wire::{ActorId, EnvId, EpisodeSummary, OBS_DIM};
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
@@ -86,7 +86,12 @@ pub fn rollout(
 ) -> Result<Vec<EpisodeSummary>> {
     let urdf = resolve_asset(&config.env.urdf).context("env.urdf")?;
     let model = RobotModel::from_file(&urdf)?;
-    let mut env = PandaEnv::new(&config.env, &model, seed, ActorId(0), EnvId(0))?;
+    // A baseline is a whole policy, never a residual on the config's base action.
+    let task = TaskConfig {
+        base_action: BaseAction::None,
+        ..config.env.clone()
+    };
+    let mut env = PandaEnv::new(&task, &model, seed, ActorId(0), EnvId(0))?;
     let mut policy = Controller::new(baseline, &env, &model, seed ^ 0x524f_4c4c)?;
     let file = std::fs::File::create(out).with_context(|| format!("creating {}", out.display()))?;
     let mut csv = std::io::BufWriter::new(file);

@@ -231,3 +231,43 @@ fn the_shipped_sac_policy_tracks_the_target_on_fresh_scenes() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A baseline is a whole policy: evaluated with a config whose policies are residuals on the
+/// potential field, `--policy apf:2` acts alone, as with the default config, not on top of it.
+#[test]
+fn a_baseline_ignores_the_configs_base_action() {
+    let dir = std::env::temp_dir().join(format!("alsac-base-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    let residual = dir.join("residual.toml");
+    std::fs::write(&residual, "[env]\nbase_action = \"apf\"\n").expect("config");
+    let run = |config: Option<&std::path::Path>, name: &str| -> serde_json::Value {
+        let json = dir.join(name);
+        let mut args = vec![
+            "eval",
+            "--policy",
+            "apf:2",
+            "--episodes",
+            "2",
+            "--seed",
+            "900001",
+            "--json",
+            json.to_str().expect("utf-8 path"),
+        ];
+        if let Some(c) = config {
+            args.extend(["--config", c.to_str().expect("utf-8 path")]);
+        }
+        let out = alsac(&args);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("eval json")).expect("json")
+    };
+    let plain = run(None, "plain.json");
+    let with_base = run(Some(&residual), "residual.json");
+    for key in ["success", "safety", "return"] {
+        assert_eq!(plain[key], with_base[key], "{key}: {plain} vs {with_base}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
