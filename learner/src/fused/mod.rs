@@ -16,13 +16,14 @@
 //! [`Sac`] hold the names and shapes, and are written from the flat storage when the weights
 //! are broadcast or a checkpoint is taken.
 //!
-//! Over 600 lines: the update's phases share one workspace struct; the layer code is already in
-//! `kernels`.
+//! The update's phases share one workspace struct; the layer code is in `kernels`, the flat
+//! parameter groups and their Adam in `group`.
 
 // Numeric kernels: index loops over several equal-length slices read more plainly than
 // zipped iterators, and layer passes take their tensors as arguments.
 #![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
 
+mod group;
 pub mod kernels;
 pub mod layout;
 pub mod nets;
@@ -31,7 +32,7 @@ use std::cell::Cell;
 use std::collections::HashMap;
 
 use alsac_common::config::{LearnerConfig, NetsConfig};
-use alsac_common::nets::candle::{Device, Tensor};
+use alsac_common::nets::candle::Tensor;
 use alsac_common::nets::candle_nn::VarMap;
 use alsac_common::wire::{ACTION_DIM, OBS_DIM};
 
@@ -39,6 +40,7 @@ use crate::algorithm::{
     normal_values, Algorithm, AlgorithmError, AlgorithmState, TrainBatch, UpdateStats,
 };
 use crate::sac::Sac;
+use group::{FlatAdam, Group};
 use kernels::Threads;
 use layout::{Layout, LayoutError};
 use nets::{EncoderTape, Policy, PolicyTape, QNet, QTape};
@@ -49,108 +51,6 @@ impl From<LayoutError> for AlgorithmError {
             LayoutError::Candle(c) => AlgorithmError::Candle(c),
             other => AlgorithmError::Candle(crate::algorithm::CandleError::Msg(other.to_string())),
         }
-    }
-}
-
-/// Adam over one flat parameter vector, in place, with the reference's arithmetic.
-#[derive(Debug, Clone)]
-struct FlatAdam {
-    m: Vec<f32>,
-    v: Vec<f32>,
-    step: u64,
-    lr: f64,
-    beta1: f64,
-    beta2: f64,
-    eps: f64,
-}
-
-impl FlatAdam {
-    fn new(n: usize, lr: f64) -> Self {
-        Self {
-            m: vec![0.0; n],
-            v: vec![0.0; n],
-            step: 0,
-            lr,
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-        }
-    }
-
-    fn step(&mut self, p: &mut [f32], g: &[f32]) {
-        self.step += 1;
-        let t = self.step as i32;
-        let inv1 = (1.0 / (1.0 - self.beta1.powi(t))) as f32;
-        let inv2 = (1.0 / (1.0 - self.beta2.powi(t))) as f32;
-        let (b1, c1) = (self.beta1 as f32, (1.0 - self.beta1) as f32);
-        let (b2, c2) = (self.beta2 as f32, (1.0 - self.beta2) as f32);
-        let (eps, lr) = (self.eps as f32, self.lr as f32);
-        kernels::adam_update(
-            p,
-            g,
-            &mut self.m,
-            &mut self.v,
-            b1,
-            c1,
-            b2,
-            c2,
-            inv1,
-            inv2,
-            eps,
-            lr,
-        );
-    }
-
-    /// Loads `adam.m.*`, `adam.v.*`, `adam.step` as `common::nets::adam::Adam::state` writes them.
-    fn load(&mut self, layout: &Layout, t: &HashMap<String, Tensor>) -> Result<(), LayoutError> {
-        self.m = layout.pull_tensors(t, "adam.m.")?;
-        self.v = layout.pull_tensors(t, "adam.v.")?;
-        let halves = t
-            .get("adam.step")
-            .ok_or_else(|| LayoutError::Missing("adam.step".into()))?
-            .to_vec1::<u32>()?;
-        if let [hi, lo] = halves[..] {
-            self.step = ((hi as u64) << 32) | lo as u64;
-        }
-        Ok(())
-    }
-
-    fn save(
-        &self,
-        layout: &Layout,
-        prefix: &str,
-        out: &mut HashMap<String, Tensor>,
-    ) -> Result<(), LayoutError> {
-        layout.tensors(&self.m, &format!("{prefix}adam.m."), out)?;
-        layout.tensors(&self.v, &format!("{prefix}adam.v."), out)?;
-        let halves = [(self.step >> 32) as u32, self.step as u32];
-        out.insert(
-            format!("{prefix}adam.step"),
-            Tensor::new(&halves, &Device::Cpu)?,
-        );
-        Ok(())
-    }
-}
-
-/// Parameters, gradients and optimiser of one network group.
-struct Group {
-    layout: Layout,
-    p: Vec<f32>,
-    g: Vec<f32>,
-    adam: FlatAdam,
-}
-
-impl Group {
-    fn new(map: &VarMap, lr: f64) -> Result<Self, LayoutError> {
-        let layout = Layout::of(map)?;
-        let p = layout.pull(map)?;
-        let n = p.len();
-        Ok(Self {
-            layout,
-            p,
-            g: vec![0.0; n],
-            adam: FlatAdam::new(n, lr),
-        })
     }
 }
 
