@@ -199,14 +199,25 @@ fn resume_refuses_a_run_whose_every_checkpoint_is_damaged() {
 /// folder's format that breaks it fails here (random actions succeed on about 1% of steps).
 #[test]
 fn the_shipped_sac_policy_tracks_the_target_on_fresh_scenes() {
-    let dir = std::env::temp_dir().join(format!("alsac-shipped-{}", std::process::id()));
+    shipped_policy_tracks("sac-env1");
+}
+
+/// The shipped PPO policy (a diagonal Gaussian with a value network beside it) loads and
+/// tracks through the same `--policy-dir`.
+#[test]
+fn the_shipped_ppo_policy_tracks_the_target_on_fresh_scenes() {
+    shipped_policy_tracks("ppo-env1");
+}
+
+fn shipped_policy_tracks(name: &str) {
+    let dir = std::env::temp_dir().join(format!("alsac-shipped-{name}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("temp dir");
     let json = dir.join("eval.json");
-    let policy = concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/policies/sac-env1");
+    let policy = format!("{}/../assets/policies/{name}", env!("CARGO_MANIFEST_DIR"));
     let out = alsac(&[
         "eval",
         "--policy-dir",
-        policy,
+        &policy,
         "--episodes",
         "6",
         "--seed",
@@ -227,7 +238,7 @@ fn the_shipped_sac_policy_tracks_the_target_on_fresh_scenes() {
     let success = report["success"].as_f64().expect("success");
     assert!(
         success > 0.6,
-        "the shipped policy no longer tracks: {report}"
+        "the shipped policy {name} no longer tracks: {report}"
     );
     let _ = std::fs::remove_dir_all(&dir);
 }

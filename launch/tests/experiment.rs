@@ -165,7 +165,7 @@ fn the_table2_preset_is_every_algorithm_on_both_envs_with_its_budgets() {
     assert_eq!(exp.env_steps_for(Algo::Td3), 200_000);
     assert_eq!(exp.env_steps_for(Algo::AlSac), 20_000);
     assert_eq!(exp.env_steps_for(Algo::LstmSac), 50_000);
-    assert_eq!(exp.env_steps_for(Algo::Ppo), 400_000);
+    assert_eq!(exp.env_steps_for(Algo::Ppo), 2_000_000);
     let err = format!(
         "{:#}",
         ExperimentConfig::load(std::path::Path::new("table3")).expect_err("no such preset")
