@@ -22,28 +22,9 @@ use alsac_common::rng::Rng;
 use alsac_common::wire::{ActorId, EnvId, OBS_DIM};
 use anyhow::{bail, Context, Result};
 
-const CHOICES: usize = 28;
-
-/// The action of choice `c` for the relative observation `obs`.
-fn action_of(c: usize, obs: &[f32; OBS_DIM], period: f32, scale: f32) -> [f32; 3] {
-    if c == 0 {
-        [0, 1, 2].map(|k| ((obs[6 + k] + obs[9 + k] * period) / scale).clamp(-1.0, 1.0))
-    } else {
-        let g = c - 1;
-        [g / 9, (g / 3) % 3, g % 3].map(|v| v as f32 - 1.0)
-    }
-}
-
-/// The choice the oracle's `action` is: steering when it equals the steering action, else the
-/// nearest grid point.
-fn choice_of(action: [f32; 3], obs: &[f32; OBS_DIM], period: f32, scale: f32) -> u32 {
-    let steer = action_of(0, obs, period, scale);
-    if (0..3).all(|k| (steer[k] - action[k]).abs() < 1e-4) {
-        return 0;
-    }
-    let idx = |v: f32| (v.round().clamp(-1.0, 1.0) + 1.0) as usize;
-    (1 + idx(action[0]) * 9 + idx(action[1]) * 3 + idx(action[2])) as u32
-}
+#[path = "shared/choices.rs"]
+mod choices;
+use choices::{action_of, choice_of, steer_of, CHOICES};
 
 fn choose(net: &Mlp, obs: &[f32; OBS_DIM]) -> Result<usize> {
     let x = Tensor::from_slice(obs, (1, OBS_DIM), &Device::Cpu)?;
@@ -137,7 +118,7 @@ fn main() -> Result<()> {
             let mut obs = [0.0f32; OBS_DIM];
             env.reset(&mut obs);
             loop {
-                let label = choice_of(oracle.act(&env)?, &obs, period, scale);
+                let label = choice_of(oracle.act(&env)?, steer_of(&obs, period, scale)) as u32;
                 data_obs.push(obs);
                 data_y.push(label);
                 let c = if round == 0 {

@@ -34,23 +34,11 @@ use alsac_common::rng::Rng;
 use alsac_common::wire::{ActorId, EnvId, OBS_DIM};
 use anyhow::{bail, Context, Result};
 
-const CHOICES: usize = 28;
+#[path = "shared/choices.rs"]
+mod choices;
+use choices::{action_of, choice_of, grid_action, steer_of, CHOICES};
+
 const TOLERANCE: f32 = 0.05;
-
-/// The choice an action is: 0 when it equals the steering action `steer`, else the nearest
-/// point of {-1, 0, 1}^3.
-fn choice_of(action: [f32; 3], steer: [f32; 3]) -> usize {
-    if (0..3).all(|k| (steer[k] - action[k]).abs() < 1e-4) {
-        return 0;
-    }
-    let idx = |v: f32| (v.round().clamp(-1.0, 1.0) + 1.0) as usize;
-    1 + idx(action[0]) * 9 + idx(action[1]) * 3 + idx(action[2])
-}
-
-fn grid_action(c: usize) -> [f32; 3] {
-    let g = c - 1;
-    [g / 9, (g / 3) % 3, g % 3].map(|v| v as f32 - 1.0)
-}
 
 /// The observation, the 7 joint angles, and the last three bodies' positions from the tool
 /// centre point.
@@ -215,11 +203,7 @@ fn evaluate(
                 .collect();
             let x = Tensor::from_vec(x, (1, f.dim), &Device::Cpu)?;
             let c = f.net.forward(&x)?.argmax(D::Minus1)?.to_vec1::<u32>()?[0] as usize;
-            let a = if c == 0 {
-                steer_of(&obs, period, scale)
-            } else {
-                grid_action(c)
-            };
+            let a = action_of(c, &obs, period, scale);
             if env.step(a, &mut obs)?.done() {
                 let s = env.summary();
                 success += f64::from(s.success_rate);
@@ -229,11 +213,6 @@ fn evaluate(
         }
     }
     Ok((success / episodes as f64, safety / episodes as f64))
-}
-
-/// Steering at the target's next position, from the `relative` observation.
-fn steer_of(obs: &[f32; OBS_DIM], period: f32, scale: f32) -> [f32; 3] {
-    [0, 1, 2].map(|k| ((obs[6 + k] + obs[9 + k] * period) / scale).clamp(-1.0, 1.0))
 }
 
 fn main() -> Result<()> {
@@ -270,8 +249,7 @@ fn main() -> Result<()> {
         let mut obs = [0.0f32; OBS_DIM];
         env.reset(&mut obs);
         loop {
-            let steer =
-                [0, 1, 2].map(|k| ((obs[6 + k] + obs[9 + k] * period) / scale).clamp(-1.0, 1.0));
+            let steer = steer_of(&obs, period, scale);
             let scored = oracle
                 .oracle_scores(&env)?
                 .context("the oracle scores its candidates")?;
