@@ -28,36 +28,34 @@ fn products(c: &mut Criterion) {
     let dy = random(m * n, 3);
     let mut y = vec![0.0f32; m * n];
     let mut dw = vec![0.0f32; n * k];
-    g.throughput(Throughput::Elements((2 * m * n * k) as u64));
-    g.bench_function("forward_x_wt_5120x256x256", |b| {
-        b.iter(|| mm(m, n, k, &x, false, &w, true, &mut y, false, Threads(1)))
-    });
-    g.bench_function("weight_grad_dyt_x_256x256x5120", |b| {
-        b.iter(|| mm(n, k, m, &dy, true, &x, false, &mut dw, true, Threads(1)))
-    });
-    g.bench_function("input_grad_dy_w_5120x256x256", |b| {
-        b.iter(|| mm(m, k, n, &dy, false, &w, false, &mut y, false, Threads(1)))
-    });
+    // Each product in fp32 (`gemm`) and, where the CPU has AMX, in bf16 with fp32 sums.
+    let mut precisions = vec![("", Threads::ONE)];
+    if Threads::bf16(1).bf16 {
+        precisions.push(("bf16_", Threads::bf16(1)));
+    }
     // One LSTM step: 256 rows, 256 -> 1024.
     let (h_prev, w_hh) = (random(256 * 256, 4), random(1024 * 256, 5));
     let mut gates = vec![0.0f32; 256 * 1024];
-    g.throughput(Throughput::Elements((2 * 256 * 1024 * 256) as u64));
-    g.bench_function("lstm_step_256x1024x256", |b| {
-        b.iter(|| {
-            mm(
-                256,
-                1024,
-                256,
-                &h_prev,
-                false,
-                &w_hh,
-                true,
-                &mut gates,
-                true,
-                Threads(1),
-            )
-        })
-    });
+    for (p, th) in precisions {
+        g.throughput(Throughput::Elements((2 * m * n * k) as u64));
+        g.bench_function(format!("{p}forward_x_wt_5120x256x256"), |b| {
+            b.iter(|| mm(m, n, k, &x, false, &w, true, &mut y, false, th))
+        });
+        g.bench_function(format!("{p}weight_grad_dyt_x_256x256x5120"), |b| {
+            b.iter(|| mm(n, k, m, &dy, true, &x, false, &mut dw, true, th))
+        });
+        g.bench_function(format!("{p}input_grad_dy_w_5120x256x256"), |b| {
+            b.iter(|| mm(m, k, n, &dy, false, &w, false, &mut y, false, th))
+        });
+        g.throughput(Throughput::Elements((2 * 256 * 1024 * 256) as u64));
+        g.bench_function(format!("{p}lstm_step_256x1024x256"), |b| {
+            b.iter(|| {
+                mm(
+                    256, 1024, 256, &h_prev, false, &w_hh, true, &mut gates, true, th,
+                )
+            })
+        });
+    }
     g.finish();
 }
 
@@ -91,23 +89,23 @@ fn layers(c: &mut Criterion) {
     let mut tape = AttentionTape::default();
     g.throughput(Throughput::Elements(att.flops(n) as u64));
     g.bench_function("attention_forward_1024_states", |bch| {
-        bch.iter(|| att.forward(&p, &states, n, &mut tape, Threads(1)))
+        bch.iter(|| att.forward(&p, &states, n, &mut tape, Threads::ONE))
     });
     let dout = random(n * att.dim, 8);
     // The backward pass reads the forward's tape (a filtered run skips the bench above).
-    att.forward(&p, &states, n, &mut tape, Threads(1));
+    att.forward(&p, &states, n, &mut tape, Threads::ONE);
     g.bench_function("attention_backward_1024_states", |bch| {
-        bch.iter(|| att.backward(&p, &mut grads, &states, n, &dout, &mut tape, Threads(1)))
+        bch.iter(|| att.backward(&p, &mut grads, &states, n, &dout, &mut tape, Threads::ONE))
     });
     let mut input = LstmInput::default();
-    lstm.project(&p, &tape.out, n, &mut input, Threads(1));
+    lstm.project(&p, &tape.out, n, &mut input, Threads::ONE);
     let mut lt = LstmTape::default();
     g.throughput(Throughput::Elements(lstm.flops(b, k) as u64));
     g.bench_function("lstm_window_forward_256x4", |bch| {
-        bch.iter(|| lstm.forward(&p, &input, 0, k, b, &mask, &mut lt, Threads(1)))
+        bch.iter(|| lstm.forward(&p, &input, 0, k, b, &mask, &mut lt, Threads::ONE))
     });
     let dh = random(b * lstm.hidden, 9);
-    lstm.forward(&p, &input, 0, k, b, &mask, &mut lt, Threads(1));
+    lstm.forward(&p, &input, 0, k, b, &mask, &mut lt, Threads::ONE);
     let mut dx = vec![0.0f32; n * lstm.inp];
     g.bench_function("lstm_window_backward_256x4", |bch| {
         bch.iter(|| {
@@ -120,7 +118,7 @@ fn layers(c: &mut Criterion) {
                 &dh,
                 Some(&mut dx),
                 &mut lt,
-                Threads(1),
+                Threads::ONE,
             )
         })
     });

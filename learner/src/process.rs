@@ -225,6 +225,14 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
     for w in &warnings {
         eprintln!("learner: warning: {w}");
     }
+    if learner.engine == alsac_common::config::LearnerEngine::Fused
+        && learner.algorithm == alsac_common::config::AlgorithmKind::Sac
+    {
+        eprintln!(
+            "learner: {}",
+            crate::fused::precision_line(learner.precision)
+        );
+    }
     let mut counters: BTreeMap<String, u64> = resumed
         .as_ref()
         .map(|c| c.manifest.counters.clone())

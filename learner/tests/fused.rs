@@ -1,11 +1,11 @@
 //! The fused SAC engine against the plain candle reference: the same gradients, the same
 //! parameters after several updates, the same statistics and priorities, for every encoder, on
 //! batches with padded windows, terminals and importance weights; and checkpoints that move
-//! between the two.
+//! between the two; and the bf16 products (AMX) against fp32 within a stated tolerance.
 
 use std::collections::HashMap;
 
-use alsac_common::config::{EncoderKind, LearnerConfig, LearnerEngine, NetsConfig};
+use alsac_common::config::{EncoderKind, LearnerConfig, LearnerEngine, NetsConfig, Precision};
 use alsac_common::nets::candle::{Device, Tensor};
 use alsac_common::rng::Rng;
 use alsac_common::wire::{ACTION_DIM, OBS_DIM};
@@ -82,6 +82,8 @@ fn configs(encoder: EncoderKind, k: usize, lr: f64) -> (LearnerConfig, NetsConfi
         critic_lr: lr,
         alpha_lr: lr,
         batch_size: 24,
+        // The reference computes in fp32; bf16 is compared in its own test below.
+        precision: Precision::Fp32,
         ..LearnerConfig::default()
     };
     let nets = NetsConfig {
@@ -318,4 +320,82 @@ fn states_move_between_the_engines() {
     bad.rewards.pop();
     let err = again.update(&bad.batch()).expect_err("short column");
     assert!(err.to_string().contains("rewards"), "{err}");
+}
+
+/// With bf16 products (the AMX kernel; fp32 sums, weights and Adam), one update's parameter
+/// steps (the gradients, as above: Adam's epsilon far above them) agree with the fp32 engine's
+/// within 10% in relative L2 norm per tensor (measured here: at most 5.4% MLP, 6.5% LSTM and
+/// 4.7% AL-SAC, in the first layers, whose gradients are sums with cancellation), and the
+/// losses within 1%. Sizes big enough that the products run on the tile unit. Skipped, saying
+/// so, on a CPU without AMX.
+#[test]
+fn bf16_products_give_the_fp32_gradients_within_bf16_rounding() {
+    if !alsac_learner::fused::bf16_products(Precision::Bf16) {
+        eprintln!("SKIPPED: no AMX bf16 on this CPU or kernel; bf16 runs as fp32 here");
+        return;
+    }
+    for encoder in ENCODERS {
+        let k = 3;
+        let (mut learner, mut nets) = configs(encoder, k, 1.0);
+        learner.batch_size = 64;
+        nets.embed_dim = 64;
+        nets.lstm_hidden = 64;
+        nets.hidden = vec![128, 64];
+        let data = Data::new(64, k, 17);
+        let mut fp32 = FusedSac::new(&learner, &nets, 3).expect("fp32");
+        learner.precision = Precision::Bf16;
+        let mut bf16 = FusedSac::new(&learner, &nets, 3).expect("bf16");
+        fp32.set_adam_eps(1e3);
+        bf16.set_adam_eps(1e3);
+        let before = flat(&fp32.state().expect("state"));
+        let s32 = fp32.update(&data.batch()).expect("fp32 update");
+        let s16 = bf16.update(&data.batch()).expect("bf16 update");
+        let d32 = diff(&flat(&fp32.state().expect("state")), &before);
+        let d16 = diff(&flat(&bf16.state().expect("state")), &before);
+        let key_bias = |n: &str| n.ends_with("attention.k.bias");
+        let d32: HashMap<_, _> = d32.into_iter().filter(|(n, _)| !key_bias(n)).collect();
+        let d16: HashMap<_, _> = d16.into_iter().filter(|(n, _)| !key_bias(n)).collect();
+        // The targets' steps are tau times the critics' (below the f32 resolution of the
+        // parameters themselves), so the critics stand for them. Each tensor's error is
+        // measured against its own step, floored at 1% of the largest tensor's: the attention's
+        // query and key steps are a thousand times smaller than the rest at initialisation
+        // (near-uniform scores), where any rounding is large relative to them.
+        let norm = |v: &[f32]| v.iter().map(|y| (*y as f64).powi(2)).sum::<f64>().sqrt();
+        let live = |n: &&String| !n.starts_with("targets/");
+        let floor = 1e-2
+            * d32
+                .iter()
+                .filter(|(n, _)| live(n))
+                .map(|(_, v)| norm(v))
+                .fold(0.0, f64::max);
+        let mut worst = (0f64, String::new());
+        for (name, a) in d16.iter().filter(|(n, _)| live(n)) {
+            let b = &d32[name];
+            let diff: Vec<f32> = a.iter().zip(b).map(|(x, y)| x - y).collect();
+            let e = norm(&diff) / norm(b).max(floor);
+            if e > worst.0 || e.is_nan() {
+                worst = (e, name.clone());
+            }
+        }
+        let (e, name) = worst;
+        eprintln!("{encoder:?}: largest relative L2 step difference {e} ({name})");
+        assert!(
+            e > 0.0,
+            "{encoder:?}: bf16 gave the fp32 steps bit for bit: not used"
+        );
+        assert!(
+            e < 0.1,
+            "{encoder:?}: step of {name} differs by {e} (relative L2)"
+        );
+        for (what, a, b) in [
+            ("critic loss", s16.critic_loss, s32.critic_loss),
+            ("actor loss", s16.actor_loss, s32.actor_loss),
+            ("mean q", s16.mean_q, s32.mean_q),
+        ] {
+            assert!(
+                (a - b).abs() <= 1e-2 * (1.0 + b.abs()),
+                "{encoder:?}: {what} {a} vs {b}"
+            );
+        }
+    }
 }

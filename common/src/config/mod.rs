@@ -264,6 +264,9 @@ pub struct LearnerConfig {
     /// `fused` or `candle`: how SAC's updates are computed (the same results to float
     /// rounding). Default `fused`.
     pub engine: LearnerEngine,
+    /// `auto`, `bf16` or `fp32`: the fused engine's matrix-product inputs (weights, Adam and
+    /// sums stay fp32). Default `auto` (bf16 on AMX, detected at start; else fp32).
+    pub precision: Precision,
 }
 
 impl Default for LearnerConfig {
@@ -289,8 +292,22 @@ impl Default for LearnerConfig {
             keep_checkpoints: 3,
             threads: 1,
             engine: LearnerEngine::Fused,
+            precision: Precision::Auto,
         }
     }
+}
+
+/// The number format of the fused learner's matrix products (SAC and its encoders).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Precision {
+    /// bf16 where the CPU and the OS allow it (AMX tiles), else fp32.
+    Auto,
+    /// bf16 products (fp32 sums, fp32 weights, Adam and everything else); fp32 with a notice
+    /// where the CPU cannot.
+    Bf16,
+    /// fp32 everywhere.
+    Fp32,
 }
 
 /// The state encoder in front of the actor and critic heads.

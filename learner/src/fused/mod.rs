@@ -31,7 +31,7 @@ pub mod nets;
 use std::cell::Cell;
 use std::collections::HashMap;
 
-use alsac_common::config::{LearnerConfig, NetsConfig};
+use alsac_common::config::{LearnerConfig, NetsConfig, Precision};
 use alsac_common::nets::candle::Tensor;
 use alsac_common::nets::candle_nn::VarMap;
 use alsac_common::wire::{ACTION_DIM, OBS_DIM};
@@ -50,6 +50,25 @@ impl From<LayoutError> for AlgorithmError {
         match e {
             LayoutError::Candle(c) => AlgorithmError::Candle(c),
             other => AlgorithmError::Candle(crate::algorithm::CandleError::Msg(other.to_string())),
+        }
+    }
+}
+
+/// Whether `precision` gives bf16 matrix products on this machine (the AMX kernel runs).
+pub fn bf16_products(precision: Precision) -> bool {
+    precision != Precision::Fp32 && kernels::amx::available()
+}
+
+/// The line a learner prints at start: what its products run in, and why.
+pub fn precision_line(precision: Precision) -> String {
+    match (precision, bf16_products(precision)) {
+        (_, true) => "matrix products in bf16 on AMX tiles (fp32 sums, weights and Adam)".into(),
+        (Precision::Fp32, false) => "matrix products in fp32 (learner.precision = fp32)".into(),
+        (Precision::Bf16, false) => "notice: learner.precision = bf16, but this CPU or kernel has \
+             no AMX bf16 tiles: matrix products in fp32"
+            .into(),
+        (Precision::Auto, false) => {
+            "matrix products in fp32 (no AMX bf16 tiles on this CPU or kernel)".into()
         }
     }
 }
@@ -234,7 +253,10 @@ impl FusedSac {
             log_alpha,
             alpha_adam: FlatAdam::new(1, learner.alpha_lr),
             ws: Workspace::default(),
-            threads: Threads(learner.threads.max(1) as usize),
+            threads: Threads {
+                count: learner.threads.max(1) as usize,
+                bf16: bf16_products(learner.precision),
+            },
             gamma: learner.gamma as f32,
             tau: learner.tau as f32,
             target_entropy,
@@ -329,13 +351,13 @@ impl FusedSac {
 
         // Targets: y = r + gamma (1 - terminal) (min Q'(s', a') - alpha log pi(a'|s')). With
         // two threads the two critics run side by side, each on one.
-        let par = th.0 > 1;
+        let par = th.count > 1;
         let inputs = CriticInputs {
             states: st,
             mask,
             b,
             k,
-            th: if par { Threads(1) } else { th },
+            th: if par { th.single() } else { th },
         };
         let (critics, target_p) = (&self.critics, &self.target_p);
         let next_action = &ws.pi_next.action;

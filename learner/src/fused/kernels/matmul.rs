@@ -1,13 +1,47 @@
-//! Matrix products on the `gemm` crate (AVX-512 when present), and their thread count.
+//! Matrix products on the `gemm` crate (AVX-512 when present) or, with bf16 on, the AMX tile
+//! kernel of [`super::amx`]; and how many threads they use.
 
-/// Matrix-product threads: 1 runs on the calling thread, more use rayon.
-#[derive(Debug, Clone, Copy)]
-pub struct Threads(pub usize);
+use super::amx;
+
+/// How matrix products run: on how many threads (1: the calling thread, more: rayon), and
+/// whether their inputs may be rounded to bf16 for the AMX kernel (sums stay fp32).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Threads {
+    /// Threads of one product.
+    pub count: usize,
+    /// Products big enough for the tile unit run on it in bf16 ([`amx::worth_it`]). Set only
+    /// when [`amx::available`] said yes.
+    pub bf16: bool,
+}
 
 impl Threads {
+    /// One thread, fp32.
+    pub const ONE: Self = Self {
+        count: 1,
+        bf16: false,
+    };
+
+    /// `count` threads, fp32.
+    pub fn fp32(count: usize) -> Self {
+        Self { count, bf16: false }
+    }
+
+    /// `count` threads, bf16 where [`amx::available`] (else fp32).
+    pub fn bf16(count: usize) -> Self {
+        Self {
+            count,
+            bf16: amx::available(),
+        }
+    }
+
+    /// The same precision on one thread.
+    pub fn single(self) -> Self {
+        Self { count: 1, ..self }
+    }
+
     fn parallelism(self) -> gemm::Parallelism {
-        if self.0 > 1 {
-            gemm::Parallelism::Rayon(self.0)
+        if self.count > 1 {
+            gemm::Parallelism::Rayon(self.count)
         } else {
             gemm::Parallelism::None
         }
@@ -39,6 +73,10 @@ pub fn mm(
         return;
     }
     assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n);
+    if th.bf16 && amx::worth_it(m, n, k) {
+        amx::mm_bf16(m, n, k, a, ta, b, tb, c, acc, th.count);
+        return;
+    }
     let (a_cs, a_rs) = if ta { (m as isize, 1) } else { (1, k as isize) };
     let (b_cs, b_rs) = if tb { (k as isize, 1) } else { (1, n as isize) };
     // SAFETY: the asserts above keep every index the strides reach inside the three slices
@@ -84,9 +122,9 @@ mod tests {
         for (a, ta) in [(&a, false), (&at, true)] {
             for (b, tb) in [(&b, false), (&bt, true)] {
                 let mut c = [100.0f32; 4];
-                mm(2, 2, 3, a, ta, b, tb, &mut c, false, Threads(1));
+                mm(2, 2, 3, a, ta, b, tb, &mut c, false, Threads::ONE);
                 assert_eq!(c, want, "ta {ta} tb {tb}");
-                mm(2, 2, 3, a, ta, b, tb, &mut c, true, Threads(1));
+                mm(2, 2, 3, a, ta, b, tb, &mut c, true, Threads::ONE);
                 assert_eq!(c, want.map(|x| 2.0 * x), "accumulate, ta {ta} tb {tb}");
             }
         }

@@ -50,6 +50,7 @@ macro_rules! multiversion {
     };
 }
 
+pub mod amx;
 mod attention;
 mod dense;
 mod lstm;

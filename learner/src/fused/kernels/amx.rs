@@ -1,0 +1,592 @@
+//! bf16 matrix products on Intel's AMX tile unit, with fp32 sums.
+//!
+//! Hand-written because nothing pinned does it: `gemm` 0.19 (the kernels under candle and
+//! [`super::mm`]) has no bf16 type, and its only "amx" is Apple's (`experimental-apple-amx`);
+//! candle's CPU matmul goes through `gemm`. Stable Rust has no AMX intrinsics, so the tile
+//! instructions are `asm!`.
+//!
+//! `c (=|+=) op(a) op(b)`: both operands are rounded to bf16 (to nearest, ties to even) and
+//! packed into 1 KiB tiles, A as 16 rows of 32 values, B as 16 pairs of rows of 16 columns (the
+//! pair order `tdpbf16ps` reads). The sums are fp32 in the tile registers, and `c` stays fp32.
+//! The kernel computes 32 x 32 blocks of C with all eight tile registers (four accumulators,
+//! two A and two B tiles); padding to multiples of 32 is zeros and adds nothing.
+//!
+//! Linux hands out the tile state only on request (`arch_prctl(ARCH_REQ_XCOMP_PERM,
+//! XFEATURE_XTILEDATA)`, without which the first tile instruction is SIGILL). [`available`]
+//! asks once per process and reports whether the CPU (CPUID leaf 7: AMX-TILE and AMX-BF16) and
+//! the kernel both allow it; nothing here runs a tile instruction unless it said yes.
+
+use std::cell::RefCell;
+use std::sync::OnceLock;
+
+use rayon::prelude::*;
+
+/// Whether this CPU and OS run the AMX bf16 kernel (asked once per process).
+pub fn available() -> bool {
+    static OK: OnceLock<bool> = OnceLock::new();
+    *OK.get_or_init(detect)
+}
+
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+fn detect() -> bool {
+    use std::arch::x86_64::__cpuid_count;
+    // SAFETY: CPUID exists on every x86-64 CPU; leaf 7 is read only when leaf 0 lists it.
+    #[allow(unused_unsafe)]
+    let (max, edx) = unsafe {
+        let max = __cpuid_count(0, 0).eax;
+        (max, if max >= 7 { __cpuid_count(7, 0).edx } else { 0 })
+    };
+    let (tile, bf16) = (edx & (1 << 24) != 0, edx & (1 << 22) != 0);
+    if max < 7 || !tile || !bf16 {
+        return false;
+    }
+    const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
+    const XFEATURE_XTILEDATA: libc::c_long = 18;
+    // SAFETY: this request only adds the tile data to the state the kernel saves for this
+    // process; it reads and writes no memory of ours. It fails (non-zero) on kernels without
+    // AMX support, and then no tile instruction is ever run.
+    let r = unsafe {
+        libc::syscall(
+            libc::SYS_arch_prctl,
+            ARCH_REQ_XCOMP_PERM,
+            XFEATURE_XTILEDATA,
+        )
+    };
+    r == 0
+}
+
+#[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
+fn detect() -> bool {
+    false
+}
+
+/// Whether a product of these sizes is worth the tile unit: padding to 32 must not waste most
+/// of it, and tiny products stay on the fp32 kernels.
+pub fn worth_it(m: usize, n: usize, k: usize) -> bool {
+    m >= 32 && n >= 16 && k >= 16 && m * n * k >= 1 << 17
+}
+
+/// Round to nearest, ties to even; a NaN stays a (quiet) NaN.
+#[inline(always)]
+pub fn bf16(x: f32) -> u16 {
+    let b = x.to_bits();
+    let r = (b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16) as u16;
+    if x.is_nan() {
+        ((b >> 16) as u16) | 0x40
+    } else {
+        r
+    }
+}
+
+/// The f32 a bf16 value stands for.
+#[inline(always)]
+pub fn f32_of(h: u16) -> f32 {
+    f32::from_bits((h as u32) << 16)
+}
+
+const TILE: usize = 512; // bf16 values in one 1 KiB tile
+
+/// Converts 32 floats to bf16 (a fixed size the compiler vectorises).
+#[inline(always)]
+fn convert32(src: &[f32; 32], dst: &mut [u16; 32]) {
+    for (d, s) in dst.iter_mut().zip(src) {
+        *d = bf16(*s);
+    }
+}
+
+multiversion! {
+    /// Packs op(a) (`[m, k]`, or stored `[k, m]` with `ta`) into tiles of 16 rows x 32 values,
+    /// row blocks outer, k blocks inner: tile (rb, kb) at `(rb * kp / 32 + kb) * 512`.
+    fn pack_a(m: usize, k: usize, a: &[f32], ta: bool, mp: usize, kp: usize, out: &mut [u16]) {
+        let kbs = kp / 32;
+        if !m.is_multiple_of(32) || !k.is_multiple_of(32) {
+            out[..mp * kp].fill(0);
+        }
+        if !ta {
+            for i in 0..m {
+                let (rb, r) = (i / 16, i % 16);
+                let row = &a[i * k..i * k + k];
+                for kb in 0..kbs {
+                    let lo = kb * 32;
+                    let t = &mut out[(rb * kbs + kb) * TILE + r * 32..][..32];
+                    if lo + 32 <= k {
+                        let src: &[f32; 32] = row[lo..lo + 32].try_into().expect("32 values");
+                        let dst: &mut [u16; 32] = t.try_into().expect("32 values");
+                        convert32(src, dst);
+                    } else {
+                        for c in 0..k - lo {
+                            t[c] = bf16(row[lo + c]);
+                        }
+                    }
+                }
+            }
+        } else {
+            // a is [k, m]: tile (rb, kb) is the transpose of 32 rows x 16 columns of `a`. Pair
+            // the rows (p even, p odd) into 32-bit words as B's packing does, then transpose the
+            // 16 x 16 words in the tile: row r of the tile is then 16 pairs along k.
+            let kbs_m = m.div_ceil(16);
+            let mut words = [0u32; 256];
+            for kb in 0..kbs {
+                for rb in 0..kbs_m {
+                    let (i0, p0) = (rb * 16, kb * 32);
+                    let full = i0 + 16 <= m && p0 + 32 <= k;
+                    for pr in 0..16 {
+                        let w: &mut [u32; 16] =
+                            (&mut words[pr * 16..pr * 16 + 16]).try_into().expect("16 words");
+                        let p = p0 + 2 * pr;
+                        if full {
+                            let lo: &[f32; 16] =
+                                a[p * m + i0..p * m + i0 + 16].try_into().expect("16 values");
+                            let hi: &[f32; 16] = a[(p + 1) * m + i0..(p + 1) * m + i0 + 16]
+                                .try_into()
+                                .expect("16 values");
+                            pair16(lo, hi, w);
+                        } else {
+                            for r in 0..16 {
+                                let i = i0 + r;
+                                let at = |p: usize| if p < k && i < m { bf16(a[p * m + i]) } else { 0 };
+                                w[r] = at(p) as u32 | (at(p + 1) as u32) << 16;
+                            }
+                        }
+                    }
+                    let t = &mut out[(rb * kbs + kb) * TILE..][..TILE];
+                    for r in 0..16 {
+                        for pr in 0..16 {
+                            let w = words[pr * 16 + r];
+                            t[r * 32 + 2 * pr] = w as u16;
+                            t[r * 32 + 2 * pr + 1] = (w >> 16) as u16;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Pairs 16 values of row p (`lo`) and row p + 1 (`hi`) into words: bf16(lo) low, bf16(hi)
+/// high (the pair order `tdpbf16ps` reads).
+#[inline(always)]
+fn pair16(lo: &[f32; 16], hi: &[f32; 16], out: &mut [u32; 16]) {
+    for c in 0..16 {
+        out[c] = bf16(lo[c]) as u32 | (bf16(hi[c]) as u32) << 16;
+    }
+}
+
+multiversion! {
+    /// Packs op(b) (`[k, n]`, or stored `[n, k]` with `tb`) into tiles of 16 pairs of rows x 16
+    /// columns: value (p, j) of tile (cb, kb) at `r * 32 + col * 2 + t` for p = kb * 32 + 2 r + t,
+    /// j = cb * 16 + col; tile (cb, kb) at `(cb * kp / 32 + kb) * 512`.
+    fn pack_b(k: usize, n: usize, b: &[f32], tb: bool, kp: usize, np: usize, out: &mut [u16]) {
+        let kbs = kp / 32;
+        if !n.is_multiple_of(32) || !k.is_multiple_of(32) {
+            out[..np * kp].fill(0);
+        }
+        if tb {
+            for j in 0..n {
+                let (cb, col) = (j / 16, j % 16);
+                let row = &b[j * k..j * k + k];
+                for p in 0..k {
+                    let (kb, q) = (p / 32, p % 32);
+                    out[(cb * kbs + kb) * TILE + (q / 2) * 32 + col * 2 + (q % 2)] = bf16(row[p]);
+                }
+            }
+        } else {
+            // b is [k, n]: a tile row is rows p and p + 1 of `b`, interleaved.
+            let mut w = [0u32; 16];
+            for pp in 0..kp / 2 {
+                let (kb, r, p) = (pp / 16, pp % 16, 2 * pp);
+                if p >= k {
+                    break;
+                }
+                for cb in 0..n.div_ceil(16) {
+                    let j0 = cb * 16;
+                    if j0 + 16 <= n && p + 1 < k {
+                        let lo: &[f32; 16] = b[p * n + j0..p * n + j0 + 16].try_into().expect("16");
+                        let hi: &[f32; 16] =
+                            b[(p + 1) * n + j0..(p + 1) * n + j0 + 16].try_into().expect("16");
+                        pair16(lo, hi, &mut w);
+                    } else {
+                        for c in 0..16 {
+                            let j = j0 + c;
+                            let at = |p: usize| if p < k && j < n { bf16(b[p * n + j]) } else { 0 };
+                            w[c] = at(p) as u32 | (at(p + 1) as u32) << 16;
+                        }
+                    }
+                    let t = &mut out[(cb * kbs + kb) * TILE + r * 32..][..32];
+                    for c in 0..16 {
+                        t[2 * c] = w[c] as u16;
+                        t[2 * c + 1] = (w[c] >> 16) as u16;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The tile configuration: palette 1, all eight tiles 16 rows x 64 bytes.
+#[repr(C, align(64))]
+struct TileConfig([u8; 64]);
+
+static CONFIG: TileConfig = {
+    let mut c = [0u8; 64];
+    c[0] = 1;
+    let mut t = 0;
+    while t < 8 {
+        c[16 + 2 * t] = 64; // bytes per row (u16, little end first)
+        c[48 + t] = 16; // rows
+        t += 1;
+    }
+    TileConfig(c)
+};
+
+/// One 32 x 32 block of C at `out` (rows `stride` bytes apart): the sum over `kbs` k blocks of
+/// A tiles `a0` (rows 0-15), `a1` (16-31) by B tiles `b0` (columns 0-15), `b1` (16-31), added
+/// to what `out` holds when `load`, else written over it.
+///
+/// # Safety
+/// [`available`] said yes, the tile configuration is loaded on this thread, each pointer
+/// reaches `kbs` consecutive tiles, and `out` reaches 32 rows of 32 floats `stride` bytes
+/// apart.
+#[cfg(target_arch = "x86_64")]
+unsafe fn block(
+    a0: *const u16,
+    a1: *const u16,
+    b0: *const u16,
+    b1: *const u16,
+    kbs: usize,
+    out: *mut f32,
+    stride: usize,
+    load: bool,
+) {
+    // SAFETY: the caller's contract; the tile loads read 16 rows of 64 bytes at a stride of 64
+    // (one tile), C's loads and stores 16 rows of 64 bytes at `stride`.
+    unsafe {
+        if load {
+            std::arch::asm!(
+                "tileloadd tmm0, [{o} + {os}*1]",
+                "add {o}, 64",
+                "tileloadd tmm1, [{o} + {os}*1]",
+                "lea {o}, [{o} + {os}*8 - 64]",
+                "lea {o}, [{o} + {os}*8]",
+                "tileloadd tmm2, [{o} + {os}*1]",
+                "add {o}, 64",
+                "tileloadd tmm3, [{o} + {os}*1]",
+                o = inout(reg) out => _,
+                os = in(reg) stride,
+                options(nostack, readonly),
+            );
+        } else {
+            std::arch::asm!(
+                "tilezero tmm0",
+                "tilezero tmm1",
+                "tilezero tmm2",
+                "tilezero tmm3",
+                options(nostack, nomem),
+            );
+        }
+        std::arch::asm!(
+            "2:",
+            "tileloadd tmm4, [{a0} + {s}*1]",
+            "tileloadd tmm6, [{b0} + {s}*1]",
+            "tdpbf16ps tmm0, tmm4, tmm6",
+            "tileloadd tmm7, [{b1} + {s}*1]",
+            "tdpbf16ps tmm1, tmm4, tmm7",
+            "tileloadd tmm5, [{a1} + {s}*1]",
+            "tdpbf16ps tmm2, tmm5, tmm6",
+            "tdpbf16ps tmm3, tmm5, tmm7",
+            "add {a0}, 1024",
+            "add {a1}, 1024",
+            "add {b0}, 1024",
+            "add {b1}, 1024",
+            "dec {n}",
+            "jnz 2b",
+            "tilestored [{o} + {os}*1], tmm0",
+            "add {o}, 64",
+            "tilestored [{o} + {os}*1], tmm1",
+            "lea {o}, [{o} + {os}*8 - 64]",
+            "lea {o}, [{o} + {os}*8]",
+            "tilestored [{o} + {os}*1], tmm2",
+            "add {o}, 64",
+            "tilestored [{o} + {os}*1], tmm3",
+            a0 = inout(reg) a0 => _,
+            a1 = inout(reg) a1 => _,
+            b0 = inout(reg) b0 => _,
+            b1 = inout(reg) b1 => _,
+            n = inout(reg) kbs => _,
+            o = inout(reg) out => _,
+            s = in(reg) 64usize,
+            os = in(reg) stride,
+            options(nostack),
+        );
+    }
+}
+
+thread_local! {
+    /// The packed operands of this thread's last product; they grow and are never freed.
+    static PACKED: RefCell<(Vec<u16>, Vec<u16>)> = const { RefCell::new((Vec::new(), Vec::new())) };
+}
+
+/// Rows of 32 of C each worker takes at a time.
+const ROW_BLOCKS_PER_TASK: usize = 2;
+
+/// `c[m, n] (=|+=) op(a) op(b)` in bf16 with fp32 sums; the arguments mean what they mean for
+/// [`super::mm`]. `threads` > 1 splits C's rows among rayon's workers.
+///
+/// # Panics
+/// If [`available`] is false (a caller bug: the tile instructions would be illegal) or a slice
+/// is shorter than its sizes say.
+#[allow(clippy::too_many_arguments)]
+pub fn mm_bf16(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    ta: bool,
+    b: &[f32],
+    tb: bool,
+    c: &mut [f32],
+    acc: bool,
+    threads: usize,
+) {
+    assert!(
+        available(),
+        "the AMX kernel called on a machine without AMX"
+    );
+    assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n);
+    if m == 0 || n == 0 {
+        return;
+    }
+    let (mp, np, kp) = (
+        m.div_ceil(32) * 32,
+        n.div_ceil(32) * 32,
+        k.div_ceil(32) * 32,
+    );
+    PACKED.with_borrow_mut(|(pa, pb)| {
+        if pa.len() < mp * kp {
+            pa.resize(mp * kp, 0);
+        }
+        if pb.len() < np * kp {
+            pb.resize(np * kp, 0);
+        }
+        pack_a(m, k, a, ta, mp, kp, pa);
+        pack_b(k, n, b, tb, kp, np, pb);
+        let (pa, pb) = (&pa[..], &pb[..]);
+        let rows = |blk: usize, chunk: &mut [f32]| rows_of(blk, chunk, m, n, kp, np, pa, pb, acc);
+        let chunk_rows = 32 * ROW_BLOCKS_PER_TASK;
+        let c = &mut c[..m * n];
+        if threads > 1 && mp > chunk_rows {
+            c.par_chunks_mut(chunk_rows * n)
+                .enumerate()
+                .for_each(|(t, ch)| rows(t * ROW_BLOCKS_PER_TASK, ch));
+        } else {
+            rows(0, c);
+        }
+    });
+}
+
+/// Row blocks from `first` on (32 rows each) of C into `chunk` (C's rows from `32 * first`).
+#[allow(clippy::too_many_arguments)]
+fn rows_of(
+    first: usize,
+    chunk: &mut [f32],
+    m: usize,
+    n: usize,
+    kp: usize,
+    np: usize,
+    pa: &[u16],
+    pb: &[u16],
+    acc: bool,
+) {
+    let kbs = kp / 32;
+    let mut out = [0f32; 1024];
+    let row_blocks = (chunk.len() / n).div_ceil(32);
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: `mm_bf16` checked `available()`; the configuration is a valid palette-1 one.
+    unsafe {
+        std::arch::asm!("ldtilecfg [{}]", in(reg) &CONFIG, options(nostack, readonly));
+    }
+    for rb2 in 0..row_blocks {
+        let rb = 2 * (first + rb2);
+        let i0 = 32 * (first + rb2);
+        let full_rows = i0 + 32 <= m;
+        for cb2 in 0..np / 32 {
+            let cb = 2 * cb2;
+            let j0 = 32 * cb2;
+            let full = full_rows && j0 + 32 <= n;
+            // A full block goes straight into C (added to it with `acc`); an edge block into
+            // `out`, then its valid part into C.
+            let (dst, stride) = if full {
+                (chunk[32 * rb2 * n + j0..].as_mut_ptr(), 4 * n)
+            } else {
+                (out.as_mut_ptr(), 128)
+            };
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: tile (rb, 0) .. (rb + 1, kbs - 1) lie in `pa` (mp * kp values), tiles
+            // (cb, 0) .. (cb + 1, kbs - 1) in `pb` (np * kp); a full block's 32 rows of 32 floats
+            // lie in `chunk` (rows 32 rb2 .. 32 rb2 + 31 < its rows, columns j0 .. j0 + 31 < n),
+            // `out` holds 32 x 32; the configuration was loaded above on this thread.
+            unsafe {
+                block(
+                    pa.as_ptr().add(rb * kbs * TILE),
+                    pa.as_ptr().add((rb + 1) * kbs * TILE),
+                    pb.as_ptr().add(cb * kbs * TILE),
+                    pb.as_ptr().add((cb + 1) * kbs * TILE),
+                    kbs,
+                    dst,
+                    stride,
+                    full && acc,
+                );
+            }
+            if full {
+                continue;
+            }
+            let cols = (n - j0).min(32);
+            for r in 0..32.min(m - i0) {
+                let dst = &mut chunk[(32 * rb2 + r) * n + j0..][..cols];
+                let src = &out[r * 32..r * 32 + cols];
+                if acc {
+                    for (d, s) in dst.iter_mut().zip(src) {
+                        *d += s;
+                    }
+                } else {
+                    dst.copy_from_slice(src);
+                }
+            }
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: returns the tile state to its initial one (AMX is in use, as above).
+    unsafe {
+        std::arch::asm!("tilerelease", options(nostack, nomem));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bf16_rounds_to_nearest_even_and_keeps_nan() {
+        assert_eq!(bf16(1.0), 0x3f80);
+        // 1 + 2^-8 is halfway between 1 and 1 + 2^-7: ties go to the even one, 1.
+        assert_eq!(bf16(1.0 + 1.0 / 256.0), 0x3f80);
+        // 1 + 3 * 2^-8 is halfway between 1 + 2^-7 (odd) and 1 + 2^-6: up.
+        assert_eq!(bf16(1.0 + 3.0 / 256.0), 0x3f82);
+        assert_eq!(f32_of(bf16(-2.5)), -2.5);
+        assert!(f32_of(bf16(f32::NAN)).is_nan());
+        assert_eq!(f32_of(bf16(f32::INFINITY)), f32::INFINITY);
+    }
+}
+
+#[cfg(test)]
+mod product_tests {
+    use super::*;
+
+    /// Seeded values in [-2, 2).
+    fn values(n: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+        (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                ((s >> 40) as f32 / (1u64 << 24) as f32) * 4.0 - 2.0
+            })
+            .collect()
+    }
+
+    #[test]
+    fn amx_products_are_the_sums_of_the_rounded_inputs_for_every_transpose_and_size() {
+        if !available() {
+            eprintln!("SKIPPED: this CPU or kernel has no AMX bf16; the tile kernel is not run");
+            return;
+        }
+        for (case, &(m, n, k)) in [
+            (37, 45, 70),
+            (64, 32, 32),
+            (100, 17, 300),
+            (33, 70, 5),
+            (130, 64, 33),
+        ]
+        .iter()
+        .enumerate()
+        {
+            let a = values(m * k, 2 * case as u64 + 1);
+            let b = values(k * n, 2 * case as u64 + 2);
+            let c0 = values(m * n, 99);
+            for ta in [false, true] {
+                for tb in [false, true] {
+                    let at = |i: usize, p: usize| if ta { a[p * m + i] } else { a[i * k + p] };
+                    let bt = |p: usize, j: usize| if tb { b[j * k + p] } else { b[p * n + j] };
+                    for acc in [false, true] {
+                        for threads in [1, 2] {
+                            let mut c = c0.clone();
+                            c.push(7.0); // past m * n: must stay as it is
+                            mm_bf16(m, n, k, &a, ta, &b, tb, &mut c, acc, threads);
+                            assert_eq!(c[m * n], 7.0);
+                            for i in 0..m {
+                                for j in 0..n {
+                                    let (mut want, mut size) = (0f64, 0f64);
+                                    for p in 0..k {
+                                        let t = f32_of(bf16(at(i, p))) as f64
+                                            * f32_of(bf16(bt(p, j))) as f64;
+                                        want += t;
+                                        size += t.abs();
+                                    }
+                                    if acc {
+                                        want += c0[i * n + j] as f64;
+                                        size += (c0[i * n + j] as f64).abs();
+                                    }
+                                    let got = c[i * n + j] as f64;
+                                    assert!(
+                                        (got - want).abs() <= 1e-6 * size + 1e-6,
+                                        "{m}x{n}x{k} ta {ta} tb {tb} acc {acc} threads {threads} \
+                                         at ({i}, {j}): {got} vs {want}"
+                                    );
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn amx_products_are_within_bf16_rounding_of_the_fp32_ones() {
+        if !available() {
+            eprintln!("SKIPPED: this CPU or kernel has no AMX bf16; the tile kernel is not run");
+            return;
+        }
+        let (m, n, k) = (256, 256, 512);
+        let (a, b) = (values(m * k, 5), values(k * n, 6));
+        let mut want = vec![0f32; m * n];
+        super::super::mm(
+            m,
+            n,
+            k,
+            &a,
+            false,
+            &b,
+            true,
+            &mut want,
+            false,
+            super::super::Threads::ONE,
+        );
+        let mut got = vec![0f32; m * n];
+        mm_bf16(m, n, k, &a, false, &b, true, &mut got, false, 1);
+        // Each input's relative rounding is at most 2^-9; the sum of |terms| bounds the error.
+        let worst = (0..m * n)
+            .map(|x| {
+                let (i, j) = (x / n, x % n);
+                let size: f32 = (0..k).map(|p| (a[i * k + p] * b[j * k + p]).abs()).sum();
+                (got[x] - want[x]).abs() / size
+            })
+            .fold(0f32, f32::max);
+        assert!(
+            worst > 0.0,
+            "bf16 products equal fp32 ones: the inputs were not rounded"
+        );
+        assert!(worst <= 2.0 * 2f32.powi(-9), "relative error {worst}");
+    }
+}
