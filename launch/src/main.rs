@@ -279,6 +279,10 @@ enum BenchCommand {
         /// `fused` or `candle` (default: the config's `learner.engine`).
         #[arg(long)]
         engine: Option<String>,
+        /// `auto`, `bf16` or `fp32`: the fused engine's matrix products (default: the
+        /// config's `learner.precision`).
+        #[arg(long)]
+        precision: Option<String>,
         /// Seconds per measurement.
         #[arg(long, default_value_t = 10.0)]
         seconds: f64,
@@ -492,6 +496,7 @@ fn main() -> Result<()> {
                     single,
                     threads,
                     engine,
+                    precision,
                     seconds,
                     json,
                 },
@@ -510,6 +515,19 @@ fn main() -> Result<()> {
                     other => bail!("--engine {other:?}: expected fused or candle"),
                 };
             }
+            if let Some(p) = precision {
+                use alsac_common::config::Precision;
+                config.learner.precision = match p.as_str() {
+                    "auto" => Precision::Auto,
+                    "bf16" => Precision::Bf16,
+                    "fp32" => Precision::Fp32,
+                    other => bail!("--precision {other:?}: expected auto, bf16 or fp32"),
+                };
+            }
+            eprintln!(
+                "bench learner: {}",
+                alsac_learner::fused::precision_line(config.learner.precision)
+            );
             if !single {
                 let suite =
                     alsac_launch::bench::learner::learner_suite(&config, seconds, &threads)?;

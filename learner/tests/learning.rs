@@ -120,6 +120,8 @@ fn config(algorithm: AlgorithmKind, encoder: EncoderKind, k: u32) -> (LearnerCon
             initial_alpha: 0.2,
             gamma: 0.95,
             batch_size: 64,
+            // The default precision, auto: on a CPU with AMX the fused engine's products of
+            // these sizes (64 x 64 x 64 and up) run in bf16, so these tests learn with it on.
             ..LearnerConfig::default()
         },
         NetsConfig {

@@ -32,6 +32,9 @@ pub struct LearnerBench {
     pub updates: u64,
     /// `fused` or `candle`.
     pub engine: String,
+    /// `bf16` (the fused engine's products on AMX tiles) or `fp32`.
+    #[serde(default)]
+    pub precision: String,
     /// FLOPs of one update (matrix products; the fused engine counts them).
     pub flops_per_update: Option<f64>,
     /// Achieved GFLOP/s of the matrix work.
@@ -121,6 +124,12 @@ pub fn learner(config: &RunConfig, seconds: f64) -> Result<LearnerBench> {
         ms_per_update: 1000.0 / median,
         updates: total,
         engine: if fused { "fused" } else { "candle" }.into(),
+        precision: if fused && alsac_learner::fused::bf16_products(config.learner.precision) {
+            "bf16"
+        } else {
+            "fp32"
+        }
+        .into(),
         flops_per_update: flops,
         gflops: flops.map(|f| f * median / 1e9),
         env_steps_per_sec: None,
@@ -262,8 +271,15 @@ pub fn learner_suite(config: &RunConfig, seconds: f64, threads: &[usize]) -> Res
 /// Prints the suite's table and writes its JSON.
 pub fn report_suite(s: &LearnerSuite, json: Option<&PathBuf>) -> Result<()> {
     println!(
-        "{:<10} {:>8} {:>14} {:>10} {:>12} {:>14} {:>14}",
-        "encoder", "threads", "updates/s", "ms", "GFLOP/s", "infer b=1 us", "infer b=8 us"
+        "{:<10} {:>9} {:>8} {:>14} {:>10} {:>12} {:>14} {:>14}",
+        "encoder",
+        "precision",
+        "threads",
+        "updates/s",
+        "ms",
+        "GFLOP/s",
+        "infer b=1 us",
+        "infer b=8 us"
     );
     for r in &s.runs {
         let enc = ENCODERS
@@ -272,8 +288,9 @@ pub fn report_suite(s: &LearnerSuite, json: Option<&PathBuf>) -> Result<()> {
             .map_or("?", |(n, _)| *n);
         let inf = |b: &str| s.inference_us.get(enc).and_then(|m| m.get(b)).copied();
         println!(
-            "{:<10} {:>8} {:>14.2} {:>10.1} {:>12} {:>14.0} {:>14.0}",
+            "{:<10} {:>9} {:>8} {:>14.2} {:>10.1} {:>12} {:>14.0} {:>14.0}",
             enc,
+            r.precision,
             r.threads,
             r.updates_per_sec,
             r.ms_per_update,

@@ -97,6 +97,7 @@ pub fn ppo_learner(config: &RunConfig, seconds: f64) -> Result<LearnerBench> {
         ms_per_update: 1000.0 * median,
         updates: times.len() as u64,
         engine: "candle".into(),
+        precision: "fp32".into(),
         flops_per_update: None,
         gflops: None,
         env_steps_per_sec: Some(steps * iterations_per_sec),

@@ -313,6 +313,9 @@ impl FusedSac {
 
     fn step(&mut self, batch: &TrainBatch) -> Result<UpdateStats, AlgorithmError> {
         batch.check()?;
+        // Parameters may have been replaced since the last update (a restore, a new engine
+        // at a freed one's address): no weight packed before is trusted.
+        kernels::amx::weights_changed();
         let (b, k) = (batch.batch_size, batch.history_len);
         let th = self.threads;
         let ws = &mut self.ws;
@@ -464,6 +467,7 @@ impl FusedSac {
         // Polyak: target <- tau online + (1 - tau) target.
         let (tau, keep) = (self.tau, 1.0 - self.tau);
         kernels::polyak(&mut self.target_p, &self.critic_g.p, tau, keep);
+        kernels::amx::weights_changed();
         self.updates += 1;
         let u = self.updates;
         let finite = crate::algorithm::finite;
@@ -561,6 +565,7 @@ impl Algorithm for FusedSac {
         self.actor_g.p = self.actor_g.layout.pull(self.plain.actor_vars())?;
         self.critic_g.p = self.critic_g.layout.pull(self.plain.critic_vars())?;
         self.target_p = self.critic_g.layout.pull(self.plain.target_vars())?;
+        kernels::amx::weights_changed();
         self.actor_g
             .adam
             .load(&self.actor_g.layout, &strip("actor."))?;

@@ -17,6 +17,8 @@
 //! the kernel both allow it; nothing here runs a tile instruction unless it said yes.
 
 use std::cell::RefCell;
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::OnceLock;
 
 use rayon::prelude::*;
@@ -182,12 +184,26 @@ multiversion! {
             out[..np * kp].fill(0);
         }
         if tb {
+            // b is [n, k]: 32 values of row j along k make column j of a tile, in pairs.
+            let mut h = [0u16; 32];
             for j in 0..n {
                 let (cb, col) = (j / 16, j % 16);
                 let row = &b[j * k..j * k + k];
-                for p in 0..k {
-                    let (kb, q) = (p / 32, p % 32);
-                    out[(cb * kbs + kb) * TILE + (q / 2) * 32 + col * 2 + (q % 2)] = bf16(row[p]);
+                for kb in 0..kbs {
+                    let p0 = kb * 32;
+                    let t = &mut out[(cb * kbs + kb) * TILE + col * 2..][..TILE - col * 2];
+                    if p0 + 32 <= k {
+                        let src: &[f32; 32] = row[p0..p0 + 32].try_into().expect("32 values");
+                        convert32(src, &mut h);
+                    } else {
+                        for q in 0..32 {
+                            h[q] = if p0 + q < k { bf16(row[p0 + q]) } else { 0 };
+                        }
+                    }
+                    for r in 0..16 {
+                        t[r * 32] = h[2 * r];
+                        t[r * 32 + 1] = h[2 * r + 1];
+                    }
                 }
             }
         } else {
@@ -322,12 +338,32 @@ unsafe fn block(
 }
 
 thread_local! {
-    /// The packed operands of this thread's last product; they grow and are never freed.
-    static PACKED: RefCell<(Vec<u16>, Vec<u16>)> = const { RefCell::new((Vec::new(), Vec::new())) };
+    /// This thread's packed operands of its last product. They are taken out while in use (a
+    /// nested product, should rayon run one on this thread meanwhile, packs into its own) and
+    /// put back after; they grow and are never freed.
+    static PACKED_A: RefCell<Vec<u16>> = const { RefCell::new(Vec::new()) };
+    static PACKED_B: RefCell<Vec<u16>> = const { RefCell::new(Vec::new()) };
+    /// Packed weight operands of this thread by (address, k, n, tb), with the generation they
+    /// were packed in.
+    static WEIGHTS: RefCell<HashMap<(usize, usize, usize, bool), (u64, Vec<u16>)>> =
+        RefCell::new(HashMap::new());
+}
+
+/// Bumped whenever parameters may have changed; a weight packed in an older one is stale.
+static GENERATION: AtomicU64 = AtomicU64::new(0);
+
+/// Says that parameter storage may have changed (an optimiser step, a Polyak average, the start
+/// of an update): every weight [`mm_bf16_weights`] packed is packed again at its next use.
+pub fn weights_changed() {
+    GENERATION.fetch_add(1, Ordering::AcqRel);
 }
 
 /// Rows of 32 of C each worker takes at a time.
 const ROW_BLOCKS_PER_TASK: usize = 2;
+
+fn padded(x: usize) -> usize {
+    x.div_ceil(32) * 32
+}
 
 /// `c[m, n] (=|+=) op(a) op(b)` in bf16 with fp32 sums; the arguments mean what they mean for
 /// [`super::mm`]. `threads` > 1 splits C's rows among rayon's workers.
@@ -348,40 +384,85 @@ pub fn mm_bf16(
     acc: bool,
     threads: usize,
 ) {
-    assert!(
-        available(),
-        "the AMX kernel called on a machine without AMX"
-    );
+    assert!(available(), "the AMX kernel called without AMX");
     assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n);
     if m == 0 || n == 0 {
         return;
     }
-    let (mp, np, kp) = (
-        m.div_ceil(32) * 32,
-        n.div_ceil(32) * 32,
-        k.div_ceil(32) * 32,
-    );
-    PACKED.with_borrow_mut(|(pa, pb)| {
-        if pa.len() < mp * kp {
-            pa.resize(mp * kp, 0);
+    let mut pb = PACKED_B.take();
+    pb.resize(pb.len().max(padded(n) * padded(k)), 0);
+    pack_b(k, n, b, tb, padded(k), padded(n), &mut pb);
+    product(m, n, k, a, ta, &pb, c, acc, threads);
+    PACKED_B.set(pb);
+}
+
+/// [`mm_bf16`] where `b` is a weight: parameter storage that changes only where
+/// [`weights_changed`] is called. Its packing is kept, per thread, until then.
+#[allow(clippy::too_many_arguments)]
+pub fn mm_bf16_weights(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    ta: bool,
+    b: &[f32],
+    tb: bool,
+    c: &mut [f32],
+    acc: bool,
+    threads: usize,
+) {
+    assert!(available(), "the AMX kernel called without AMX");
+    assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n);
+    if m == 0 || n == 0 {
+        return;
+    }
+    let generation = GENERATION.load(Ordering::Acquire);
+    let key = (b.as_ptr() as usize, k, n, tb);
+    let (g, mut pb) = WEIGHTS
+        .with_borrow_mut(|w| w.remove(&key))
+        .unwrap_or((u64::MAX, Vec::new()));
+    if g != generation {
+        pb.resize(padded(n) * padded(k), 0);
+        pack_b(k, n, b, tb, padded(k), padded(n), &mut pb);
+    }
+    product(m, n, k, a, ta, &pb, c, acc, threads);
+    WEIGHTS.with_borrow_mut(|w| {
+        if w.len() >= 512 {
+            // Storage that went away (an engine dropped) leaves stale entries behind.
+            w.retain(|_, (g, _)| *g == generation);
         }
-        if pb.len() < np * kp {
-            pb.resize(np * kp, 0);
-        }
-        pack_a(m, k, a, ta, mp, kp, pa);
-        pack_b(k, n, b, tb, kp, np, pb);
-        let (pa, pb) = (&pa[..], &pb[..]);
-        let rows = |blk: usize, chunk: &mut [f32]| rows_of(blk, chunk, m, n, kp, np, pa, pb, acc);
-        let chunk_rows = 32 * ROW_BLOCKS_PER_TASK;
-        let c = &mut c[..m * n];
-        if threads > 1 && mp > chunk_rows {
-            c.par_chunks_mut(chunk_rows * n)
-                .enumerate()
-                .for_each(|(t, ch)| rows(t * ROW_BLOCKS_PER_TASK, ch));
-        } else {
-            rows(0, c);
-        }
+        w.insert(key, (generation, pb))
     });
+}
+
+/// Packs A and multiplies it by the packed B `pb` into C.
+#[allow(clippy::too_many_arguments)]
+fn product(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    ta: bool,
+    pb: &[u16],
+    c: &mut [f32],
+    acc: bool,
+    threads: usize,
+) {
+    let (mp, np, kp) = (padded(m), padded(n), padded(k));
+    let mut pa = PACKED_A.take();
+    pa.resize(pa.len().max(mp * kp), 0);
+    pack_a(m, k, a, ta, mp, kp, &mut pa);
+    let rows = |blk: usize, chunk: &mut [f32]| rows_of(blk, chunk, m, n, kp, np, &pa, pb, acc);
+    let chunk_rows = 32 * ROW_BLOCKS_PER_TASK;
+    let c = &mut c[..m * n];
+    if threads > 1 && mp > chunk_rows {
+        c.par_chunks_mut(chunk_rows * n)
+            .enumerate()
+            .for_each(|(t, ch)| rows(t * ROW_BLOCKS_PER_TASK, ch));
+    } else {
+        rows(0, c);
+    }
+    PACKED_A.set(pa);
 }
 
 /// Row blocks from `first` on (32 rows each) of C into `chunk` (C's rows from `32 * first`).
@@ -550,6 +631,38 @@ mod product_tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn a_cached_weight_packing_gives_the_plain_product_and_follows_changes() {
+        if !available() {
+            eprintln!("SKIPPED: this CPU or kernel has no AMX bf16; the tile kernel is not run");
+            return;
+        }
+        let (m, n, k) = (64, 48, 40);
+        let a = values(m * k, 11);
+        let mut w = values(n * k, 12);
+        let run = |w: &[f32], cached: bool| {
+            let mut c = vec![0f32; m * n];
+            if cached {
+                mm_bf16_weights(m, n, k, &a, false, w, true, &mut c, false, 1);
+            } else {
+                mm_bf16(m, n, k, &a, false, w, true, &mut c, false, 1);
+            }
+            c
+        };
+        weights_changed();
+        let first = run(&w, true);
+        assert_eq!(first, run(&w, false), "the cached packing is the same product");
+        for x in &mut w {
+            *x = -*x;
+        }
+        // Announced, the change is packed again (other tests may announce changes too, so
+        // the reuse itself is not asserted here: it only ever saves work).
+        weights_changed();
+        let flipped = run(&w, true);
+        assert_eq!(flipped, run(&w, false));
+        assert_eq!(flipped, first.iter().map(|x| -x).collect::<Vec<_>>());
     }
 
     #[test]

@@ -1,7 +1,7 @@
 //! [`Dense`]: candle's `Linear` over flat parameters, forward and backward.
 
 use super::math::{add_rows, bias_act};
-use super::matmul::{mm, Threads};
+use super::matmul::{mm, mm_w, Threads};
 use crate::fused::layout::{Layout, LayoutError};
 
 /// `y = x W^T + b`: candle's `Linear`, weight `[out, in]`.
@@ -46,7 +46,7 @@ impl Dense {
         th: Threads,
     ) {
         let bias = &p[self.b..self.b + self.out];
-        mm(
+        mm_w(
             n,
             self.out,
             self.inp,
@@ -92,7 +92,7 @@ impl Dense {
             add_rows(&mut g[gb..gb + self.out], &dy[..n * self.out], self.out, 1);
         }
         if let Some(dx) = dx {
-            mm(
+            mm_w(
                 n,
                 self.inp,
                 self.out,

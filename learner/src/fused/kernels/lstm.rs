@@ -2,7 +2,7 @@
 //! multiversioned element-wise cell passes.
 
 use super::math::{add_rows, ensure, sigmoid, tanh};
-use super::matmul::{mm, Threads};
+use super::matmul::{mm, mm_w, Threads};
 use crate::fused::layout::{Layout, LayoutError};
 
 /// `common::nets::MaskedLstm`: candle's LSTM (PyTorch gate order i, f, g, o; both biases),
@@ -91,7 +91,7 @@ impl Lstm {
             }
         }
         let w = &p[self.w_ih..self.w_ih + g * self.inp];
-        mm(rows, g, self.inp, x, false, w, true, &mut out.xw, true, th);
+        mm_w(rows, g, self.inp, x, false, w, true, &mut out.xw, true, th);
     }
 
     /// One window of `k` steps starting at time `t0` of `input` (rows `t * b ..`), with `mask`
@@ -124,7 +124,7 @@ impl Lstm {
             gates.copy_from_slice(&input.xw[(t0 + t) * b * g4..(t0 + t + 1) * b * g4]);
             let (hs, hn) = tape.h.split_at_mut((t + 1) * b * h);
             let h_prev = &hs[t * b * h..];
-            mm(b, g4, h, h_prev, false, w_hh, true, gates, true, th);
+            mm_w(b, g4, h, h_prev, false, w_hh, true, gates, true, th);
             let (cs, cn) = tape.c.split_at_mut((t + 1) * b * h);
             let c_prev = &cs[t * b * h..];
             let tanh_c = &mut tape.tanh_c[t * b * h..(t + 1) * b * h];
@@ -182,7 +182,7 @@ impl Lstm {
             );
             if t > 0 {
                 // dh_{t-1} += dpre W_hh.
-                mm(b, h, g4, dpre, false, w_hh, false, &mut tape.dh, true, th);
+                mm_w(b, h, g4, dpre, false, w_hh, false, &mut tape.dh, true, th);
             }
         }
         // dW_hh += sum_t dpre_t^T h_{t-1}: one product over all steps.
@@ -215,7 +215,7 @@ impl Lstm {
         g.copy_within(self.b_ih..self.b_ih + g4, self.b_hh);
         if let Some(dx) = dx {
             let w_ih = &p[self.w_ih..self.w_ih + g4 * self.inp];
-            mm(
+            mm_w(
                 k * b,
                 self.inp,
                 g4,

@@ -107,6 +107,28 @@ pub fn mm(
     }
 }
 
+/// [`mm`] where `b` is a weight (parameter storage, changed only where
+/// [`amx::weights_changed`] is called): with bf16 on, its packing is reused until then.
+#[allow(clippy::too_many_arguments)]
+pub fn mm_w(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    ta: bool,
+    b: &[f32],
+    tb: bool,
+    c: &mut [f32],
+    acc: bool,
+    th: Threads,
+) {
+    if th.bf16 && amx::worth_it(m, n, k) {
+        amx::mm_bf16_weights(m, n, k, a, ta, b, tb, c, acc, th.count);
+    } else {
+        mm(m, n, k, a, ta, b, tb, c, acc, th);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

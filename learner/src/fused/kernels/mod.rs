@@ -62,5 +62,5 @@ pub use attention::{Attention, AttentionTape, TOKENS};
 pub use dense::Dense;
 pub use lstm::{Lstm, LstmInput, LstmTape};
 pub use math::{adam_update, add_rows, ensure, exp, polyak, relu_back, sigmoid, tanh};
-pub use matmul::{mm, Threads};
+pub use matmul::{mm, mm_w, Threads};
 pub use mlp::{Mlp, MlpTape};
