@@ -8,6 +8,7 @@ use alsac_common::nets::GaussianPolicy;
 use alsac_common::rng::Rng;
 use alsac_common::wire::OBS_DIM;
 use alsac_learner::algorithm::{Algorithm, TrainBatch};
+use alsac_learner::fused::kernels::bf16::{self, Backend};
 use alsac_learner::fused::kernels::{
     mm, Attention, AttentionTape, Lstm, LstmInput, LstmTape, Threads, TOKENS,
 };
@@ -28,10 +29,17 @@ fn products(c: &mut Criterion) {
     let dy = random(m * n, 3);
     let mut y = vec![0.0f32; m * n];
     let mut dw = vec![0.0f32; n * k];
-    // Each product in fp32 (`gemm`) and, where the CPU has AMX, in bf16 with fp32 sums.
+    // Each product in fp32 (`gemm`) and in bf16 with fp32 sums on each bf16 kernel this CPU
+    // runs (AMX tiles, AVX512-BF16).
     let mut precisions = vec![("", Threads::ONE)];
-    if Threads::bf16(1).bf16 {
-        precisions.push(("bf16_", Threads::bf16(1)));
+    for (name, backend) in [("amx_", Backend::Amx), ("avx512bf16_", Backend::Avx512)] {
+        if bf16::runs(backend) {
+            let th = Threads {
+                count: 1,
+                bf16: Some(backend),
+            };
+            precisions.push((name, th));
+        }
     }
     // One LSTM step: 256 rows, 256 -> 1024.
     let (h_prev, w_hh) = (random(256 * 256, 4), random(1024 * 256, 5));

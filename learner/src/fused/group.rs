@@ -36,7 +36,7 @@ impl FlatAdam {
     }
 
     pub(super) fn step(&mut self, p: &mut [f32], g: &[f32]) {
-        kernels::amx::weights_changed();
+        kernels::bf16::weights_changed();
         self.step += 1;
         let t = self.step as i32;
         let inv1 = (1.0 / (1.0 - self.beta1.powi(t))) as f32;

@@ -54,21 +54,33 @@ impl From<LayoutError> for AlgorithmError {
     }
 }
 
-/// Whether `precision` gives bf16 matrix products on this machine (the AMX kernel runs).
+/// The bf16 kernel `precision` gives on this machine, if any.
+pub fn bf16_backend(precision: Precision) -> Option<kernels::bf16::Backend> {
+    if precision == Precision::Fp32 {
+        None
+    } else {
+        kernels::bf16::backend()
+    }
+}
+
+/// Whether `precision` gives bf16 matrix products on this machine.
 pub fn bf16_products(precision: Precision) -> bool {
-    precision != Precision::Fp32 && kernels::amx::available()
+    bf16_backend(precision).is_some()
 }
 
 /// The line a learner prints at start: what its products run in, and why.
 pub fn precision_line(precision: Precision) -> String {
-    match (precision, bf16_products(precision)) {
-        (_, true) => "matrix products in bf16 on AMX tiles (fp32 sums, weights and Adam)".into(),
-        (Precision::Fp32, false) => "matrix products in fp32 (learner.precision = fp32)".into(),
-        (Precision::Bf16, false) => "notice: learner.precision = bf16, but this CPU or kernel has \
-             no AMX bf16 tiles: matrix products in fp32"
+    match (precision, bf16_backend(precision)) {
+        (_, Some(b)) => format!(
+            "matrix products in bf16 on {} (fp32 sums, weights and Adam)",
+            b.name()
+        ),
+        (Precision::Fp32, None) => "matrix products in fp32 (learner.precision = fp32)".into(),
+        (Precision::Bf16, None) => "notice: learner.precision = bf16, but this CPU has neither \
+             AMX bf16 tiles nor AVX512-BF16: matrix products in fp32"
             .into(),
-        (Precision::Auto, false) => {
-            "matrix products in fp32 (no AMX bf16 tiles on this CPU or kernel)".into()
+        (Precision::Auto, None) => {
+            "matrix products in fp32 (neither AMX bf16 nor AVX512-BF16 on this CPU)".into()
         }
     }
 }
@@ -255,7 +267,7 @@ impl FusedSac {
             ws: Workspace::default(),
             threads: Threads {
                 count: learner.threads.max(1) as usize,
-                bf16: bf16_products(learner.precision),
+                bf16: bf16_backend(learner.precision),
             },
             gamma: learner.gamma as f32,
             tau: learner.tau as f32,
@@ -315,7 +327,7 @@ impl FusedSac {
         batch.check()?;
         // Parameters may have been replaced since the last update (a restore, a new engine
         // at a freed one's address): no weight packed before is trusted.
-        kernels::amx::weights_changed();
+        kernels::bf16::weights_changed();
         let (b, k) = (batch.batch_size, batch.history_len);
         let th = self.threads;
         let ws = &mut self.ws;
@@ -467,7 +479,7 @@ impl FusedSac {
         // Polyak: target <- tau online + (1 - tau) target.
         let (tau, keep) = (self.tau, 1.0 - self.tau);
         kernels::polyak(&mut self.target_p, &self.critic_g.p, tau, keep);
-        kernels::amx::weights_changed();
+        kernels::bf16::weights_changed();
         self.updates += 1;
         let u = self.updates;
         let finite = crate::algorithm::finite;
@@ -565,7 +577,7 @@ impl Algorithm for FusedSac {
         self.actor_g.p = self.actor_g.layout.pull(self.plain.actor_vars())?;
         self.critic_g.p = self.critic_g.layout.pull(self.plain.critic_vars())?;
         self.target_p = self.critic_g.layout.pull(self.plain.target_vars())?;
-        kernels::amx::weights_changed();
+        kernels::bf16::weights_changed();
         self.actor_g
             .adam
             .load(&self.actor_g.layout, &strip("actor."))?;

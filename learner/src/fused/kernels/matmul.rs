@@ -1,7 +1,7 @@
 //! Matrix products on the `gemm` crate (AVX-512 when present) or, with bf16 on, the AMX tile
-//! kernel of [`super::amx`]; and how many threads they use.
+//! kernels of [`super::bf16`]; and how many threads they use.
 
-use super::amx;
+use super::bf16::{self, Backend};
 
 /// How matrix products run: on how many threads (1: the calling thread, more: rayon), and
 /// whether their inputs may be rounded to bf16 for the AMX kernel (sums stay fp32).
@@ -9,28 +9,28 @@ use super::amx;
 pub struct Threads {
     /// Threads of one product.
     pub count: usize,
-    /// Products big enough for the tile unit run on it in bf16 ([`amx::worth_it`]). Set only
-    /// when [`amx::available`] said yes.
-    pub bf16: bool,
+    /// Products big enough ([`bf16::worth_it`]) run in bf16 on this kernel. Set only to one
+    /// that [`bf16::runs`] here.
+    pub bf16: Option<Backend>,
 }
 
 impl Threads {
     /// One thread, fp32.
     pub const ONE: Self = Self {
         count: 1,
-        bf16: false,
+        bf16: None,
     };
 
     /// `count` threads, fp32.
     pub fn fp32(count: usize) -> Self {
-        Self { count, bf16: false }
+        Self { count, bf16: None }
     }
 
-    /// `count` threads, bf16 where [`amx::available`] (else fp32).
+    /// `count` threads, bf16 on the best kernel here ([`bf16::backend`]; fp32 without one).
     pub fn bf16(count: usize) -> Self {
         Self {
             count,
-            bf16: amx::available(),
+            bf16: bf16::backend(),
         }
     }
 
@@ -73,8 +73,8 @@ pub fn mm(
         return;
     }
     assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n);
-    if th.bf16 && amx::worth_it(m, n, k) {
-        amx::mm_bf16(m, n, k, a, ta, b, tb, c, acc, th.count);
+    if let Some(backend) = th.bf16.filter(|_| bf16::worth_it(m, n, k)) {
+        bf16::mm_bf16(m, n, k, a, ta, b, tb, c, acc, th.count, backend);
         return;
     }
     let (a_cs, a_rs) = if ta { (m as isize, 1) } else { (1, k as isize) };
@@ -108,7 +108,7 @@ pub fn mm(
 }
 
 /// [`mm`] where `b` is a weight (parameter storage, changed only where
-/// [`amx::weights_changed`] is called): with bf16 on, its packing is reused until then.
+/// [`bf16::weights_changed`] is called): with bf16 on, its packing is reused until then.
 #[allow(clippy::too_many_arguments)]
 pub fn mm_w(
     m: usize,
@@ -122,8 +122,8 @@ pub fn mm_w(
     acc: bool,
     th: Threads,
 ) {
-    if th.bf16 && amx::worth_it(m, n, k) {
-        amx::mm_bf16_weights(m, n, k, a, ta, b, tb, c, acc, th.count);
+    if let Some(backend) = th.bf16.filter(|_| bf16::worth_it(m, n, k)) {
+        bf16::mm_bf16_weights(m, n, k, a, ta, b, tb, c, acc, th.count, backend);
     } else {
         mm(m, n, k, a, ta, b, tb, c, acc, th);
     }

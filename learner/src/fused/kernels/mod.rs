@@ -50,8 +50,9 @@ macro_rules! multiversion {
     };
 }
 
-pub mod amx;
 mod attention;
+pub mod bf16;
+mod bf16_dot;
 mod dense;
 mod lstm;
 mod math;

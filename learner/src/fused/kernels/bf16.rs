@@ -1,4 +1,5 @@
-//! bf16 matrix products on Intel's AMX tile unit, with fp32 sums.
+//! bf16 matrix products with fp32 sums: on Intel's AMX tile unit, or with AVX512-BF16's
+//! `vdpbf16ps` where a CPU has that and no tiles ([`super::bf16_dot`]).
 //!
 //! Hand-written because nothing pinned does it: `gemm` 0.19 (the kernels under candle and
 //! [`super::mm`]) has no bf16 type, and its only "amx" is Apple's (`experimental-apple-amx`);
@@ -12,9 +13,10 @@
 //! two A and two B tiles); padding to multiples of 32 is zeros and adds nothing.
 //!
 //! Linux hands out the tile state only on request (`arch_prctl(ARCH_REQ_XCOMP_PERM,
-//! XFEATURE_XTILEDATA)`, without which the first tile instruction is SIGILL). [`available`]
-//! asks once per process and reports whether the CPU (CPUID leaf 7: AMX-TILE and AMX-BF16) and
-//! the kernel both allow it; nothing here runs a tile instruction unless it said yes.
+//! XFEATURE_XTILEDATA)`, without which the first tile instruction is SIGILL). [`backend`]
+//! asks once per process whether the CPU (CPUID leaf 7: AMX-TILE and AMX-BF16) and the kernel
+//! both allow it, else whether the CPU has AVX512-BF16; nothing here runs an instruction the
+//! backend it names does not have.
 
 use std::cell::RefCell;
 use std::collections::HashMap;
@@ -23,14 +25,62 @@ use std::sync::OnceLock;
 
 use rayon::prelude::*;
 
-/// Whether this CPU and OS run the AMX bf16 kernel (asked once per process).
-pub fn available() -> bool {
-    static OK: OnceLock<bool> = OnceLock::new();
-    *OK.get_or_init(detect)
+/// Which bf16 kernel runs the products.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Backend {
+    /// AMX tiles (`tdpbf16ps`): Sapphire Rapids and later.
+    Amx,
+    /// AVX512-BF16 (`vdpbf16ps`): Cooper Lake, Zen 4 and later.
+    Avx512,
+}
+
+impl Backend {
+    /// Its name in the learner's start line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Backend::Amx => "AMX tiles",
+            Backend::Avx512 => "AVX512-BF16",
+        }
+    }
+}
+
+/// The best bf16 kernel this CPU and OS run, if any (asked once per process).
+pub fn backend() -> Option<Backend> {
+    static B: OnceLock<Option<Backend>> = OnceLock::new();
+    *B.get_or_init(|| {
+        if amx_allowed() {
+            Some(Backend::Amx)
+        } else if avx512_bf16() {
+            Some(Backend::Avx512)
+        } else {
+            None
+        }
+    })
+}
+
+/// Whether the AVX512-BF16 kernel runs here (true also where AMX does, on every CPU so far).
+pub fn avx512_bf16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bf16")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Whether `backend` can run here.
+pub fn runs(backend: Backend) -> bool {
+    match backend {
+        Backend::Amx => self::backend() == Some(Backend::Amx),
+        Backend::Avx512 => avx512_bf16(),
+    }
 }
 
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
-fn detect() -> bool {
+fn amx_allowed() -> bool {
     use std::arch::x86_64::__cpuid_count;
     // SAFETY: CPUID exists on every x86-64 CPU; leaf 7 is read only when leaf 0 lists it.
     #[allow(unused_unsafe)]
@@ -58,7 +108,7 @@ fn detect() -> bool {
 }
 
 #[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
-fn detect() -> bool {
+fn amx_allowed() -> bool {
     false
 }
 
@@ -260,7 +310,7 @@ static CONFIG: TileConfig = {
 /// to what `out` holds when `load`, else written over it.
 ///
 /// # Safety
-/// [`available`] said yes, the tile configuration is loaded on this thread, each pointer
+/// [`runs`]`(Amx)` said yes, the tile configuration is loaded on this thread, each pointer
 /// reaches `kbs` consecutive tiles, and `out` reaches 32 rows of 32 floats `stride` bytes
 /// apart.
 #[cfg(target_arch = "x86_64")]
@@ -337,6 +387,9 @@ unsafe fn block(
     }
 }
 
+/// A packed weight's identity: its storage's address, k, n and whether it is stored `[n, k]`.
+type WeightKey = (usize, usize, usize, bool);
+
 thread_local! {
     /// This thread's packed operands of its last product. They are taken out while in use (a
     /// nested product, should rayon run one on this thread meanwhile, packs into its own) and
@@ -345,8 +398,7 @@ thread_local! {
     static PACKED_B: RefCell<Vec<u16>> = const { RefCell::new(Vec::new()) };
     /// Packed weight operands of this thread by (address, k, n, tb), with the generation they
     /// were packed in.
-    static WEIGHTS: RefCell<HashMap<(usize, usize, usize, bool), (u64, Vec<u16>)>> =
-        RefCell::new(HashMap::new());
+    static WEIGHTS: RefCell<HashMap<WeightKey, (u64, Vec<u16>)>> = RefCell::new(HashMap::new());
 }
 
 /// Bumped whenever parameters may have changed; a weight packed in an older one is stale.
@@ -369,8 +421,8 @@ fn padded(x: usize) -> usize {
 /// [`super::mm`]. `threads` > 1 splits C's rows among rayon's workers.
 ///
 /// # Panics
-/// If [`available`] is false (a caller bug: the tile instructions would be illegal) or a slice
-/// is shorter than its sizes say.
+/// If `backend` cannot run here ([`runs`]; a caller bug: its instructions would be illegal) or
+/// a slice is shorter than its sizes say.
 #[allow(clippy::too_many_arguments)]
 pub fn mm_bf16(
     m: usize,
@@ -383,8 +435,13 @@ pub fn mm_bf16(
     c: &mut [f32],
     acc: bool,
     threads: usize,
+    backend: Backend,
 ) {
-    assert!(available(), "the AMX kernel called without AMX");
+    assert!(
+        runs(backend),
+        "the {} bf16 kernel called on a CPU without it",
+        backend.name()
+    );
     assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n);
     if m == 0 || n == 0 {
         return;
@@ -392,7 +449,7 @@ pub fn mm_bf16(
     let mut pb = PACKED_B.take();
     pb.resize(pb.len().max(padded(n) * padded(k)), 0);
     pack_b(k, n, b, tb, padded(k), padded(n), &mut pb);
-    product(m, n, k, a, ta, &pb, c, acc, threads);
+    product(m, n, k, a, ta, &pb, c, acc, threads, backend);
     PACKED_B.set(pb);
 }
 
@@ -410,8 +467,13 @@ pub fn mm_bf16_weights(
     c: &mut [f32],
     acc: bool,
     threads: usize,
+    backend: Backend,
 ) {
-    assert!(available(), "the AMX kernel called without AMX");
+    assert!(
+        runs(backend),
+        "the {} bf16 kernel called on a CPU without it",
+        backend.name()
+    );
     assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n);
     if m == 0 || n == 0 {
         return;
@@ -425,7 +487,7 @@ pub fn mm_bf16_weights(
         pb.resize(padded(n) * padded(k), 0);
         pack_b(k, n, b, tb, padded(k), padded(n), &mut pb);
     }
-    product(m, n, k, a, ta, &pb, c, acc, threads);
+    product(m, n, k, a, ta, &pb, c, acc, threads, backend);
     WEIGHTS.with_borrow_mut(|w| {
         if w.len() >= 512 {
             // Storage that went away (an engine dropped) leaves stale entries behind.
@@ -447,12 +509,14 @@ fn product(
     c: &mut [f32],
     acc: bool,
     threads: usize,
+    backend: Backend,
 ) {
     let (mp, np, kp) = (padded(m), padded(n), padded(k));
     let mut pa = PACKED_A.take();
     pa.resize(pa.len().max(mp * kp), 0);
     pack_a(m, k, a, ta, mp, kp, &mut pa);
-    let rows = |blk: usize, chunk: &mut [f32]| rows_of(blk, chunk, m, n, kp, np, &pa, pb, acc);
+    let rows =
+        |blk: usize, chunk: &mut [f32]| rows_of(blk, chunk, m, n, kp, np, &pa, pb, acc, backend);
     let chunk_rows = 32 * ROW_BLOCKS_PER_TASK;
     let c = &mut c[..m * n];
     if threads > 1 && mp > chunk_rows {
@@ -477,14 +541,18 @@ fn rows_of(
     pa: &[u16],
     pb: &[u16],
     acc: bool,
+    backend: Backend,
 ) {
     let kbs = kp / 32;
     let mut out = [0f32; 1024];
     let row_blocks = (chunk.len() / n).div_ceil(32);
+    let amx = backend == Backend::Amx;
     #[cfg(target_arch = "x86_64")]
-    // SAFETY: `mm_bf16` checked `available()`; the configuration is a valid palette-1 one.
-    unsafe {
-        std::arch::asm!("ldtilecfg [{}]", in(reg) &CONFIG, options(nostack, readonly));
+    if amx {
+        // SAFETY: the caller checked `runs(Amx)`; the configuration is a valid palette-1 one.
+        unsafe {
+            std::arch::asm!("ldtilecfg [{}]", in(reg) &CONFIG, options(nostack, readonly));
+        }
     }
     for rb2 in 0..row_blocks {
         let rb = 2 * (first + rb2);
@@ -505,18 +573,22 @@ fn rows_of(
             // SAFETY: tile (rb, 0) .. (rb + 1, kbs - 1) lie in `pa` (mp * kp values), tiles
             // (cb, 0) .. (cb + 1, kbs - 1) in `pb` (np * kp); a full block's 32 rows of 32 floats
             // lie in `chunk` (rows 32 rb2 .. 32 rb2 + 31 < its rows, columns j0 .. j0 + 31 < n),
-            // `out` holds 32 x 32; the configuration was loaded above on this thread.
+            // `out` holds 32 x 32; the backend runs here (checked by the caller), and for AMX
+            // the configuration was loaded above on this thread.
             unsafe {
-                block(
+                let (a0, a1) = (
                     pa.as_ptr().add(rb * kbs * TILE),
                     pa.as_ptr().add((rb + 1) * kbs * TILE),
+                );
+                let (b0, b1) = (
                     pb.as_ptr().add(cb * kbs * TILE),
                     pb.as_ptr().add((cb + 1) * kbs * TILE),
-                    kbs,
-                    dst,
-                    stride,
-                    full && acc,
                 );
+                if amx {
+                    block(a0, a1, b0, b1, kbs, dst, stride, full && acc);
+                } else {
+                    super::bf16_dot::block(a0, a1, b0, b1, kbs, dst, stride, full && acc);
+                }
             }
             if full {
                 continue;
@@ -536,9 +608,11 @@ fn rows_of(
         }
     }
     #[cfg(target_arch = "x86_64")]
-    // SAFETY: returns the tile state to its initial one (AMX is in use, as above).
-    unsafe {
-        std::arch::asm!("tilerelease", options(nostack, nomem));
+    if amx {
+        // SAFETY: returns the tile state to its initial one (AMX is in use, as above).
+        unsafe {
+            std::arch::asm!("tilerelease", options(nostack, nomem));
+        }
     }
 }
 
@@ -563,6 +637,18 @@ mod tests {
 mod product_tests {
     use super::*;
 
+    /// The backends this machine runs; a test without one says it is skipped.
+    fn backends() -> Vec<Backend> {
+        let b: Vec<_> = [Backend::Amx, Backend::Avx512]
+            .into_iter()
+            .filter(|b| runs(*b))
+            .collect();
+        if b.is_empty() {
+            eprintln!("SKIPPED: this CPU has neither AMX bf16 nor AVX512-BF16");
+        }
+        b
+    }
+
     /// Seeded values in [-2, 2).
     fn values(n: usize, seed: u64) -> Vec<f32> {
         let mut s = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
@@ -577,55 +663,47 @@ mod product_tests {
     }
 
     #[test]
-    fn amx_products_are_the_sums_of_the_rounded_inputs_for_every_transpose_and_size() {
-        if !available() {
-            eprintln!("SKIPPED: this CPU or kernel has no AMX bf16; the tile kernel is not run");
-            return;
-        }
-        for (case, &(m, n, k)) in [
+    fn bf16_products_are_the_sums_of_the_rounded_inputs_for_every_transpose_and_size() {
+        let shapes = [
             (37, 45, 70),
             (64, 32, 32),
             (100, 17, 300),
             (33, 70, 5),
             (130, 64, 33),
-        ]
-        .iter()
-        .enumerate()
-        {
-            let a = values(m * k, 2 * case as u64 + 1);
-            let b = values(k * n, 2 * case as u64 + 2);
-            let c0 = values(m * n, 99);
-            for ta in [false, true] {
-                for tb in [false, true] {
+        ];
+        for backend in backends() {
+            for (case, &(m, n, k)) in shapes.iter().enumerate() {
+                let a = values(m * k, 2 * case as u64 + 1);
+                let b = values(k * n, 2 * case as u64 + 2);
+                let c0 = values(m * n, 99);
+                for (ta, tb, acc, threads) in
+                    (0..16).map(|x| (x & 1 != 0, x & 2 != 0, x & 4 != 0, 1 + (x >> 3)))
+                {
                     let at = |i: usize, p: usize| if ta { a[p * m + i] } else { a[i * k + p] };
                     let bt = |p: usize, j: usize| if tb { b[j * k + p] } else { b[p * n + j] };
-                    for acc in [false, true] {
-                        for threads in [1, 2] {
-                            let mut c = c0.clone();
-                            c.push(7.0); // past m * n: must stay as it is
-                            mm_bf16(m, n, k, &a, ta, &b, tb, &mut c, acc, threads);
-                            assert_eq!(c[m * n], 7.0);
-                            for i in 0..m {
-                                for j in 0..n {
-                                    let (mut want, mut size) = (0f64, 0f64);
-                                    for p in 0..k {
-                                        let t = f32_of(bf16(at(i, p))) as f64
-                                            * f32_of(bf16(bt(p, j))) as f64;
-                                        want += t;
-                                        size += t.abs();
-                                    }
-                                    if acc {
-                                        want += c0[i * n + j] as f64;
-                                        size += (c0[i * n + j] as f64).abs();
-                                    }
-                                    let got = c[i * n + j] as f64;
-                                    assert!(
-                                        (got - want).abs() <= 1e-6 * size + 1e-6,
-                                        "{m}x{n}x{k} ta {ta} tb {tb} acc {acc} threads {threads} \
-                                         at ({i}, {j}): {got} vs {want}"
-                                    );
-                                }
+                    let mut c = c0.clone();
+                    c.push(7.0); // past m * n: must stay as it is
+                    mm_bf16(m, n, k, &a, ta, &b, tb, &mut c, acc, threads, backend);
+                    assert_eq!(c[m * n], 7.0);
+                    for i in 0..m {
+                        for j in 0..n {
+                            let (mut want, mut size) = (0f64, 0f64);
+                            for p in 0..k {
+                                let t =
+                                    f32_of(bf16(at(i, p))) as f64 * f32_of(bf16(bt(p, j))) as f64;
+                                want += t;
+                                size += t.abs();
                             }
+                            if acc {
+                                want += c0[i * n + j] as f64;
+                                size += (c0[i * n + j] as f64).abs();
+                            }
+                            let got = c[i * n + j] as f64;
+                            assert!(
+                                (got - want).abs() <= 1e-6 * size + 1e-6,
+                                "{backend:?} {m}x{n}x{k} ta {ta} tb {tb} acc {acc} threads \
+                                 {threads} at ({i}, {j}): {got} vs {want}"
+                            );
                         }
                     }
                 }
@@ -635,71 +713,78 @@ mod product_tests {
 
     #[test]
     fn a_cached_weight_packing_gives_the_plain_product_and_follows_changes() {
-        if !available() {
-            eprintln!("SKIPPED: this CPU or kernel has no AMX bf16; the tile kernel is not run");
-            return;
-        }
-        let (m, n, k) = (64, 48, 40);
-        let a = values(m * k, 11);
-        let mut w = values(n * k, 12);
-        let run = |w: &[f32], cached: bool| {
-            let mut c = vec![0f32; m * n];
-            if cached {
-                mm_bf16_weights(m, n, k, &a, false, w, true, &mut c, false, 1);
-            } else {
-                mm_bf16(m, n, k, &a, false, w, true, &mut c, false, 1);
+        for backend in backends() {
+            let (m, n, k) = (64, 48, 40);
+            let a = values(m * k, 11);
+            let mut w = values(n * k, 12);
+            let run = |w: &[f32], cached: bool| {
+                let mut c = vec![0f32; m * n];
+                if cached {
+                    mm_bf16_weights(m, n, k, &a, false, w, true, &mut c, false, 1, backend);
+                } else {
+                    mm_bf16(m, n, k, &a, false, w, true, &mut c, false, 1, backend);
+                }
+                c
+            };
+            weights_changed();
+            let first = run(&w, true);
+            assert_eq!(
+                first,
+                run(&w, false),
+                "{backend:?}: the cached packing, the same product"
+            );
+            for x in &mut w {
+                *x = -*x;
             }
-            c
-        };
-        weights_changed();
-        let first = run(&w, true);
-        assert_eq!(first, run(&w, false), "the cached packing is the same product");
-        for x in &mut w {
-            *x = -*x;
+            // Announced, the change is packed again (other tests may announce changes too, so
+            // the reuse itself is not asserted here: it only ever saves work).
+            weights_changed();
+            let flipped = run(&w, true);
+            assert_eq!(flipped, run(&w, false), "{backend:?}");
+            assert_eq!(
+                flipped,
+                first.iter().map(|x| -x).collect::<Vec<_>>(),
+                "{backend:?}"
+            );
         }
-        // Announced, the change is packed again (other tests may announce changes too, so
-        // the reuse itself is not asserted here: it only ever saves work).
-        weights_changed();
-        let flipped = run(&w, true);
-        assert_eq!(flipped, run(&w, false));
-        assert_eq!(flipped, first.iter().map(|x| -x).collect::<Vec<_>>());
     }
 
     #[test]
-    fn amx_products_are_within_bf16_rounding_of_the_fp32_ones() {
-        if !available() {
-            eprintln!("SKIPPED: this CPU or kernel has no AMX bf16; the tile kernel is not run");
-            return;
+    fn bf16_products_are_within_bf16_rounding_of_the_fp32_ones() {
+        for backend in backends() {
+            let (m, n, k) = (256, 256, 512);
+            let (a, b) = (values(m * k, 5), values(k * n, 6));
+            let mut want = vec![0f32; m * n];
+            super::super::mm(
+                m,
+                n,
+                k,
+                &a,
+                false,
+                &b,
+                true,
+                &mut want,
+                false,
+                super::super::Threads::ONE,
+            );
+            let mut got = vec![0f32; m * n];
+            mm_bf16(m, n, k, &a, false, &b, true, &mut got, false, 1, backend);
+            // Each input's relative rounding is at most 2^-9; the sum of |terms| bounds the error.
+            let worst = (0..m * n)
+                .map(|x| {
+                    let (i, j) = (x / n, x % n);
+                    let size: f32 = (0..k).map(|p| (a[i * k + p] * b[j * k + p]).abs()).sum();
+                    (got[x] - want[x]).abs() / size
+                })
+                .fold(0f32, f32::max);
+            assert!(
+                worst > 0.0,
+                "{backend:?}: bf16 equals fp32: the inputs were not rounded"
+            );
+            assert!(
+                worst <= 2.0 * 2f32.powi(-9),
+                "{backend:?}: relative error {worst}"
+            );
         }
-        let (m, n, k) = (256, 256, 512);
-        let (a, b) = (values(m * k, 5), values(k * n, 6));
-        let mut want = vec![0f32; m * n];
-        super::super::mm(
-            m,
-            n,
-            k,
-            &a,
-            false,
-            &b,
-            true,
-            &mut want,
-            false,
-            super::super::Threads::ONE,
-        );
-        let mut got = vec![0f32; m * n];
-        mm_bf16(m, n, k, &a, false, &b, true, &mut got, false, 1);
-        // Each input's relative rounding is at most 2^-9; the sum of |terms| bounds the error.
-        let worst = (0..m * n)
-            .map(|x| {
-                let (i, j) = (x / n, x % n);
-                let size: f32 = (0..k).map(|p| (a[i * k + p] * b[j * k + p]).abs()).sum();
-                (got[x] - want[x]).abs() / size
-            })
-            .fold(0f32, f32::max);
-        assert!(
-            worst > 0.0,
-            "bf16 products equal fp32 ones: the inputs were not rounded"
-        );
-        assert!(worst <= 2.0 * 2f32.powi(-9), "relative error {worst}");
     }
 }
