@@ -60,6 +60,17 @@ fn wrong_type_names_the_field() {
 }
 
 #[test]
+fn an_unknown_precision_names_the_field_and_the_choices() {
+    let err = parse("[learner]\nprecision = \"fp16\"\n").expect_err("fp16 is no choice");
+    let msg = err.to_string();
+    for part in ["bad.toml", "learner.precision", "auto", "bf16", "fp32"] {
+        assert!(msg.contains(part), "{part}: {msg}");
+    }
+    let ok = parse("[learner]\nprecision = \"fp32\"\n").expect("fp32");
+    assert_eq!(ok.learner.precision, alsac_common::config::Precision::Fp32);
+}
+
+#[test]
 fn out_of_range_values_name_the_field_and_reason() {
     for (text, field) in [
         ("[learner]\nactor_lr = -0.001\n", "learner.actor_lr"),
