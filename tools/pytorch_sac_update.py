@@ -15,6 +15,11 @@ Two variants:
 - `lean`, the work `learner::fused` does: the actor's features of the K + 1 states computed
   once for both windows, and the actor loss on the critics' detached encodings of s.
 
+`--autocast bf16` runs every update under `torch.autocast("cpu", dtype=torch.bfloat16)`: the
+matrix products in bf16 (oneDNN's AMX or AVX512-BF16 kernels where the CPU has them), weights
+and Adam in fp32, the one line a PyTorch user adds (what `learner.precision = "bf16"` is
+measured against).
+
 Usage: python3 tools/pytorch_sac_update.py --encoder attn-lstm --threads 1 --seconds 10
 Prints one JSON line: encoder, variant, threads, updates_per_sec (median of the update times).
 """
@@ -183,6 +188,7 @@ def main():
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--k", type=int, default=4)
+    ap.add_argument("--autocast", default="none", choices=["none", "bf16"])
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -194,17 +200,21 @@ def main():
     rewards = torch.randn(b)
     terminals = (torch.rand(b) < 0.05).float()
     sac = Sac(args.encoder, args.variant)
-    for _ in range(2):
-        sac.update(states, mask, actions, rewards, terminals, k)
+    cast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.autocast == "bf16")
+    with cast:
+        for _ in range(2):
+            sac.update(states, mask, actions, rewards, terminals, k)
     times = []
     start = time.perf_counter()
     while time.perf_counter() - start < args.seconds or len(times) < 3:
         t = time.perf_counter()
-        sac.update(states, mask, actions, rewards, terminals, k)
+        with cast:
+            sac.update(states, mask, actions, rewards, terminals, k)
         times.append(time.perf_counter() - t)
     print(json.dumps({
         "encoder": args.encoder,
         "variant": args.variant,
+        "autocast": args.autocast,
         "threads": args.threads,
         "torch": torch.__version__,
         "updates": len(times),
