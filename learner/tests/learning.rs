@@ -120,8 +120,9 @@ fn config(algorithm: AlgorithmKind, encoder: EncoderKind, k: u32) -> (LearnerCon
             initial_alpha: 0.2,
             gamma: 0.95,
             batch_size: 64,
-            // The default precision, auto: on a CPU with AMX the fused engine's products of
-            // these sizes (64 x 64 x 64 and up) run in bf16, so these tests learn with it on.
+            // On a CPU with AMX or AVX512-BF16 the fused engine's products of these sizes
+            // (64 x 64 x 64 and up) run in bf16: these tests learn with it on.
+            precision: alsac_common::config::Precision::Auto,
             ..LearnerConfig::default()
         },
         NetsConfig {

@@ -265,7 +265,9 @@ pub struct LearnerConfig {
     /// rounding). Default `fused`.
     pub engine: LearnerEngine,
     /// `auto`, `bf16` or `fp32`: the fused engine's matrix-product inputs (weights, Adam and
-    /// sums stay fp32). Default `auto` (bf16 on AMX, detected at start; else fp32).
+    /// sums stay fp32). Default `fp32`, until a full training run in bf16 has been shown to
+    /// learn what fp32 learns (RESULTS.md's figures are fp32); `auto` picks bf16 where the
+    /// CPU has AMX or AVX512-BF16 (BENCHMARKS.md has the speed).
     pub precision: Precision,
 }
 
@@ -292,7 +294,7 @@ impl Default for LearnerConfig {
             keep_checkpoints: 3,
             threads: 1,
             engine: LearnerEngine::Fused,
-            precision: Precision::Auto,
+            precision: Precision::Fp32,
         }
     }
 }

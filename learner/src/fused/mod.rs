@@ -75,7 +75,14 @@ pub fn precision_line(precision: Precision) -> String {
             "matrix products in bf16 on {} (fp32 sums, weights and Adam)",
             b.name()
         ),
-        (Precision::Fp32, None) => "matrix products in fp32 (learner.precision = fp32)".into(),
+        (Precision::Fp32, None) => match kernels::bf16::backend() {
+            Some(b) => format!(
+                "matrix products in fp32 (learner.precision = fp32; this CPU has {}: \
+                 \"auto\" runs them in bf16)",
+                b.name()
+            ),
+            None => "matrix products in fp32 (learner.precision = fp32)".into(),
+        },
         (Precision::Bf16, None) => "notice: learner.precision = bf16, but this CPU has neither \
              AMX bf16 tiles nor AVX512-BF16: matrix products in fp32"
             .into(),
