@@ -33,3 +33,18 @@ pub fn unique_run_id(stem: &str) -> RunId {
     id.truncate(40);
     RunId::new(&id).unwrap_or_else(|_| RunId::new("alsac").expect("literal id is valid"))
 }
+
+/// The run config in `path`, or the embedded default (validated) without one.
+pub fn load_config(
+    path: Option<&std::path::Path>,
+) -> anyhow::Result<alsac_common::config::RunConfig> {
+    use alsac_common::config::{embedded_origin, RunConfig};
+    match path {
+        Some(path) => Ok(RunConfig::from_toml_file(path)?),
+        None => {
+            let c = RunConfig::embedded();
+            c.validate(embedded_origin())?;
+            Ok(c)
+        }
+    }
+}

@@ -1,11 +1,11 @@
 //! `alsac`: the one command users run.
 //!
-//! Over 600 lines: the clap definitions of every subcommand and their dispatch; moving each
-//! subcommand's arguments next to its module is the seam.
+//! The clap definitions of every subcommand and their dispatch; `alsac bench`'s live beside
+//! the benchmarks (`alsac_launch::bench::cli`).
 
 use std::path::PathBuf;
 
-use alsac_common::config::{embedded_origin, RunConfig};
+use alsac_common::config::RunConfig;
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 
@@ -130,7 +130,7 @@ enum Command {
     /// Measure parts of the system on this machine.
     Bench {
         #[command(subcommand)]
-        command: BenchCommand,
+        command: alsac_launch::bench::cli::BenchCommand,
     },
     /// Robot description tools.
     Robot {
@@ -234,107 +234,8 @@ enum ConfigCommand {
     },
 }
 
-#[derive(Debug, Subcommand)]
-enum BenchCommand {
-    /// Environment steps per second with a random policy (one core).
-    Env {
-        /// Environments in the VecEnv.
-        #[arg(long, default_value_t = 1)]
-        envs: usize,
-        /// Seconds to run.
-        #[arg(long, default_value_t = 5.0)]
-        seconds: f64,
-        /// Also write `{"env_steps_per_sec": N, "envs": E}` here.
-        #[arg(long)]
-        json: Option<PathBuf>,
-        /// Config file (TOML); default: the embedded paper defaults.
-        #[arg(long)]
-        config: Option<PathBuf>,
-    },
-    /// Replay table insert and sample rates (one core).
-    Replay {
-        /// Seconds of sampling per sampler.
-        #[arg(long, default_value_t = 2.0)]
-        seconds: f64,
-        /// Also write the results as JSON here.
-        #[arg(long)]
-        json: Option<PathBuf>,
-    },
-    /// The learner's updates per second on synthetic batches of the config's shape: SAC with
-    /// each encoder (mlp, lstm, attn-lstm) and each thread count, the FLOPs of an update, and
-    /// the actors' inference latency at batch 1 and 8.
-    Learner {
-        /// Config file (TOML); default: the embedded paper defaults.
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// Only this algorithm, as configured (implies --single).
-        #[arg(long, value_enum)]
-        algo: Option<alsac_launch::train::Algo>,
-        /// Measure the config as it is, once (what `bench system` runs), instead of the sweep.
-        #[arg(long)]
-        single: bool,
-        /// Thread counts of the sweep.
-        #[arg(long, value_delimiter = ',', default_values_t = vec![1usize, 2])]
-        threads: Vec<usize>,
-        /// `fused` or `candle` (default: the config's `learner.engine`).
-        #[arg(long)]
-        engine: Option<String>,
-        /// `auto`, `bf16` or `fp32`: the fused engine's matrix products (default: the
-        /// config's `learner.precision`).
-        #[arg(long)]
-        precision: Option<String>,
-        /// Seconds per measurement.
-        #[arg(long, default_value_t = 10.0)]
-        seconds: f64,
-        /// Also write the results as JSON here.
-        #[arg(long)]
-        json: Option<PathBuf>,
-    },
-    /// The whole system: collection alone, the standalone learner, then everything.
-    System {
-        /// Config file (TOML); default: the embedded paper defaults.
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// The algorithm (sets `learner.algorithm` and `nets.encoder`).
-        #[arg(long, value_enum)]
-        algo: Option<alsac_launch::train::Algo>,
-        /// Actor processes.
-        #[arg(long)]
-        actors: Option<u32>,
-        /// Environments per actor.
-        #[arg(long)]
-        envs_per_actor: Option<u32>,
-        /// Seconds each phase is measured (after 5 s of warm-up).
-        #[arg(long, default_value_t = 10.0)]
-        seconds: f64,
-        /// Standalone-learner / full-system pairs, measured back to back (the median
-        /// efficiency is reported).
-        #[arg(long, default_value_t = 3)]
-        repeats: usize,
-        /// Also write the results as JSON here.
-        #[arg(long)]
-        json: Option<PathBuf>,
-    },
-    /// Transport throughput and sample round trip between two processes.
-    Transport {
-        /// Repeats per measurement (the median is reported).
-        #[arg(long, default_value_t = 3)]
-        repeats: usize,
-        /// Also write the results as JSON here.
-        #[arg(long)]
-        json: Option<PathBuf>,
-    },
-}
-
 fn load(config: Option<&PathBuf>) -> Result<RunConfig> {
-    match config {
-        Some(path) => Ok(RunConfig::from_toml_file(path)?),
-        None => {
-            let c = RunConfig::embedded();
-            c.validate(embedded_origin())?;
-            Ok(c)
-        }
-    }
+    alsac_launch::load_config(config.map(PathBuf::as_path))
 }
 
 fn finish(outcome: &alsac_launch::train::RunOutcome) -> Result<()> {
@@ -481,129 +382,7 @@ fn main() -> Result<()> {
             print!("{}", load(config.as_ref())?.to_toml_string()?);
             Ok(())
         }
-        Command::Bench {
-            command: BenchCommand::Transport { repeats, json },
-        } => {
-            let exe = std::env::current_exe().context("locating the alsac binary")?;
-            let result = alsac_launch::bench::transport(&exe, repeats.max(1))?;
-            alsac_launch::bench::report_transport(&result, json.as_ref())
-        }
-        Command::Bench {
-            command:
-                BenchCommand::Learner {
-                    config,
-                    algo,
-                    single,
-                    threads,
-                    engine,
-                    precision,
-                    seconds,
-                    json,
-                },
-        } => {
-            let single = single || algo.is_some();
-            let mut config =
-                alsac_launch::train::resolve_config(&alsac_launch::train::TrainOptions {
-                    config,
-                    algo,
-                    ..Default::default()
-                })?;
-            if let Some(engine) = engine {
-                config.learner.engine = match engine.as_str() {
-                    "fused" => alsac_common::config::LearnerEngine::Fused,
-                    "candle" => alsac_common::config::LearnerEngine::Candle,
-                    other => bail!("--engine {other:?}: expected fused or candle"),
-                };
-            }
-            if let Some(p) = precision {
-                use alsac_common::config::Precision;
-                config.learner.precision = match p.as_str() {
-                    "auto" => Precision::Auto,
-                    "bf16" => Precision::Bf16,
-                    "fp32" => Precision::Fp32,
-                    other => bail!("--precision {other:?}: expected auto, bf16 or fp32"),
-                };
-            }
-            eprintln!(
-                "bench learner: {}",
-                alsac_learner::fused::precision_line(config.learner.precision)
-            );
-            if !single {
-                let suite =
-                    alsac_launch::bench::learner::learner_suite(&config, seconds, &threads)?;
-                return alsac_launch::bench::learner::report_suite(&suite, json.as_ref());
-            }
-            let r = alsac_launch::bench::learner::learner(&config, seconds)?;
-            println!(
-                "{}: {:.2} updates/s ({:.1} ms per update, batch {}, K {}, {} threads, {} updates)",
-                r.algorithm,
-                r.updates_per_sec,
-                r.ms_per_update,
-                r.batch_size,
-                r.history_len,
-                r.threads,
-                r.updates
-            );
-            if let (Some(steps), Some(mb)) = (r.env_steps_per_sec, r.minibatch_steps_per_sec) {
-                println!(
-                    "  (PPO: an update is one iteration; {steps:.0} env steps/s consumed, {mb:.0} minibatch steps/s)"
-                );
-            }
-            if let Some(path) = json {
-                std::fs::write(&path, serde_json::to_string_pretty(&r)?)
-                    .with_context(|| format!("writing {}", path.display()))?;
-            }
-            Ok(())
-        }
-        Command::Bench {
-            command:
-                BenchCommand::System {
-                    config,
-                    algo,
-                    actors,
-                    envs_per_actor,
-                    seconds,
-                    repeats,
-                    json,
-                },
-        } => {
-            let config = alsac_launch::train::resolve_config(&alsac_launch::train::TrainOptions {
-                config,
-                algo,
-                actors,
-                envs_per_actor,
-                ..Default::default()
-            })?;
-            let r = alsac_launch::bench::system::system(&config, seconds, repeats)?;
-            alsac_launch::bench::system::report_system(&r, json.as_ref())
-        }
-        Command::Bench {
-            command: BenchCommand::Replay { seconds, json },
-        } => {
-            let result = alsac_launch::bench::replay(seconds)?;
-            alsac_launch::bench::report_replay(&result, json.as_ref())
-        }
-        Command::Bench {
-            command:
-                BenchCommand::Env {
-                    envs,
-                    seconds,
-                    json,
-                    config,
-                },
-        } => {
-            let config = load(config.as_ref())?;
-            let result = alsac_launch::bench::env(&config, envs.max(1), seconds)?;
-            println!(
-                "{:.0} env steps/s ({} envs, one core)",
-                result.env_steps_per_sec, result.envs
-            );
-            if let Some(path) = json {
-                std::fs::write(&path, serde_json::to_string_pretty(&result)?)
-                    .with_context(|| format!("writing {}", path.display()))?;
-            }
-            Ok(())
-        }
+        Command::Bench { command } => command.run(),
         Command::Robot {
             command: RobotCommand::Fk { urdf, q },
         } => {

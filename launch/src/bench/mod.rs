@@ -3,6 +3,7 @@
 //! `alsac bench transport` measures the iceoryx2 transport between two real processes: this
 //! process publishes, a child `alsac transport-probe` receives (or serves sample requests).
 
+pub mod cli;
 pub mod learner;
 pub mod ppo;
 pub mod system;

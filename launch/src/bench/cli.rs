@@ -1,0 +1,215 @@
+//! `alsac bench`'s subcommands: their arguments and what each runs.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::Subcommand;
+
+/// What `alsac bench` measures.
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Environment steps per second with a random policy (one core).
+    Env {
+        /// Environments in the VecEnv.
+        #[arg(long, default_value_t = 1)]
+        envs: usize,
+        /// Seconds to run.
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f64,
+        /// Also write `{"env_steps_per_sec": N, "envs": E}` here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Config file (TOML); default: the embedded paper defaults.
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+    /// Replay table insert and sample rates (one core).
+    Replay {
+        /// Seconds of sampling per sampler.
+        #[arg(long, default_value_t = 2.0)]
+        seconds: f64,
+        /// Also write the results as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// The learner's updates per second on synthetic batches of the config's shape: SAC with
+    /// each encoder (mlp, lstm, attn-lstm) and each thread count, the FLOPs of an update, and
+    /// the actors' inference latency at batch 1 and 8.
+    Learner {
+        /// Config file (TOML); default: the embedded paper defaults.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Only this algorithm, as configured (implies --single).
+        #[arg(long, value_enum)]
+        algo: Option<crate::train::Algo>,
+        /// Measure the config as it is, once (what `bench system` runs), instead of the sweep.
+        #[arg(long)]
+        single: bool,
+        /// Thread counts of the sweep.
+        #[arg(long, value_delimiter = ',', default_values_t = vec![1usize, 2])]
+        threads: Vec<usize>,
+        /// `fused` or `candle` (default: the config's `learner.engine`).
+        #[arg(long)]
+        engine: Option<String>,
+        /// `auto`, `bf16` or `fp32`: the fused engine's matrix products (default: the
+        /// config's `learner.precision`).
+        #[arg(long)]
+        precision: Option<String>,
+        /// Seconds per measurement.
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        /// Also write the results as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// The whole system: collection alone, the standalone learner, then everything.
+    System {
+        /// Config file (TOML); default: the embedded paper defaults.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// The algorithm (sets `learner.algorithm` and `nets.encoder`).
+        #[arg(long, value_enum)]
+        algo: Option<crate::train::Algo>,
+        /// Actor processes.
+        #[arg(long)]
+        actors: Option<u32>,
+        /// Environments per actor.
+        #[arg(long)]
+        envs_per_actor: Option<u32>,
+        /// Seconds each phase is measured (after 5 s of warm-up).
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        /// Standalone-learner / full-system pairs, measured back to back (the median
+        /// efficiency is reported).
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+        /// Also write the results as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// Transport throughput and sample round trip between two processes.
+    Transport {
+        /// Repeats per measurement (the median is reported).
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+        /// Also write the results as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+}
+
+impl BenchCommand {
+    /// Runs the measurement and prints (and with `--json` writes) its results.
+    pub fn run(self) -> Result<()> {
+        match self {
+            Self::Transport { repeats, json } => {
+                let exe = std::env::current_exe().context("locating the alsac binary")?;
+                let result = crate::bench::transport(&exe, repeats.max(1))?;
+                crate::bench::report_transport(&result, json.as_ref())
+            }
+            Self::Learner {
+                config,
+                algo,
+                single,
+                threads,
+                engine,
+                precision,
+                seconds,
+                json,
+            } => {
+                let single = single || algo.is_some();
+                let mut config = crate::train::resolve_config(&crate::train::TrainOptions {
+                    config,
+                    algo,
+                    ..Default::default()
+                })?;
+                if let Some(engine) = engine {
+                    config.learner.engine = match engine.as_str() {
+                        "fused" => alsac_common::config::LearnerEngine::Fused,
+                        "candle" => alsac_common::config::LearnerEngine::Candle,
+                        other => bail!("--engine {other:?}: expected fused or candle"),
+                    };
+                }
+                if let Some(p) = precision {
+                    use alsac_common::config::Precision;
+                    config.learner.precision = match p.as_str() {
+                        "auto" => Precision::Auto,
+                        "bf16" => Precision::Bf16,
+                        "fp32" => Precision::Fp32,
+                        other => bail!("--precision {other:?}: expected auto, bf16 or fp32"),
+                    };
+                }
+                eprintln!(
+                    "bench learner: {}",
+                    alsac_learner::fused::precision_line(config.learner.precision)
+                );
+                if !single {
+                    let suite = crate::bench::learner::learner_suite(&config, seconds, &threads)?;
+                    return crate::bench::learner::report_suite(&suite, json.as_ref());
+                }
+                let r = crate::bench::learner::learner(&config, seconds)?;
+                println!(
+                "{}: {:.2} updates/s ({:.1} ms per update, batch {}, K {}, {} threads, {} updates)",
+                r.algorithm,
+                r.updates_per_sec,
+                r.ms_per_update,
+                r.batch_size,
+                r.history_len,
+                r.threads,
+                r.updates
+            );
+                if let (Some(steps), Some(mb)) = (r.env_steps_per_sec, r.minibatch_steps_per_sec) {
+                    println!(
+                    "  (PPO: an update is one iteration; {steps:.0} env steps/s consumed, {mb:.0} minibatch steps/s)"
+                );
+                }
+                if let Some(path) = json {
+                    std::fs::write(&path, serde_json::to_string_pretty(&r)?)
+                        .with_context(|| format!("writing {}", path.display()))?;
+                }
+                Ok(())
+            }
+            Self::System {
+                config,
+                algo,
+                actors,
+                envs_per_actor,
+                seconds,
+                repeats,
+                json,
+            } => {
+                let config = crate::train::resolve_config(&crate::train::TrainOptions {
+                    config,
+                    algo,
+                    actors,
+                    envs_per_actor,
+                    ..Default::default()
+                })?;
+                let r = crate::bench::system::system(&config, seconds, repeats)?;
+                crate::bench::system::report_system(&r, json.as_ref())
+            }
+            Self::Replay { seconds, json } => {
+                let result = crate::bench::replay(seconds)?;
+                crate::bench::report_replay(&result, json.as_ref())
+            }
+            Self::Env {
+                envs,
+                seconds,
+                json,
+                config,
+            } => {
+                let config = crate::load_config(config.as_deref())?;
+                let result = crate::bench::env(&config, envs.max(1), seconds)?;
+                println!(
+                    "{:.0} env steps/s ({} envs, one core)",
+                    result.env_steps_per_sec, result.envs
+                );
+                if let Some(path) = json {
+                    std::fs::write(&path, serde_json::to_string_pretty(&result)?)
+                        .with_context(|| format!("writing {}", path.display()))?;
+                }
+                Ok(())
+            }
+        }
+    }
+}
