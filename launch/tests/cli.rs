@@ -52,6 +52,55 @@ fn train_checks_its_command_line_options_before_creating_anything() {
 }
 
 #[test]
+fn bench_learner_says_what_precision_it_measured() {
+    let out = alsac(&["bench", "learner", "--precision", "fp16"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--precision") && err.contains("bf16"), "{err}");
+    let dir = std::env::temp_dir().join(format!("alsac-cli-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    let json = dir.join("learner.json");
+    let json_arg = json.to_str().expect("utf-8 path");
+    let run = |precision: &str| {
+        let out = alsac(&[
+            "bench",
+            "learner",
+            "--algo",
+            "sac",
+            "--seconds",
+            "0.2",
+            "--precision",
+            precision,
+            "--json",
+            json_arg,
+        ]);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let text = std::fs::read_to_string(&json).expect("the JSON was written");
+        let v: serde_json::Value = serde_json::from_str(&text).expect("JSON");
+        (
+            v["precision"].as_str().expect("precision").to_owned(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    };
+    let (p, line) = run("fp32");
+    assert_eq!(p, "fp32", "{line}");
+    // bf16 where the CPU runs a bf16 kernel, else fp32 with a notice saying so.
+    let (p, line) = run("bf16");
+    if alsac_learner::fused::bf16_products(alsac_common::config::Precision::Bf16) {
+        assert_eq!(p, "bf16", "{line}");
+        assert!(line.contains("in bf16 on"), "{line}");
+    } else {
+        assert_eq!(p, "fp32", "{line}");
+        assert!(line.contains("notice"), "{line}");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
 fn robot_fk_prints_every_link_as_json() {
     let urdf = concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/panda/panda.urdf");
     let out = alsac(&[
