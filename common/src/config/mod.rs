@@ -267,7 +267,7 @@ pub struct LearnerConfig {
     /// `auto`, `bf16` or `fp32`: the fused engine's matrix-product inputs (weights, Adam and
     /// sums stay fp32). Default `fp32`, until a full training run in bf16 has been shown to
     /// learn what fp32 learns (RESULTS.md's figures are fp32); `auto` picks bf16 where the
-    /// CPU has AMX or AVX512-BF16 (BENCHMARKS.md has the speed).
+    /// CPU has AMX tiles (BENCHMARKS.md has the speed).
     pub precision: Precision,
 }
 
@@ -303,10 +303,10 @@ impl Default for LearnerConfig {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Precision {
-    /// bf16 where the CPU and the OS allow it (AMX tiles), else fp32.
+    /// bf16 where the CPU and the OS allow AMX tiles, else fp32.
     Auto,
-    /// bf16 products (fp32 sums, fp32 weights, Adam and everything else); fp32 with a notice
-    /// where the CPU cannot.
+    /// bf16 products (fp32 sums, fp32 weights, Adam and everything else): on AMX tiles, else
+    /// on AVX512-BF16 (slower than fp32, said at start), else fp32 with a notice.
     Bf16,
     /// fp32 everywhere.
     Fp32,

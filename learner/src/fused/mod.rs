@@ -54,12 +54,15 @@ impl From<LayoutError> for AlgorithmError {
     }
 }
 
-/// The bf16 kernel `precision` gives on this machine, if any.
+/// The bf16 kernel `precision` gives on this machine, if any. `auto` takes only the AMX tiles:
+/// the AVX512-BF16 kernel runs at about half of `gemm`'s fp32 rate here (BENCHMARKS.md), so it
+/// serves only an explicit `bf16` on a CPU without tiles.
 pub fn bf16_backend(precision: Precision) -> Option<kernels::bf16::Backend> {
-    if precision == Precision::Fp32 {
-        None
-    } else {
-        kernels::bf16::backend()
+    use kernels::bf16::{backend, Backend};
+    match precision {
+        Precision::Fp32 => None,
+        Precision::Auto => backend().filter(|b| *b == Backend::Amx),
+        Precision::Bf16 => backend(),
     }
 }
 
@@ -71,6 +74,10 @@ pub fn bf16_products(precision: Precision) -> bool {
 /// The line a learner prints at start: what its products run in, and why.
 pub fn precision_line(precision: Precision) -> String {
     match (precision, bf16_backend(precision)) {
+        (_, Some(kernels::bf16::Backend::Avx512)) => "matrix products in bf16 on AVX512-BF16 \
+             (fp32 sums, weights and Adam); notice: this kernel is slower than fp32 (about half \
+             its rate where measured), learner.precision = auto would use fp32 here"
+            .into(),
         (_, Some(b)) => format!(
             "matrix products in bf16 on {} (fp32 sums, weights and Adam)",
             b.name()
@@ -87,7 +94,7 @@ pub fn precision_line(precision: Precision) -> String {
              AMX bf16 tiles nor AVX512-BF16: matrix products in fp32"
             .into(),
         (Precision::Auto, None) => {
-            "matrix products in fp32 (neither AMX bf16 nor AVX512-BF16 on this CPU)".into()
+            "matrix products in fp32 (no AMX bf16 tiles on this CPU or kernel)".into()
         }
     }
 }

@@ -5,6 +5,12 @@
 //! packing, the caches and the edge handling: a B tile row (64 bytes) is 16 columns' pairs
 //! along k, one zmm register; an A tile row holds a row's 16 pairs, each broadcast in turn.
 //! A 32 x 32 block of C is computed as four strips of 8 rows x 32 columns (16 accumulators).
+//!
+//! Measured here (BENCHMARKS.md): 82-91 GFLOP/s on the paper's products, about half of
+//! `gemm`'s fp32 AVX-512 kernel (each `vdpbf16ps` waits on a broadcast load of A's pair), so
+//! `learner.precision = "auto"` does not pick it; only an explicit `"bf16"` on a CPU without
+//! AMX does. A register-blocked kernel (A pairs loaded once per strip) is the way to the 2x
+//! over fp32 that the instruction allows.
 
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
