@@ -3,8 +3,11 @@
 //! the checks before any child starts and the episode metrics live in `run_dir`,
 //! `preflight` and `episodes`.
 //!
-//! Over 600 lines: `supervise` is one loop (children, metrics, progress, stop); a `Children
-//! { replay, learner, actors }` struct and a progress module (issue 17) are the next seams.
+//! The command-line options and the config they resolve to are in `options`. `supervise` is
+//! one loop (children, metrics, progress, stop); a `Children { replay, learner, actors }`
+//! struct is its next seam.
+
+mod options;
 
 use std::collections::VecDeque;
 use std::fs;
@@ -13,7 +16,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
-use alsac_common::config::{AlgorithmKind, EncoderKind, RewardVariant, RunConfig, Task};
+use alsac_common::config::{AlgorithmKind, RunConfig};
 use alsac_common::transport::topology::Topology;
 use alsac_common::transport::Transport;
 use alsac_common::wire::{EpisodeSummary, ReplayStats};
@@ -30,111 +33,8 @@ pub use crate::supervisor::ACTOR_NICE;
 use crate::supervisor::{install_stop_flag, write_pids, Supervised, MAX_RESTARTS};
 pub(crate) use crate::supervisor::{last_json_line, spawn_child};
 
-/// The algorithms of the paper as `--algo` names them.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum Algo {
-    /// SAC with the MLP encoder.
-    Sac,
-    /// SAC with the LSTM encoder.
-    LstmSac,
-    /// SAC with the attention + LSTM encoder (the paper's).
-    AlSac,
-    /// TD3 with the MLP encoder.
-    Td3,
-    /// PPO with the MLP encoder (on-policy: no replay server).
-    Ppo,
-}
-
-/// The tasks as `--env` names them.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum EnvName {
-    /// delta = 0.1 m.
-    Env1,
-    /// delta = 0.05 m.
-    Env2,
-}
-
-/// What `alsac train` was asked.
-#[derive(Debug, Clone, Default)]
-pub struct TrainOptions {
-    /// `--config`.
-    pub config: Option<PathBuf>,
-    /// `--env`.
-    pub env: Option<EnvName>,
-    /// `--algo`.
-    pub algo: Option<Algo>,
-    /// `--actors`.
-    pub actors: Option<u32>,
-    /// `--envs-per-actor`.
-    pub envs_per_actor: Option<u32>,
-    /// `--episodes`.
-    pub episodes: Option<u64>,
-    /// `--seed`.
-    pub seed: Option<u64>,
-    /// `--reward`.
-    pub reward: Option<RewardVariant>,
-    /// `--run-dir`.
-    pub run_dir: Option<PathBuf>,
-}
-
-/// The config of a new run: the file (or the embedded defaults) with the options applied.
-pub fn resolve_config(opts: &TrainOptions) -> Result<RunConfig> {
-    let (mut config, origin) = match &opts.config {
-        Some(path) => (RunConfig::from_toml_file(path)?, path.clone()),
-        None => (
-            RunConfig::embedded(),
-            alsac_common::config::embedded_origin().to_path_buf(),
-        ),
-    };
-    if let Some(env) = opts.env {
-        config.env.task = match env {
-            EnvName::Env1 => Task::Env1,
-            EnvName::Env2 => Task::Env2,
-        };
-    }
-    if let Some(algo) = opts.algo {
-        let (algorithm, encoder) = match algo {
-            Algo::Sac => (AlgorithmKind::Sac, EncoderKind::Mlp),
-            Algo::LstmSac => (AlgorithmKind::Sac, EncoderKind::Lstm),
-            Algo::AlSac => (AlgorithmKind::Sac, EncoderKind::AttnLstm),
-            Algo::Td3 => (AlgorithmKind::Td3, EncoderKind::Mlp),
-            Algo::Ppo => (AlgorithmKind::Ppo, EncoderKind::Mlp),
-        };
-        config.learner.algorithm = algorithm;
-        config.nets.encoder = encoder;
-    }
-    if let Some(n) = opts.actors {
-        config.run.actors = n;
-    }
-    if let Some(n) = opts.envs_per_actor {
-        config.actor.envs_per_actor = n;
-    }
-    if let Some(n) = opts.episodes {
-        config.run.episodes = n;
-    }
-    if let Some(s) = opts.seed {
-        config.run.seed = s;
-    }
-    if let Some(r) = opts.reward {
-        config.env.reward = r;
-    }
-    config
-        .validate(&origin)
-        .with_context(|| "after applying the command-line options".to_string())?;
-    Ok(config)
-}
-
-fn algo_name(config: &RunConfig) -> &'static str {
-    match (config.learner.algorithm, config.nets.encoder) {
-        (AlgorithmKind::Td3, _) => "td3",
-        (AlgorithmKind::Ppo, EncoderKind::Mlp) => "ppo",
-        (AlgorithmKind::Ppo, EncoderKind::Lstm) => "lstm-ppo",
-        (AlgorithmKind::Ppo, EncoderKind::AttnLstm) => "al-ppo",
-        (AlgorithmKind::Sac, EncoderKind::Mlp) => "sac",
-        (AlgorithmKind::Sac, EncoderKind::Lstm) => "lstm-sac",
-        (AlgorithmKind::Sac, EncoderKind::AttnLstm) => "al-sac",
-    }
-}
+use options::algo_name;
+pub use options::{expected_duration, resolve_config, Algo, EnvName, TrainOptions};
 
 /// Starts a new run: creates its directory and runs it to the end (or to Ctrl-C).
 pub fn train(opts: &TrainOptions) -> Result<RunOutcome> {
@@ -248,47 +148,6 @@ pub struct RunOutcome {
     pub learner: Option<serde_json::Value>,
     /// The actors' final report lines.
     pub actors: Vec<Option<serde_json::Value>>,
-}
-
-/// Learner updates per second of each encoder in the whole system on the 2 cores here
-/// (BENCHMARKS.md and RESULTS.md: SAC's MLP 55-70, LSTM-SAC about 8, AL-SAC about 2.5), for the
-/// duration printed at the start. Another machine will differ; the progress line's ETA
-/// measures.
-fn updates_per_sec_here(encoder: EncoderKind) -> f64 {
-    match encoder {
-        EncoderKind::Mlp => 60.0,
-        EncoderKind::Lstm => 8.0,
-        EncoderKind::AttnLstm => 2.5,
-    }
-}
-
-/// "SAC (mlp) for 2000 episodes (200000 env steps, 200000 updates): about 0.9 h ..." when
-/// the rate limiter sets the pace (it does by default); `None` with the limiter off.
-pub fn expected_duration(config: &RunConfig) -> Option<String> {
-    let spi = config.replay.samples_per_insert;
-    if spi <= 0.0 || config.learner.algorithm == AlgorithmKind::Ppo {
-        return None;
-    }
-    let steps = config.run.episodes * u64::from(config.env.episode_steps);
-    let updates = steps as f64 * spi / f64::from(config.learner.batch_size.max(1));
-    let rate = updates_per_sec_here(config.nets.encoder);
-    let secs = updates / rate;
-    let mut line = format!(
-        "{} ({:?} encoder) for {} episodes ({steps} env steps, {updates:.0} updates): about \
-         {} at {rate} updates/s, this encoder's rate on 2 cores of the machine it was \
-         measured on",
-        algo_name(config).to_uppercase(),
-        config.nets.encoder,
-        config.run.episodes,
-        crate::progress::human(Duration::from_secs_f64(secs)),
-    );
-    if secs > 86_400.0 {
-        line.push_str(
-            "; more than a day: fewer episodes (--episodes), fewer updates per env step \
-             (replay.samples_per_insert) or SAC's MLP (--algo sac) shorten it",
-        );
-    }
-    Some(line)
 }
 
 fn bar(done: u64, total: u64, width: usize) -> String {
@@ -665,31 +524,4 @@ fn supervise(
         );
     }
     Ok(outcome)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn the_expected_duration_reads_in_human_units_and_warns_past_a_day() {
-        let mut c = RunConfig::default();
-        let line = expected_duration(&c).expect("the limiter is on by default");
-        assert!(line.contains("about 55 min"), "{line}");
-        assert!(!line.contains("more than a day"), "{line}");
-        // The paper's AL-SAC budget: 10,000 episodes at 2.5 updates/s.
-        c.nets.encoder = EncoderKind::AttnLstm;
-        c.run.episodes = 10_000;
-        let line = expected_duration(&c).expect("limiter on");
-        assert!(line.contains("about 4 d 15 h"), "{line}");
-        assert!(
-            line.contains("more than a day") && line.contains("--episodes"),
-            "{line}"
-        );
-        c.replay.samples_per_insert = 0.0;
-        assert!(
-            expected_duration(&c).is_none(),
-            "no estimate with the limiter off"
-        );
-    }
 }
