@@ -1,5 +1,5 @@
 //! bf16 matrix products with fp32 sums: on Intel's AMX tile unit, or with AVX512-BF16's
-//! `vdpbf16ps` where a CPU has that and no tiles ([`super::bf16_dot`]).
+//! `vdpbf16ps` where a CPU has that and no tiles (`kernels::bf16_dot`).
 //!
 //! Hand-written because nothing pinned does it: `gemm` 0.19 (the kernels under candle and
 //! [`super::mm`]) has no bf16 type, and its only "amx" is Apple's (`experimental-apple-amx`);
