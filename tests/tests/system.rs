@@ -249,12 +249,17 @@ fn killed_children_are_restarted_and_continue_from_their_state() -> Result<()> {
         pid_of(&run, "actor-0").filter(|p| *p != actor && *p != 0 && alive(*p))
     })?;
 
-    // The replay server: it restores its newest snapshot.
+    // The replay server: it restores its newest snapshot. Only a finished one counts: the file
+    // being written is `snapshot-N.bin.tmp`, and a kill while only that exists leaves nothing
+    // to restore (this test once timed out so).
     wait_for("a replay snapshot", Duration::from_secs(30), || {
         std::fs::read_dir(run.join("replay"))
             .ok()?
             .flatten()
-            .any(|e| e.file_name().to_string_lossy().starts_with("snapshot-"))
+            .any(|e| {
+                let name = e.file_name().to_string_lossy().into_owned();
+                name.starts_with("snapshot-") && name.ends_with(".bin")
+            })
             .then_some(())
     })?;
     let replay = pid_of(&run, "replay").context("replay pid")?;
