@@ -17,7 +17,8 @@
 //! are broadcast or a checkpoint is taken.
 //!
 //! The update's phases share one workspace struct; the layer code is in `kernels`, the flat
-//! parameter groups and their Adam in `group`.
+//! parameter groups and their Adam in `group`. Just over 600 lines: `step` is one update's
+//! phases in order; the precision helpers at the top are the next piece to move out.
 
 // Numeric kernels: index loops over several equal-length slices read more plainly than
 // zipped iterators, and layer passes take their tensors as arguments.
