@@ -3,7 +3,19 @@
 //! defaults): the clipped surrogate, GAE(lambda), an optional clipped value loss, an entropy
 //! bonus, advantages normalised per minibatch, several epochs of shuffled minibatches over each
 //! rollout, the global gradient norm clipped, and an early stop when the approximate KL
-//! divergence from the collecting policy passes 1.5 x `target_kl`.
+//! divergence from the iteration's starting policy passes 1.5 x `target_kl`.
+//!
+//! The actors collect the next rollout while the learner trains on the last (`max_policy_lag`
+//! 1), so a rollout's collecting ("behaviour") policy is one iteration older than the policy an
+//! iteration starts from. The update is decoupled PPO (Hilton et al. 2021, "Batch size-
+//! invariance for policy optimization"): the ratio that is clipped and the KL that stops the
+//! epochs are taken against the *proximal* policy, the one the iteration starts from, and each
+//! item's surrogate is weighted by `pi_prox / pi_behaviour` (not truncated: with a lag of one
+//! iteration the weights stay near 1; `lag_kl` in the statistics says how near). Without the
+//! lag the two policies are one and this is the ordinary PPO update. Measured against the
+//! behaviour policy instead (the first version), the KL of the lag alone passed the stop on
+//! about half of the iterations before their first minibatch, so those iterations trained
+//! neither network.
 //!
 //! The networks are `common::nets::onpolicy`'s (a diagonal Gaussian policy with a learned
 //! log-std, and a value network), each on its own encoder of `[nets]`, so PPO runs over the
@@ -34,6 +46,9 @@ use crate::algorithm::{
     adam_states, check_vars, export, export_adam, finite, group, load_adams, load_vars,
     normal_values, AlgorithmError, AlgorithmState, CandleError,
 };
+
+/// Windows per forward pass when the proximal log-probabilities are computed.
+const LOG_PROB_CHUNK: usize = 1024;
 
 /// One iteration's data: N segments of T consecutive steps of one env each, collected by the
 /// policy whose log-probabilities and values they carry. Every column is segment-major.
@@ -142,16 +157,18 @@ pub fn gae(
     }
 }
 
-/// The clipped surrogate loss, `-mean(min(r A, clip(r, 1 - eps, 1 + eps) A))`, over `[B]`
-/// tensors of ratios and advantages.
-pub fn clipped_surrogate_loss(
+/// Decoupled PPO's clipped surrogate, `-mean(w min(r A, clip(r, 1 - eps, 1 + eps) A))`: `r` the
+/// ratio to the proximal policy, `w` the proximal over the behaviour probability (a constant),
+/// all `[B]`. With every `w` 1 it is PPO's clipped surrogate.
+pub fn decoupled_surrogate_loss(
     ratio: &Tensor,
+    weights: &Tensor,
     advantages: &Tensor,
     clip: f64,
 ) -> Result<Tensor, CandleError> {
     let unclipped = (ratio * advantages)?;
     let clipped = (ratio.clamp(1.0 - clip, 1.0 + clip)? * advantages)?;
-    unclipped.minimum(&clipped)?.mean_all()?.neg()
+    (unclipped.minimum(&clipped)? * weights)?.mean_all()?.neg()
 }
 
 /// The value loss, `0.5 mean((v - R)^2)`, or with a clip `c` around the collecting value,
@@ -182,9 +199,12 @@ pub struct PpoStats {
     pub value_loss: f32,
     /// The policy's entropy.
     pub entropy: f32,
-    /// The approximate KL from the collecting policy, `mean((r - 1) - ln r)`, of the last
-    /// minibatch looked at.
+    /// The approximate KL from the iteration's starting (proximal) policy, `mean((r - 1) - ln r)`,
+    /// of the last minibatch looked at.
     pub approx_kl: f32,
+    /// The approximate KL from the collecting (behaviour) policy to the proximal one over the
+    /// whole rollout, `mean((w - 1) - ln w)`: what the policy lag cost. 0 without a lag.
+    pub lag_kl: f32,
     /// Share of items whose ratio left [1 - eps, 1 + eps].
     pub clip_fraction: f32,
     /// Optimiser steps this iteration.
@@ -223,6 +243,7 @@ pub struct Ppo {
     returns: Vec<f32>,
     order: Vec<u32>,
     noise: Vec<f32>,
+    weights: Vec<f32>,
 }
 
 impl Ppo {
@@ -269,6 +290,7 @@ impl Ppo {
             returns: Vec::new(),
             order: Vec::new(),
             noise: Vec::new(),
+            weights: Vec::new(),
         })
     }
 
@@ -350,7 +372,22 @@ impl Ppo {
         let states = Tensor::from_slice(batch.states, (total, k, OBS_DIM), dev)?;
         let mask = Tensor::from_slice(batch.mask, (total, k), dev)?;
         let actions = Tensor::from_slice(batch.actions, (total, ACTION_DIM), dev)?;
-        let old_log_probs = Tensor::from_slice(batch.log_probs, total, dev)?;
+        let prox = self.log_probs_of(&states, &mask, &actions)?;
+        let mut lag_kl = 0.0f64;
+        self.weights.clear();
+        for (p, b) in prox.iter().zip(batch.log_probs) {
+            let log_w = f64::from(p - b);
+            let w = log_w.exp();
+            lag_kl += (w - 1.0) - log_w;
+            self.weights.push(w as f32);
+        }
+        stats.lag_kl = finite(
+            (lag_kl / total as f64) as f32,
+            "PPO's policy-lag KL",
+            self.iterations,
+        )?;
+        let prox_log_probs = Tensor::from_slice(&prox, total, dev)?;
+        let weights = Tensor::from_slice(&self.weights, total, dev)?;
         let old_values = Tensor::from_slice(batch.values, total, dev)?;
         let advantages = Tensor::from_slice(&self.advantages, total, dev)?;
         let returns = Tensor::from_slice(&self.returns, total, dev)?;
@@ -368,7 +405,7 @@ impl Ppo {
                 let (mean, log_std) = self.policy.distribution(&s, &m)?;
                 let log_prob =
                     diag_gaussian_log_prob(&mean, &log_std, &actions.index_select(&idx, 0)?)?;
-                let log_ratio = (log_prob - old_log_probs.index_select(&idx, 0)?)?;
+                let log_ratio = (log_prob - prox_log_probs.index_select(&idx, 0)?)?;
                 let ratio = log_ratio.exp()?;
                 let kl = ((&ratio - 1.0)? - &log_ratio)?
                     .mean_all()?
@@ -387,7 +424,8 @@ impl Ppo {
                     let std = (centred.sqr()?.sum_all()? / (chunk.len() - 1) as f64)?.sqrt()?;
                     adv = centred.broadcast_div(&(std + 1e-8)?)?;
                 }
-                let policy_loss = clipped_surrogate_loss(&ratio, &adv, clip)?;
+                let policy_loss =
+                    decoupled_surrogate_loss(&ratio, &weights.index_select(&idx, 0)?, &adv, clip)?;
                 let v = self.value.value(&s, &m)?;
                 let v_loss = value_loss(
                     &v,
@@ -423,6 +461,30 @@ impl Ppo {
         stats.clip_fraction = (clipped_sum / steps) as f32;
         self.iterations += 1;
         Ok(stats)
+    }
+
+    /// The log-probability of each action under the current policy (no gradient), in chunks
+    /// of `LOG_PROB_CHUNK` windows so that a long rollout's forward pass stays small.
+    fn log_probs_of(
+        &self,
+        states: &Tensor,
+        mask: &Tensor,
+        actions: &Tensor,
+    ) -> Result<Vec<f32>, AlgorithmError> {
+        let total = actions.dims()[0];
+        let mut out = Vec::with_capacity(total);
+        let mut start = 0;
+        while start < total {
+            let len = LOG_PROB_CHUNK.min(total - start);
+            let (mean, log_std) = self.policy.distribution(
+                &states.narrow(0, start, len)?.detach(),
+                &mask.narrow(0, start, len)?,
+            )?;
+            let lp = diag_gaussian_log_prob(&mean, &log_std, &actions.narrow(0, start, len)?)?;
+            out.extend(lp.detach().to_vec1::<f32>()?);
+            start += len;
+        }
+        Ok(out)
     }
 
     /// A fresh permutation of `0..total` (Fisher-Yates from the learner's generator).

@@ -25,7 +25,7 @@ use crate::process::{LearnerError, LearnerReport, LearnerSettings};
 use crate::rollout_queue::{Offer, QueueCounters, Rollout, RolloutQueue};
 
 /// Columns of PPO's `learner.csv`.
-pub const PPO_METRICS_HEADER: &str = "updates,wall_secs,policy_loss,value_loss,entropy,approx_kl,clip_fraction,explained_variance,epochs,kl_stopped,updates_per_sec,env_steps,segments_used,segments_stale,segments_rejected";
+pub const PPO_METRICS_HEADER: &str = "updates,wall_secs,policy_loss,value_loss,entropy,approx_kl,clip_fraction,explained_variance,epochs,kl_stopped,updates_per_sec,env_steps,segments_used,segments_stale,segments_rejected,lag_kl";
 
 /// PPO's learner, restored from the newest checkpoint when there is one, that checkpoint, and
 /// a warning for each newer damaged checkpoint that was skipped.
@@ -256,7 +256,7 @@ impl PpoMetrics {
     ) -> Result<(), LearnerError> {
         writeln!(
             self.file,
-            "{updates},{wall:.3},{},{},{},{},{},{},{},{},{ups:.3},{env_steps},{},{},{}",
+            "{updates},{wall:.3},{},{},{},{},{},{},{},{},{ups:.3},{env_steps},{},{},{},{}",
             s.policy_loss,
             s.value_loss,
             s.entropy,
@@ -267,7 +267,8 @@ impl PpoMetrics {
             u8::from(s.kl_stopped),
             q.used,
             q.stale,
-            q.rejected
+            q.rejected,
+            s.lag_kl
         )
         .and_then(|_| self.file.flush())
         .map_err(|source| LearnerError::Metrics {

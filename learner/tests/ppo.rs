@@ -7,7 +7,7 @@ use alsac_common::nets::onpolicy::{diag_gaussian_entropy, diag_gaussian_log_prob
 use alsac_common::rng::Rng;
 use alsac_common::wire::OBS_DIM;
 use alsac_learner::ppo::{
-    clipped_surrogate_loss, explained_variance, gae, value_loss, Ppo, PpoConfig,
+    decoupled_surrogate_loss, explained_variance, gae, value_loss, Ppo, PpoConfig,
 };
 use alsac_learner::rollout_queue::Rollout;
 
@@ -66,10 +66,17 @@ fn the_clipped_surrogate_and_value_losses_match_hand_values() {
     let adv = t1(&[1.0, -2.0, 3.0, -1.0]);
     // min(rA, clip(r) A): 0.5 (0.8 clipped is larger), -2.2, 3.6 (1.2 clipped), -0.8 (clip 0.8).
     let want = -(0.5 - 2.2 + 3.6 - 0.8) / 4.0;
-    let got = clipped_surrogate_loss(&ratio, &adv, 0.2)
+    let got = decoupled_surrogate_loss(&ratio, &t1(&[1.0; 4]), &adv, 0.2)
         .and_then(|t| t.to_scalar::<f32>())
         .expect("loss");
     close(got, want, "surrogate");
+    // Weighted by pi_prox / pi_behaviour item by item, after the min.
+    let w = [2.0, 0.5, 1.0, 0.25];
+    let want = -(2.0 * 0.5 - 0.5 * 2.2 + 3.6 - 0.25 * 0.8) / 4.0;
+    let got = decoupled_surrogate_loss(&ratio, &t1(&w), &adv, 0.2)
+        .and_then(|t| t.to_scalar::<f32>())
+        .expect("weighted loss");
+    close(got, want, "decoupled surrogate");
 
     let v = t1(&[1.0, 3.0]);
     let old = t1(&[0.0, 2.9]);
@@ -368,17 +375,20 @@ fn a_kl_bound_stops_the_epochs_and_a_state_of_another_algorithm_is_refused() {
     let mut histories: Vec<Vec<[f32; OBS_DIM]>> =
         envs.iter_mut().map(|e| vec![e.reset()]).collect();
     let mut r = collect(&mut ppo, &mut envs, &mut histories, 64, 1);
-    // Collected by a policy far from this one: the first minibatch's KL is over the bound.
+    // As if collected by an older policy, each action e times less likely under it than under
+    // this one: the lag is reported (KL (e - 1) - 1) and does not count against the bound,
+    // which measures only this iteration's own movement.
     for lp in &mut r.log_probs {
         *lp -= 1.0;
     }
     let before = all_values(&ppo);
     let stats = ppo.update(&r.batch()).expect("update");
+    close(stats.lag_kl, std::f64::consts::E - 2.0, "the lag's KL");
     assert!(
-        stats.kl_stopped && stats.minibatch_steps == 0 && stats.epochs == 1,
-        "{stats:?}"
+        stats.kl_stopped && stats.minibatch_steps == 1 && stats.epochs == 1,
+        "one step, then the bound of 1e-6 stops the epochs: {stats:?}"
     );
-    assert_eq!(before, all_values(&ppo), "nothing stepped");
+    assert_ne!(before, all_values(&ppo), "the first minibatch stepped");
 
     let mut state = ppo.state().expect("state");
     state.algorithm = "sac".into();
