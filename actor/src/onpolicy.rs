@@ -9,6 +9,13 @@
 //! bootstrap of a truncation); a diverged simulation's step is marked terminal (no bootstrap
 //! from a state that is not finite). Blocked behind a full `rollouts` queue (the learner busy
 //! with its epochs), the send gives up on the stop signal.
+//!
+//! The learner's epochs set the pace ([`RoundQuota`]): an actor collects the rounds one
+//! iteration needs from it for each policy version, plus one round ahead, so that the next
+//! iteration's data is ready when the learner finishes the last one (its policy one iteration
+//! old, within `max_policy_lag`) and no actor collects rounds that could only go stale while the
+//! learner is busy (the first version of this loop collected without a bound: with ten epochs an
+//! iteration, three of four segments would have been dropped unused).
 
 use std::time::{Duration, Instant};
 
@@ -89,6 +96,63 @@ impl OnPolicyNets {
     }
 }
 
+/// How many rounds (one segment per env) an actor may have collected by a given policy version:
+/// `per_version` for every version since the first it saw, plus `per_version` ahead. A version
+/// lower than the first (the learner restarted from an older checkpoint) starts the count
+/// again; after `patience` without a new version one more round is allowed, so a lost segment
+/// can never stall the run for longer than that.
+#[derive(Debug, Clone)]
+pub struct RoundQuota {
+    per_version: u64,
+    patience: Duration,
+    first: Option<u64>,
+    rounds: u64,
+    waiting_since: Option<Instant>,
+}
+
+impl RoundQuota {
+    /// `per_version` rounds a version (at least 1).
+    pub fn new(per_version: u64, patience: Duration) -> Self {
+        Self {
+            per_version: per_version.max(1),
+            patience,
+            first: None,
+            rounds: 0,
+            waiting_since: None,
+        }
+    }
+
+    /// Rounds one iteration takes from each actor: `segments` segments an iteration from
+    /// `actors` actors of `envs` envs each, rounded up.
+    pub fn per_version_of(segments: u32, actors: u32, envs: u32) -> u64 {
+        u64::from(segments).div_ceil(u64::from(actors.max(1)) * u64::from(envs.max(1)))
+    }
+
+    /// Whether a round may start now with policy `version` (and, if so, counts it).
+    pub fn try_start(&mut self, version: u64, now: Instant) -> bool {
+        let first = match self.first {
+            Some(f) if version >= f => f,
+            _ => {
+                self.first = Some(version);
+                self.rounds = 0;
+                version
+            }
+        };
+        let allowed = (version - first + 2) * self.per_version;
+        let waited = self
+            .waiting_since
+            .is_some_and(|t| now.duration_since(t) >= self.patience);
+        if self.rounds < allowed || waited {
+            self.rounds += 1;
+            self.waiting_since = None;
+            true
+        } else {
+            self.waiting_since.get_or_insert(now);
+            false
+        }
+    }
+}
+
 /// Collects and publishes rollout segments until `shutdown` (or `max_env_steps`).
 pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, ActorError> {
     let config = &settings.config;
@@ -137,6 +201,16 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
     };
     let mut version: Option<u64> = None;
     let mut last_log = Instant::now();
+    let mut quota = RoundQuota::new(
+        RoundQuota::per_version_of(
+            config
+                .ppo
+                .segments(config.run.actors, config.actor.envs_per_actor),
+            config.run.actors,
+            config.actor.envs_per_actor,
+        ),
+        Duration::from_secs(10),
+    );
     'rounds: while !shutdown.is_triggered()
         && settings.max_env_steps.is_none_or(|m| report.env_steps < m)
     {
@@ -165,6 +239,11 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
             std::thread::sleep(Duration::from_millis(10));
             continue;
         };
+        if !quota.try_start(policy, Instant::now()) {
+            // The learner has what it needs from this actor for now.
+            std::thread::sleep(Duration::from_millis(1));
+            continue;
+        }
         if config.env.reward_ramps() {
             envs.set_reward_at(policy);
         }
@@ -270,4 +349,39 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
     rollouts.close(Duration::from_millis(500))?;
     report.policy_version = version;
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_quota_allows_one_round_ahead_and_one_per_version_after() {
+        assert_eq!(RoundQuota::per_version_of(8, 2, 4), 1);
+        assert_eq!(RoundQuota::per_version_of(9, 2, 4), 2);
+        assert_eq!(RoundQuota::per_version_of(32, 2, 4), 4);
+        let t0 = Instant::now();
+        let mut q = RoundQuota::new(1, Duration::from_secs(10));
+        assert!(
+            q.try_start(5, t0) && q.try_start(5, t0),
+            "this version's round and one ahead"
+        );
+        assert!(
+            !q.try_start(5, t0),
+            "a third round with version 5 could only go stale"
+        );
+        assert!(
+            q.try_start(6, t0) && !q.try_start(6, t0),
+            "one more per version"
+        );
+        assert!(q.try_start(8, t0) && q.try_start(8, t0) && !q.try_start(8, t0));
+        // The learner restarted from an older checkpoint: counting starts again.
+        assert!(q.try_start(2, t0) && q.try_start(2, t0) && !q.try_start(2, t0));
+        // A version that never comes: one more round after the patience, then wait again.
+        let later = t0 + Duration::from_secs(11);
+        assert!(!q.try_start(2, t0 + Duration::from_secs(9)));
+        assert!(q.try_start(2, later) && !q.try_start(2, later));
+        let mut four = RoundQuota::new(4, Duration::from_secs(10));
+        assert_eq!((0..10).filter(|_| four.try_start(0, t0)).count(), 8);
+    }
 }
