@@ -118,6 +118,7 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
     let steps_before = get("sampled_transitions");
     let mut steps_here = 0u64;
     let mut iterations_here = 0u64;
+    let mut last_iteration_end = Instant::now();
     let mut last_checkpoint = (Instant::now(), ppo.iterations());
     let mut rollout = Rollout::default();
     let mut last_rejection_note = Instant::now() - Duration::from_secs(60);
@@ -170,9 +171,10 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
             weights.update_connections()?;
             continue;
         }
-        let t0 = Instant::now();
         let stats = ppo.update(&rollout.batch())?;
-        let secs = t0.elapsed().as_secs_f64();
+        // The pace: wall time since the last iteration ended, waiting for data included.
+        let secs = last_iteration_end.elapsed().as_secs_f64();
+        last_iteration_end = Instant::now();
         iterations_here += 1;
         steps_here += (rollout.segments * rollout.steps) as u64;
         queue.drop_stale(ppo.iterations());

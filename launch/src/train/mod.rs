@@ -305,6 +305,7 @@ fn supervise(
     let mut eta = crate::progress::Eta::new(Duration::from_secs(300));
     let tty = std::io::stderr().is_terminal();
     let (mut last_progress, mut last_plot) = (Instant::now(), Instant::now());
+    let mut last_pace = (Instant::now(), env_steps);
     let mut replay_stats = ReplayStats::default();
     let mut learner_updates = 0u64;
     let mut updates_per_sec = 0.0f32;
@@ -407,14 +408,29 @@ fn supervise(
             let eta = eta
                 .remaining(target - episodes_done.min(target))
                 .map_or_else(|| "-".into(), crate::progress::human);
+            // PPO's learner counts iterations and has no replay server: its pace is the env
+            // steps the episodes report.
+            let dt = last_pace.0.elapsed().as_secs_f64();
+            let steps_per_sec = if dt > 0.0 {
+                env_steps.saturating_sub(last_pace.1) as f64 / dt
+            } else {
+                0.0
+            };
+            last_pace = (Instant::now(), env_steps);
+            let pace = if on_policy {
+                format!("{updates_per_sec:.2} iterations/s | {steps_per_sec:.0} env steps/s")
+            } else {
+                format!(
+                    "{updates_per_sec:.1} updates/s | {:.0} samples/s",
+                    replay_stats.samples_per_sec
+                )
+            };
             let line = format!(
-                "{} {}/{} episodes | {} env steps | success {success:.1}% safety {safety:.1}% (last 20) | {updates_per_sec:.1} updates/s | {:.0} samples/s | lag {policy_lag} | ETA {eta}",
+                "{} {}/{} episodes | {} env steps | success {success:.1}% safety {safety:.1}% (last 20) | {pace} | lag {policy_lag} | ETA {eta}",
                 bar(episodes_done, target, 20),
                 episodes_done,
                 target,
-                // From the episodes (PPO has no replay server to count them).
                 env_steps,
-                replay_stats.samples_per_sec,
             );
             if tty {
                 eprint!("\r{line}\x1b[K");
