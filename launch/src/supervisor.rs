@@ -2,6 +2,7 @@
 //! thread limit, core and death signal), signalling it, its final report line, and the `pids`
 //! file tools and tests read.
 
+use std::collections::VecDeque;
 use std::fs;
 use std::io::BufRead;
 use std::os::unix::process::CommandExt;
@@ -9,14 +10,44 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 
 use crate::run_dir::RunDir;
 
-/// Restarts of one child before the run gives up on it.
+/// Restarts of one child within [`RESTART_WINDOW`] before the run gives up on it.
 pub(crate) const MAX_RESTARTS: u32 = 5;
+/// The window [`MAX_RESTARTS`] counts over: a child that crashes now and then over a run of
+/// days is restarted each time; one that crashes on every start stops the run within minutes.
+pub(crate) const RESTART_WINDOW: Duration = Duration::from_secs(600);
+
+/// One child's recent restarts: the back-off before the next, or none when the budget of the
+/// window is spent. The back-off doubles with each restart in the window (0.5 s, 1 s, ... 16 s).
+#[derive(Debug, Default)]
+pub(crate) struct RestartBudget {
+    recent: VecDeque<Instant>,
+}
+
+impl RestartBudget {
+    /// Counts a restart at `now` and returns its back-off, or `None` (and counts nothing) when
+    /// [`MAX_RESTARTS`] restarts already fall within the last [`RESTART_WINDOW`].
+    pub(crate) fn next(&mut self, now: Instant) -> Option<Duration> {
+        while self
+            .recent
+            .front()
+            .is_some_and(|t| now.duration_since(*t) >= RESTART_WINDOW)
+        {
+            self.recent.pop_front();
+        }
+        let n = self.recent.len() as u32;
+        if n >= MAX_RESTARTS {
+            return None;
+        }
+        self.recent.push_back(now);
+        Some(Duration::from_millis(500 * (1 << n.min(5))))
+    }
+}
 /// The niceness actors run at (`spawn_child` sets it).
 pub const ACTOR_NICE: i32 = 19;
 
@@ -30,6 +61,8 @@ pub(crate) struct Supervised {
     pub(crate) log: PathBuf,
     pub(crate) child: Option<Child>,
     pub(crate) restarts: u32,
+    /// The restarts of the last [`RESTART_WINDOW`], for the budget and the back-off.
+    pub(crate) budget: RestartBudget,
     /// When a child that died is due to start again (its back-off).
     pub(crate) restart_at: Option<Instant>,
 }
@@ -166,4 +199,39 @@ pub(crate) fn install_stop_flag() -> Result<Arc<AtomicBool>> {
         signal_hook::flag::register(s, flag.clone()).context("installing signal handlers")?;
     }
     Ok(flag)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_restart_budget_counts_only_the_recent_window_and_backs_off() {
+        let t0 = Instant::now();
+        let mut b = RestartBudget::default();
+        let backoffs: Vec<Option<Duration>> = (0..6)
+            .map(|i| b.next(t0 + Duration::from_secs(i)))
+            .collect();
+        assert_eq!(
+            backoffs,
+            [500, 1000, 2000, 4000, 8000]
+                .map(|ms| Some(Duration::from_millis(ms)))
+                .into_iter()
+                .chain([None])
+                .collect::<Vec<_>>(),
+            "five restarts in a minute, then the budget is spent"
+        );
+        // Ten minutes after the first, one restart has left the window.
+        let later = t0 + RESTART_WINDOW;
+        assert_eq!(b.next(later), Some(Duration::from_millis(8000)));
+        assert_eq!(b.next(later), None);
+        // A child that crashes once an hour is restarted for ever, at the shortest back-off.
+        let mut rare = RestartBudget::default();
+        for h in 0..100u64 {
+            assert_eq!(
+                rare.next(t0 + Duration::from_secs(3600 * h)),
+                Some(Duration::from_millis(500))
+            );
+        }
+    }
 }

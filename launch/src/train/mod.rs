@@ -30,7 +30,9 @@ pub use crate::preflight::{check_resources, preflight, ACTOR_BYTES, MAX_ACTORS_P
 use crate::run_dir::new_run_id;
 pub use crate::run_dir::{lock, RunDir, RunLock};
 pub use crate::supervisor::ACTOR_NICE;
-use crate::supervisor::{install_stop_flag, write_pids, Supervised, MAX_RESTARTS};
+use crate::supervisor::{
+    install_stop_flag, write_pids, RestartBudget, Supervised, MAX_RESTARTS, RESTART_WINDOW,
+};
 pub(crate) use crate::supervisor::{last_json_line, spawn_child};
 
 use options::algo_name;
@@ -234,6 +236,7 @@ fn supervise(
         log: dir.logs().join("replay.log"),
         child: None,
         restarts: 0,
+        budget: RestartBudget::default(),
         restart_at: None,
     }));
     let mut learner_cmd = common("child-learner");
@@ -251,6 +254,7 @@ fn supervise(
         log: dir.logs().join("learner.log"),
         child: None,
         restarts: 0,
+        budget: RestartBudget::default(),
         restart_at: None,
     });
     for a in 0..config.run.actors {
@@ -269,6 +273,7 @@ fn supervise(
             log: dir.logs().join(format!("actor-{a}.log")),
             child: None,
             restarts: 0,
+            budget: RestartBudget::default(),
             restart_at: None,
         });
     }
@@ -343,11 +348,13 @@ fn supervise(
             c.child = None;
             let msg = format!("{} exited ({status}); see {}", c.name, c.log.display());
             event(&msg);
-            if c.restarts >= MAX_RESTARTS {
-                failure = Some(format!("{msg}; restart budget of {MAX_RESTARTS} spent"));
+            let Some(backoff) = c.budget.next(Instant::now()) else {
+                failure = Some(format!(
+                    "{msg}; restart budget of {MAX_RESTARTS} in {} min spent",
+                    RESTART_WINDOW.as_secs() / 60
+                ));
                 break;
-            }
-            let backoff = Duration::from_millis(500 * (1 << c.restarts.min(5)));
+            };
             c.restarts += 1;
             c.restart_at = Some(Instant::now() + backoff);
             eprintln!(
