@@ -348,6 +348,31 @@ pub fn system(config: &RunConfig, seconds: f64, repeats: usize) -> Result<System
         serde_json::from_str(&std::fs::read_to_string(&json)?)
             .context("the standalone learner's report")
     };
+    // PPO: the standalone learner runs every epoch, while the full system's iterations stop on
+    // the KL bound, so their ratio is no efficiency; the full system alone is measured, and
+    // its env steps/s is the figure (the learner's epochs pace the actors).
+    if config.learner.algorithm == AlgorithmKind::Ppo {
+        let mut fulls = Vec::new();
+        for _ in 0..repeats.max(1) {
+            let mut full = phase(&config_path, &config, &dir, true, seconds)?;
+            full.efficiency = f64::NAN;
+            fulls.push(full);
+        }
+        fulls.sort_by(|a, b| a.env_steps_per_sec.total_cmp(&b.env_steps_per_sec));
+        let full = fulls.swap_remove(fulls.len() / 2);
+        let _ = std::fs::remove_dir_all(&dir);
+        return Ok(SystemBench {
+            actors: config.run.actors,
+            envs_per_actor: config.actor.envs_per_actor,
+            algorithm: format!("ppo/{:?}", config.nets.encoder).to_lowercase(),
+            collection,
+            full,
+            standalone_learner_updates_per_sec: f64::NAN,
+            seconds,
+            samples_per_insert: config.replay.samples_per_insert,
+            pairs: Vec::new(),
+        });
+    }
     let mut runs = Vec::new();
     for _ in 0..repeats.max(1) {
         let alone = standalone()?;
@@ -386,7 +411,12 @@ pub fn report_system(r: &SystemBench, json: Option<&PathBuf>) -> Result<()> {
         "{:<12} {:>14} {:>14} {:>12} {:>14}",
         "phase", "env steps/s", "stored/s", "updates/s", "sampled/s"
     );
+    let on_policy = r.algorithm.starts_with("ppo");
     for (name, p) in [("collection", &r.collection), ("full", &r.full)] {
+        if on_policy && name == "collection" {
+            println!("{name:<12} none: PPO's actors collect only with the learner's newest policy");
+            continue;
+        }
         println!(
             "{:<12} {:>14.0} {:>14.0} {:>12.2} {:>14.0}",
             name,
@@ -413,12 +443,21 @@ pub fn report_system(r: &SystemBench, json: Option<&PathBuf>) -> Result<()> {
             100.0 * eff
         );
     }
-    println!(
-        "standalone learner {:.2} updates/s; efficiency {:.1}% (median of {} pairs)",
-        r.standalone_learner_updates_per_sec,
-        100.0 * r.full.efficiency,
-        r.pairs.len()
-    );
+    if on_policy {
+        println!(
+            "PPO: {:.0} env steps/s collected and consumed, {:.2} iterations/s (the median run \
+             by env steps/s); no efficiency: a standalone learner runs every epoch, the full \
+             system's iterations stop on the KL bound",
+            r.full.env_steps_per_sec, r.full.updates_per_sec
+        );
+    } else {
+        println!(
+            "standalone learner {:.2} updates/s; efficiency {:.1}% (median of {} pairs)",
+            r.standalone_learner_updates_per_sec,
+            100.0 * r.full.efficiency,
+            r.pairs.len()
+        );
+    }
     if let Some(path) = json {
         let v = serde_json::json!({
             "collection": {
