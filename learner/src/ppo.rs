@@ -38,6 +38,7 @@ use alsac_common::nets::candle::{backprop::GradStore, DType, Device, Tensor, Var
 use alsac_common::nets::candle_nn::{VarBuilder, VarMap};
 use alsac_common::nets::onpolicy::{
     diag_gaussian_entropy, diag_gaussian_log_prob, DiagGaussianPolicy, ValueNetwork,
+    OBS_NORM_TENSORS,
 };
 use alsac_common::rng::Rng;
 use alsac_common::wire::{ACTION_DIM, OBS_DIM};
@@ -244,6 +245,7 @@ pub struct Ppo {
     order: Vec<u32>,
     noise: Vec<f32>,
     weights: Vec<f32>,
+    obs_stats: ObsStats,
 }
 
 impl Ppo {
@@ -291,6 +293,7 @@ impl Ppo {
             order: Vec::new(),
             noise: Vec::new(),
             weights: Vec::new(),
+            obs_stats: ObsStats::default(),
         })
     }
 
@@ -372,6 +375,16 @@ impl Ppo {
         let states = Tensor::from_slice(batch.states, (total, k, OBS_DIM), dev)?;
         let mask = Tensor::from_slice(batch.mask, (total, k), dev)?;
         let actions = Tensor::from_slice(batch.actions, (total, ACTION_DIM), dev)?;
+        if self.cfg.normalize_observations {
+            // Each window's newest state is the step's own observation.
+            self.obs_stats.add(
+                batch
+                    .states
+                    .chunks_exact(k * OBS_DIM)
+                    .map(|w| &w[(k - 1) * OBS_DIM..]),
+            );
+            self.set_obs_norm()?;
+        }
         let prox = self.log_probs_of(&states, &mask, &actions)?;
         let mut lag_kl = 0.0f64;
         self.weights.clear();
@@ -463,6 +476,26 @@ impl Ppo {
         Ok(stats)
     }
 
+    /// Writes the running statistics into both networks' normalisers.
+    fn set_obs_norm(&self) -> Result<(), AlgorithmError> {
+        let (mean, inv_std) = self.obs_stats.affine();
+        let data = self
+            .vars
+            .data()
+            .lock()
+            .map_err(|_| CandleError::Msg("VarMap lock poisoned".into()))?;
+        for net in ["policy", "value"] {
+            for (name, v) in OBS_NORM_TENSORS.iter().zip([&mean, &inv_std]) {
+                let key = format!("{net}.{name}");
+                let var = data
+                    .get(&key)
+                    .ok_or_else(|| CandleError::Msg(format!("PPO has no {key}")))?;
+                var.set(&Tensor::from_slice(v, OBS_DIM, &self.device)?)?;
+            }
+        }
+        Ok(())
+    }
+
     /// The log-probability of each action under the current policy (no gradient), in chunks
     /// of `LOG_PROB_CHUNK` windows so that a long rollout's forward pass stays small.
     fn log_probs_of(
@@ -509,6 +542,10 @@ impl Ppo {
         let mut opt = HashMap::new();
         export_adam(&[("", &self.opt)], &mut opt)?;
         groups.insert("optimizer".to_string(), opt);
+        groups.insert(
+            "obs_stats".to_string(),
+            self.obs_stats.tensors(&self.device)?,
+        );
         Ok(AlgorithmState {
             algorithm: self.name().into(),
             groups,
@@ -530,7 +567,9 @@ impl Ppo {
         check_vars("actor", policy, &[("", &self.vars)])?;
         let opt = adam_states(group(state, "optimizer")?, &[""]);
         load_adams(&mut [("", &mut self.opt)], &opt)?;
+        let obs_stats = ObsStats::from_tensors(group(state, "obs_stats")?)?;
         load_vars(policy, &[("", &self.vars)])?;
+        self.obs_stats = obs_stats;
         self.iterations = state.updates;
         self.rng = Rng::from_state(state.rng);
         Ok(())
@@ -580,4 +619,99 @@ pub fn explained_variance(y: &[f32], x: &[f32]) -> f32 {
     }
     let vd = var(&mut y[..n].iter().zip(&x[..n]).map(|(a, b)| f64::from(a - b)));
     (1.0 - vd / vy) as f32
+}
+
+/// The smallest std the normaliser divides by (1 cm, or 1 cm/s): a feature that has not varied
+/// yet (a velocity component that is always 0) must not be scaled up without bound.
+const MIN_OBS_STD: f64 = 0.01;
+
+/// Running mean and variance of each observation feature over every state trained on
+/// (Chan et al.'s parallel update, in f64), for `ppo.normalize_observations`.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct ObsStats {
+    count: f64,
+    mean: [f64; OBS_DIM],
+    m2: [f64; OBS_DIM],
+}
+
+impl ObsStats {
+    /// Adds a batch of observations.
+    pub fn add<'a>(&mut self, obs: impl Iterator<Item = &'a [f32]>) {
+        let (mut n, mut mean, mut m2) = (0.0f64, [0.0f64; OBS_DIM], [0.0f64; OBS_DIM]);
+        for o in obs {
+            n += 1.0;
+            for i in 0..OBS_DIM {
+                let x = f64::from(o[i]);
+                let d = x - mean[i];
+                mean[i] += d / n;
+                m2[i] += d * (x - mean[i]);
+            }
+        }
+        if n == 0.0 {
+            return;
+        }
+        let total = self.count + n;
+        for i in 0..OBS_DIM {
+            let d = mean[i] - self.mean[i];
+            self.mean[i] += d * n / total;
+            self.m2[i] += m2[i] + d * d * self.count * n / total;
+        }
+        self.count = total;
+    }
+
+    /// Observations seen.
+    pub fn count(&self) -> f64 {
+        self.count
+    }
+
+    /// The normaliser's mean and inverse std (std at least `MIN_OBS_STD`), as f32.
+    pub fn affine(&self) -> ([f32; OBS_DIM], [f32; OBS_DIM]) {
+        let mut mean = [0.0f32; OBS_DIM];
+        let mut inv = [1.0f32; OBS_DIM];
+        if self.count > 0.0 {
+            for i in 0..OBS_DIM {
+                mean[i] = self.mean[i] as f32;
+                let var = self.m2[i] / self.count;
+                inv[i] = (1.0 / var.sqrt().max(MIN_OBS_STD)) as f32;
+            }
+        }
+        (mean, inv)
+    }
+
+    fn tensors(&self, dev: &Device) -> Result<HashMap<String, Tensor>, CandleError> {
+        let mut out = HashMap::new();
+        out.insert("count".into(), Tensor::from_slice(&[self.count], 1, dev)?);
+        out.insert("mean".into(), Tensor::from_slice(&self.mean, OBS_DIM, dev)?);
+        out.insert("m2".into(), Tensor::from_slice(&self.m2, OBS_DIM, dev)?);
+        Ok(out)
+    }
+
+    fn from_tensors(t: &HashMap<String, Tensor>) -> Result<Self, AlgorithmError> {
+        let get = |name: &str, len: usize| -> Result<Vec<f64>, AlgorithmError> {
+            let v: Vec<f64> = t
+                .get(name)
+                .ok_or_else(|| AlgorithmError::Missing {
+                    group: "obs_stats".into(),
+                    tensor: name.into(),
+                })?
+                .flatten_all()?
+                .to_dtype(DType::F64)?
+                .to_vec1()?;
+            if v.len() != len || v.iter().any(|x| !x.is_finite()) {
+                return Err(CandleError::Msg(format!(
+                    "obs_stats.{name}: {} values, want {len} finite ones",
+                    v.len()
+                ))
+                .into());
+            }
+            Ok(v)
+        };
+        let mut s = Self {
+            count: get("count", 1)?[0],
+            ..Self::default()
+        };
+        s.mean.copy_from_slice(&get("mean", OBS_DIM)?);
+        s.m2.copy_from_slice(&get("m2", OBS_DIM)?);
+        Ok(s)
+    }
 }

@@ -7,7 +7,7 @@ use alsac_common::nets::onpolicy::{diag_gaussian_entropy, diag_gaussian_log_prob
 use alsac_common::rng::Rng;
 use alsac_common::wire::OBS_DIM;
 use alsac_learner::ppo::{
-    decoupled_surrogate_loss, explained_variance, gae, value_loss, Ppo, PpoConfig,
+    decoupled_surrogate_loss, explained_variance, gae, value_loss, ObsStats, Ppo, PpoConfig,
 };
 use alsac_learner::rollout_queue::Rollout;
 
@@ -252,7 +252,18 @@ fn config() -> PpoConfig {
 /// Trains PPO from `seed` for `iterations` rollouts of 8 envs x 64 steps; returns the learned
 /// deterministic return.
 fn train(encoder: EncoderKind, k: u32, seed: u64, iterations: usize) -> f32 {
-    let mut ppo = Ppo::new(&config(), &nets(encoder, k), seed).expect("ppo");
+    train_with(&config(), encoder, k, seed, iterations).0
+}
+
+/// `train` with a config; also returns the learner.
+fn train_with(
+    cfg: &PpoConfig,
+    encoder: EncoderKind,
+    k: u32,
+    seed: u64,
+    iterations: usize,
+) -> (f32, Ppo) {
+    let mut ppo = Ppo::new(cfg, &nets(encoder, k), seed).expect("ppo");
     let mut envs: Vec<PointToGoal> = (0..8).map(|i| PointToGoal::new(100 + i)).collect();
     let mut histories: Vec<Vec<[f32; OBS_DIM]>> =
         envs.iter_mut().map(|e| vec![e.reset()]).collect();
@@ -264,7 +275,7 @@ fn train(encoder: EncoderKind, k: u32, seed: u64, iterations: usize) -> f32 {
             "an iteration that never stepped: {stats:?}"
         );
     }
-    deterministic_return(&ppo, k as usize)
+    (deterministic_return(&ppo, k as usize), ppo)
 }
 
 /// The random policy averages about -32 per episode; PPO's deterministic policy must at least
@@ -288,6 +299,96 @@ fn ppo_learns_the_point_to_goal_task_and_the_same_seed_learns_the_same() {
         again.to_bits(),
         "a fixed seed gives a fixed result"
     );
+}
+
+/// With the observations normalised the task is still learned, the normaliser holds the
+/// statistics of what was trained on, and it travels with the weights: a fresh policy that
+/// imports them acts exactly alike.
+#[test]
+fn ppo_with_normalised_observations_learns_and_its_normaliser_travels_with_the_weights() {
+    let cfg = PpoConfig {
+        normalize_observations: true,
+        ..config()
+    };
+    let (learned, ppo) = train_with(&cfg, EncoderKind::Mlp, 1, 7, 40);
+    let mut random = Rng::new(4);
+    let random_return = evaluate(
+        |_| [0, 1, 2].map(|_| random.next_f64() as f32 * 2.0 - 1.0),
+        20,
+    );
+    eprintln!("PPO, normalised observations: random {random_return}, learned {learned}");
+    assert!(
+        learned > 0.5 * random_return,
+        "learned {learned} vs random {random_return}"
+    );
+    let norm = |p: &Ppo, name: &str| -> Vec<f32> {
+        let data = p.vars().data().lock().expect("lock");
+        data[name].as_tensor().to_vec1().expect("vec")
+    };
+    let inv_std = norm(&ppo, "policy.obs_norm.inv_std");
+    assert_eq!(
+        inv_std,
+        norm(&ppo, "value.obs_norm.inv_std"),
+        "both networks"
+    );
+    assert!(
+        inv_std.iter().any(|v| (v - 1.0).abs() > 0.1),
+        "not the identity: {inv_std:?}"
+    );
+    let bytes = alsac_common::nets::export_safetensors(ppo.vars()).expect("export");
+    let fresh = Ppo::new(&cfg, &nets(EncoderKind::Mlp, 1), 99).expect("fresh");
+    alsac_common::nets::import_safetensors(fresh.vars(), &bytes).expect("import");
+    let mut env = PointToGoal::new(5);
+    let (s, m) = windows(&[vec![env.reset()]], 1);
+    let a = |p: &Ppo| -> Vec<u32> {
+        p.act(&s, &m)
+            .and_then(|t| Ok(t.flatten_all()?.to_vec1::<f32>()?))
+            .expect("act")
+            .iter()
+            .map(|x| x.to_bits())
+            .collect()
+    };
+    assert_eq!(
+        a(&ppo),
+        a(&fresh),
+        "the same actions from the imported weights"
+    );
+}
+
+/// Running statistics merged batch by batch equal those of all the data at once, and a feature
+/// that never varied is not scaled by more than 1 / 0.01.
+#[test]
+fn observation_statistics_merge_exactly_and_floor_the_std() {
+    let mut rows: Vec<[f32; OBS_DIM]> = Vec::new();
+    let mut rng = Rng::new(3);
+    for _ in 0..50 {
+        let mut r = [0.0f32; OBS_DIM];
+        for (i, v) in r.iter_mut().enumerate().skip(1) {
+            *v = (rng.next_f64() as f32 - 0.5) * i as f32;
+        }
+        rows.push(r);
+    }
+    let mut whole = ObsStats::default();
+    whole.add(rows.iter().map(|r| &r[..]));
+    let mut parts = ObsStats::default();
+    for chunk in rows.chunks(7) {
+        parts.add(chunk.iter().map(|r| &r[..]));
+    }
+    assert_eq!(parts.count(), 50.0);
+    let (m1, s1) = whole.affine();
+    let (m2, s2) = parts.affine();
+    for i in 0..OBS_DIM {
+        assert!((m1[i] - m2[i]).abs() < 1e-6 && (s1[i] - s2[i]).abs() < 1e-4 * s1[i]);
+        let mean: f64 = rows.iter().map(|r| f64::from(r[i])).sum::<f64>() / 50.0;
+        let var: f64 = rows
+            .iter()
+            .map(|r| (f64::from(r[i]) - mean).powi(2))
+            .sum::<f64>()
+            / 50.0;
+        close(m1[i], mean, "mean");
+        close(s1[i], 1.0 / var.sqrt().max(0.01), "inverse std");
+    }
+    assert_eq!(s1[0], 100.0, "feature 0 is always 0: std floored at 0.01");
 }
 
 #[test]
@@ -324,6 +425,11 @@ fn all_values(ppo: &Ppo) -> Vec<(String, Vec<u32>)> {
 #[test]
 fn a_restored_state_continues_bit_for_bit() {
     let k = 1;
+    // With the observation normaliser on, so that its statistics are part of what must match.
+    let config = || PpoConfig {
+        normalize_observations: true,
+        ..config()
+    };
     let mut ppo = Ppo::new(&config(), &nets(EncoderKind::Mlp, 1), 11).expect("ppo");
     let mut envs: Vec<PointToGoal> = (0..4).map(|i| PointToGoal::new(40 + i)).collect();
     let mut histories: Vec<Vec<[f32; OBS_DIM]>> =

@@ -42,6 +42,11 @@ pub struct PpoConfig {
     pub log_std_init: f64,
     /// Normalise the advantages within each minibatch. Default true.
     pub normalize_advantages: bool,
+    /// Normalise each observation feature by the running mean and std of every state the
+    /// learner has trained on (updated at each iteration's start, as SB3's `VecNormalize` does
+    /// during collection), in both networks; the statistics travel with the weights. Default
+    /// false.
+    pub normalize_observations: bool,
     /// Steps of one env in one rollout segment (T). Default 256.
     pub segment_steps: u32,
     /// Segments per iteration (N); 0 means one per env of every actor. Default 0 (8 segments
@@ -69,6 +74,7 @@ impl Default for PpoConfig {
             target_kl: Some(0.015),
             log_std_init: 0.0,
             normalize_advantages: true,
+            normalize_observations: false,
             segment_steps: 256,
             segments_per_iteration: 0,
             max_policy_lag: 1,

@@ -427,8 +427,8 @@ pub fn config_hash(cfg: &NetsConfig) -> u32 {
     crc32fast::hash(text.as_bytes())
 }
 
-/// Re-initialises every variable of `varmap` from a seeded generator, with PyTorch's default
-/// bounds: Linear weights and biases U(+-1/sqrt(fan_in)), LSTM parameters U(+-1/sqrt(hidden)).
+/// Re-initialises every variable of `varmap` (but PPO's `*.obs_norm.*`) from a seeded
+/// generator, with PyTorch's default bounds: Linear weights and biases U(+-1/sqrt(fan_in)), LSTM parameters U(+-1/sqrt(hidden)).
 ///
 /// candle's CPU backend cannot be seeded (`Device::Cpu.set_seed` fails with "cannot seed the
 /// CPU rng"), so networks built through a `VarBuilder` start from different weights in every
@@ -442,6 +442,14 @@ pub fn init_seeded(varmap: &VarMap, seed: u64) -> Result<()> {
     names.sort();
     let mut rng = crate::rng::Rng::new(seed);
     for name in names {
+        // PPO's observation normaliser is no weight: it stays the identity, and draws nothing,
+        // so the other variables get the numbers they got before it existed.
+        if onpolicy::OBS_NORM_TENSORS
+            .iter()
+            .any(|t| name.ends_with(&format!(".{t}")))
+        {
+            continue;
+        }
         let var = &vars[name];
         let dims = var.as_tensor().dims().to_vec();
         let leaf = name.rsplit('.').next().unwrap_or(name);
@@ -521,7 +529,8 @@ pub fn export_safetensors(varmap: &VarMap) -> std::result::Result<Vec<u8>, Weigh
 }
 
 /// Loads a safetensors file into the variables of `varmap`. Every variable must be there with
-/// its shape and finite values, and nothing else; nothing changes unless all of it fits.
+/// its shape and finite values (PPO's `*.obs_norm.*` may be absent: they stay as they are),
+/// and nothing else; nothing changes unless all of it fits.
 pub fn import_safetensors(varmap: &VarMap, bytes: &[u8]) -> std::result::Result<(), WeightsError> {
     let tensors = candle_core::safetensors::load_buffer(bytes, &Device::Cpu)
         .map_err(|e| WeightsError::Malformed(e.to_string()))?;
@@ -531,6 +540,14 @@ pub fn import_safetensors(varmap: &VarMap, bytes: &[u8]) -> std::result::Result<
         .map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
     let mut names: Vec<&String> = data.keys().collect();
     names.sort();
+    // PPO's observation normaliser came after the first shipped PPO weights: without its
+    // tensors, it stays as it is (the identity in fresh networks).
+    let optional = |name: &str| {
+        onpolicy::OBS_NORM_TENSORS
+            .iter()
+            .any(|t| name.ends_with(&format!(".{t}")))
+    };
+    names.retain(|n| tensors.contains_key(*n) || !optional(n));
     for name in &names {
         let t = tensors.get(*name).ok_or_else(|| WeightsError::Missing {
             tensor: (*name).clone(),

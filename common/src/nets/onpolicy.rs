@@ -7,20 +7,57 @@
 //! stored action needs no atanh and the entropy is exact, which PPO's ratio and entropy bonus
 //! both rely on. Parameter names: `encoder.*`, `trunk.*`, `mean.*`, `log_std` for the policy;
 //! `encoder.*`, `head.*` for the value network.
+//!
+//! Each network starts with an [`ObsNorm`] (`obs_norm.mean`, `obs_norm.inv_std`: `(x - mean) *
+//! inv_std` per feature, no gradient), set by the learner from its running statistics when
+//! `ppo.normalize_observations` is on and the identity otherwise. It lives among the weights,
+//! so the actors act with the statistics the learner trained with.
 
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{linear, Init, Linear, VarBuilder};
 
 use super::{encoder_and_trunk, Encoder, Mlp};
 use crate::config::NetsConfig;
-use crate::wire::ACTION_DIM;
+use crate::wire::{ACTION_DIM, OBS_DIM};
 
 /// `0.5 ln(2 pi)`.
 const HALF_LN_TAU: f64 = 0.918_938_533_204_672_7;
 
+/// The names of the normalizer's two tensors, as suffixes: weights from before the normalizer
+/// lack them, and loading those keeps the identity ([`super::import_safetensors`]).
+pub const OBS_NORM_TENSORS: [&str; 2] = ["obs_norm.mean", "obs_norm.inv_std"];
+
+/// A fixed per-feature affine map of the observations, `(x - mean) * inv_std`, over the last
+/// axis of `[B, K, 30]` windows; its tensors are variables only so that they travel and are
+/// saved with the weights, and it passes no gradient to them. Not clipped: the identity is
+/// exact, and the relative observation is bounded by the workspace.
+#[derive(Debug, Clone)]
+pub struct ObsNorm {
+    mean: Tensor,
+    inv_std: Tensor,
+}
+
+impl ObsNorm {
+    /// The identity, as `obs_norm.mean` (zeros) and `obs_norm.inv_std` (ones) under `vb`.
+    pub fn new(vb: &VarBuilder) -> Result<Self> {
+        Ok(Self {
+            mean: vb.get_with_hints(OBS_DIM, "obs_norm.mean", Init::Const(0.0))?,
+            inv_std: vb.get_with_hints(OBS_DIM, "obs_norm.inv_std", Init::Const(1.0))?,
+        })
+    }
+
+    /// The windows, normalised.
+    pub fn forward(&self, states: &Tensor) -> Result<Tensor> {
+        states
+            .broadcast_sub(&self.mean.detach())?
+            .broadcast_mul(&self.inv_std.detach())
+    }
+}
+
 /// PPO's actor: encoder, MLP trunk, mean head, a state-independent log-std.
 #[derive(Debug, Clone)]
 pub struct DiagGaussianPolicy {
+    norm: ObsNorm,
     encoder: Encoder,
     trunk: Mlp,
     mean: Linear,
@@ -34,6 +71,7 @@ impl DiagGaussianPolicy {
     pub fn new(cfg: &NetsConfig, vb: VarBuilder, log_std_init: f64) -> Result<Self> {
         let (encoder, trunk, last) = encoder_and_trunk(cfg, &vb)?;
         Ok(Self {
+            norm: ObsNorm::new(&vb)?,
             encoder,
             trunk,
             mean: linear(last, ACTION_DIM, vb.pp("mean"))?,
@@ -45,7 +83,9 @@ impl DiagGaussianPolicy {
 
     /// Mean `[B, 3]` and the clamped log-std `[3]` of each window's action distribution.
     pub fn distribution(&self, states: &Tensor, mask: &Tensor) -> Result<(Tensor, Tensor)> {
-        let z = self.trunk.forward(&self.encoder.forward(states, mask)?)?;
+        let z = self
+            .trunk
+            .forward(&self.encoder.forward(&self.norm.forward(states)?, mask)?)?;
         let mean = self.mean.forward(&z)?;
         let log_std = self.log_std.clamp(self.log_std_min, self.log_std_max)?;
         Ok((mean, log_std))
@@ -76,6 +116,7 @@ pub fn diag_gaussian_entropy(log_std: &Tensor) -> Result<Tensor> {
 /// PPO's critic: its own encoder and an MLP to one value.
 #[derive(Debug, Clone)]
 pub struct ValueNetwork {
+    norm: ObsNorm,
     encoder: Encoder,
     head: Mlp,
 }
@@ -86,6 +127,7 @@ impl ValueNetwork {
         let mut widths: Vec<usize> = cfg.hidden.iter().map(|w| *w as usize).collect();
         widths.push(1);
         Ok(Self {
+            norm: ObsNorm::new(&vb)?,
             encoder: Encoder::new(cfg, vb.pp("encoder"))?,
             head: Mlp::new(Encoder::out_dim(cfg), &widths, false, vb.pp("head"))?,
         })
@@ -94,7 +136,7 @@ impl ValueNetwork {
     /// V of each window, `[B]`.
     pub fn value(&self, states: &Tensor, mask: &Tensor) -> Result<Tensor> {
         self.head
-            .forward(&self.encoder.forward(states, mask)?)?
+            .forward(&self.encoder.forward(&self.norm.forward(states)?, mask)?)?
             .squeeze(D::Minus1)
     }
 }
