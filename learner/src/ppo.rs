@@ -541,11 +541,12 @@ impl Ppo {
         groups.insert("actor".to_string(), policy);
         let mut opt = HashMap::new();
         export_adam(&[("", &self.opt)], &mut opt)?;
+        // The observation statistics are training state like Adam's moments: in the same group
+        // (a checkpoint holds a fixed set of groups), under their own prefix.
+        for (name, t) in self.obs_stats.tensors(&self.device)? {
+            opt.insert(format!("{OBS_STATS_PREFIX}{name}"), t);
+        }
         groups.insert("optimizer".to_string(), opt);
-        groups.insert(
-            "obs_stats".to_string(),
-            self.obs_stats.tensors(&self.device)?,
-        );
         Ok(AlgorithmState {
             algorithm: self.name().into(),
             groups,
@@ -565,9 +566,23 @@ impl Ppo {
         }
         let policy = group(state, "actor")?;
         check_vars("actor", policy, &[("", &self.vars)])?;
-        let opt = adam_states(group(state, "optimizer")?, &[""]);
+        let (stats, adam): (HashMap<String, Tensor>, HashMap<String, Tensor>) =
+            group(state, "optimizer")?
+                .iter()
+                .map(|(k, t)| (k.clone(), t.clone()))
+                .partition(|(k, _)| k.starts_with(OBS_STATS_PREFIX));
+        // A checkpoint from before the normaliser has no statistics: it never normalised.
+        let obs_stats = if stats.is_empty() {
+            ObsStats::default()
+        } else {
+            let stats = stats
+                .into_iter()
+                .map(|(k, t)| (k[OBS_STATS_PREFIX.len()..].to_string(), t))
+                .collect();
+            ObsStats::from_tensors(&stats)?
+        };
+        let opt = adam_states(&adam, &[""]);
         load_adams(&mut [("", &mut self.opt)], &opt)?;
-        let obs_stats = ObsStats::from_tensors(group(state, "obs_stats")?)?;
         load_vars(policy, &[("", &self.vars)])?;
         self.obs_stats = obs_stats;
         self.iterations = state.updates;
@@ -620,6 +635,9 @@ pub fn explained_variance(y: &[f32], x: &[f32]) -> f32 {
     let vd = var(&mut y[..n].iter().zip(&x[..n]).map(|(a, b)| f64::from(a - b)));
     (1.0 - vd / vy) as f32
 }
+
+/// Where the observation statistics live in the `optimizer` group of a checkpoint.
+const OBS_STATS_PREFIX: &str = "obs_stats.";
 
 /// The smallest std the normaliser divides by (1 cm, or 1 cm/s): a feature that has not varied
 /// yet (a velocity component that is always 0) must not be scaled up without bound.
@@ -691,15 +709,15 @@ impl ObsStats {
             let v: Vec<f64> = t
                 .get(name)
                 .ok_or_else(|| AlgorithmError::Missing {
-                    group: "obs_stats".into(),
-                    tensor: name.into(),
+                    group: "optimizer".into(),
+                    tensor: format!("{OBS_STATS_PREFIX}{name}"),
                 })?
                 .flatten_all()?
                 .to_dtype(DType::F64)?
                 .to_vec1()?;
             if v.len() != len || v.iter().any(|x| !x.is_finite()) {
                 return Err(CandleError::Msg(format!(
-                    "obs_stats.{name}: {} values, want {len} finite ones",
+                    "{OBS_STATS_PREFIX}{name}: {} values, want {len} finite ones",
                     v.len()
                 ))
                 .into());

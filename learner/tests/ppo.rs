@@ -6,6 +6,7 @@ use alsac_common::nets::candle::{Device, Tensor};
 use alsac_common::nets::onpolicy::{diag_gaussian_entropy, diag_gaussian_log_prob};
 use alsac_common::rng::Rng;
 use alsac_common::wire::OBS_DIM;
+use alsac_learner::checkpoint;
 use alsac_learner::ppo::{
     decoupled_surrogate_loss, explained_variance, gae, value_loss, ObsStats, Ppo, PpoConfig,
 };
@@ -439,7 +440,20 @@ fn a_restored_state_continues_bit_for_bit() {
         ppo.update(&r.batch()).expect("update");
     }
     let r = collect(&mut ppo, &mut envs, &mut histories, 32, k);
-    let saved = ppo.state().expect("state");
+    // Through a checkpoint on disk, as the learner process saves and reads it: its fixed set
+    // of groups must carry everything (the observation statistics once did not).
+    let dir = std::env::temp_dir().join(format!("alsac-ppo-ckpt-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let path = checkpoint::save(
+        &dir,
+        &ppo.state().expect("state"),
+        0,
+        &std::collections::BTreeMap::new(),
+        2,
+    )
+    .expect("save");
+    let saved = checkpoint::read(&path).expect("read").state;
+    let _ = std::fs::remove_dir_all(&dir);
     let mut resumed = Ppo::new(&config(), &nets(EncoderKind::Mlp, 1), 999).expect("other");
     assert_ne!(
         all_values(&ppo),
