@@ -28,13 +28,16 @@
 //! rate 3e-4, gamma 0.99, lambda 0.95, clip 0.2, 10 epochs of minibatches of 64, value weight
 //! 0.5, gradient norm 0.5, entropy weight 0, log-std 0 at the start) plus a KL stop at 0.015
 //! and the value clip off by default (its field says why).
+//!
+//! The arithmetic free of the networks (GAE, the losses, the gradient clip) is in `math`, the
+//! observation normaliser's running statistics in `obs_stats`; both are re-exported here.
 
 use std::collections::{BTreeMap, HashMap};
 
 use alsac_common::config::NetsConfig;
 pub use alsac_common::config::PpoConfig;
 use alsac_common::nets::adam::Adam;
-use alsac_common::nets::candle::{backprop::GradStore, DType, Device, Tensor, Var};
+use alsac_common::nets::candle::{DType, Device, Tensor};
 use alsac_common::nets::candle_nn::{VarBuilder, VarMap};
 use alsac_common::nets::onpolicy::{
     diag_gaussian_entropy, diag_gaussian_log_prob, DiagGaussianPolicy, ValueNetwork,
@@ -42,6 +45,13 @@ use alsac_common::nets::onpolicy::{
 };
 use alsac_common::rng::Rng;
 use alsac_common::wire::{ACTION_DIM, OBS_DIM};
+
+mod math;
+mod obs_stats;
+
+pub use math::{clip_grad_norm, decoupled_surrogate_loss, explained_variance, gae, value_loss};
+pub use obs_stats::ObsStats;
+use obs_stats::OBS_STATS_PREFIX;
 
 use crate::algorithm::{
     adam_states, check_vars, export, export_adam, finite, group, load_adams, load_vars,
@@ -115,80 +125,6 @@ impl RolloutBatch<'_> {
         }
         Ok(())
     }
-}
-
-/// Generalised advantage estimation over one segment of T steps, written into `advantages` and
-/// `returns` (advantage + value). An episode's end cuts the recursion: after a terminal the next
-/// value is 0, after a truncation it is `next_values[t]`, and after the segment's last step it
-/// is `bootstrap`.
-#[allow(clippy::too_many_arguments)]
-pub fn gae(
-    rewards: &[f32],
-    values: &[f32],
-    terminals: &[f32],
-    truncated: &[f32],
-    next_values: &[f32],
-    bootstrap: f32,
-    gamma: f64,
-    lambda: f64,
-    advantages: &mut [f32],
-    returns: &mut [f32],
-) {
-    let t_len = rewards.len();
-    let mut carry = 0.0f64;
-    for t in (0..t_len).rev() {
-        let (next_value, continues) = if terminals[t] > 0.5 {
-            (0.0, false)
-        } else if truncated[t] > 0.5 {
-            (f64::from(next_values[t]), false)
-        } else if t + 1 == t_len {
-            (f64::from(bootstrap), false)
-        } else {
-            (f64::from(values[t + 1]), true)
-        };
-        let delta = f64::from(rewards[t]) + gamma * next_value - f64::from(values[t]);
-        carry = delta
-            + if continues {
-                gamma * lambda * carry
-            } else {
-                0.0
-            };
-        advantages[t] = carry as f32;
-        returns[t] = (carry + f64::from(values[t])) as f32;
-    }
-}
-
-/// Decoupled PPO's clipped surrogate, `-mean(w min(r A, clip(r, 1 - eps, 1 + eps) A))`: `r` the
-/// ratio to the proximal policy, `w` the proximal over the behaviour probability (a constant),
-/// all `[B]`. With every `w` 1 it is PPO's clipped surrogate.
-pub fn decoupled_surrogate_loss(
-    ratio: &Tensor,
-    weights: &Tensor,
-    advantages: &Tensor,
-    clip: f64,
-) -> Result<Tensor, CandleError> {
-    let unclipped = (ratio * advantages)?;
-    let clipped = (ratio.clamp(1.0 - clip, 1.0 + clip)? * advantages)?;
-    (unclipped.minimum(&clipped)? * weights)?.mean_all()?.neg()
-}
-
-/// The value loss, `0.5 mean((v - R)^2)`, or with a clip `c` around the collecting value,
-/// `0.5 mean(max((v - R)^2, (v_old + clip(v - v_old, -c, c) - R)^2))`.
-pub fn value_loss(
-    values: &Tensor,
-    old_values: &Tensor,
-    returns: &Tensor,
-    clip: Option<f64>,
-) -> Result<Tensor, CandleError> {
-    let unclipped = (values - returns)?.sqr()?;
-    let per_item = match clip {
-        None => unclipped,
-        Some(c) => {
-            let clipped_v = (old_values + (values - old_values)?.clamp(-c, c)?)?;
-            unclipped.maximum(&(clipped_v - returns)?.sqr()?)?
-        }
-    };
-    per_item.mean_all()? * 0.5
 }
 
 /// What one iteration's epochs measured (means over the minibatches that stepped).
@@ -588,148 +524,5 @@ impl Ppo {
         self.iterations = state.updates;
         self.rng = Rng::from_state(state.rng);
         Ok(())
-    }
-}
-
-/// Scales every gradient of `vars` so that their global L2 norm is at most `max_norm`;
-/// returns the norm before clipping.
-pub fn clip_grad_norm(
-    vars: &VarMap,
-    grads: &mut GradStore,
-    max_norm: f64,
-) -> Result<f64, CandleError> {
-    let all: Vec<Var> = vars.all_vars();
-    let mut sq = 0.0f64;
-    for v in &all {
-        if let Some(g) = grads.get(v.as_tensor()) {
-            sq += f64::from(g.sqr()?.sum_all()?.to_scalar::<f32>()?);
-        }
-    }
-    let norm = sq.sqrt();
-    if norm > max_norm && norm.is_finite() {
-        let scale = max_norm / (norm + 1e-6);
-        for v in &all {
-            if let Some(g) = grads.remove(v.as_tensor()) {
-                grads.insert(v.as_tensor(), (g * scale)?);
-            }
-        }
-    }
-    Ok(norm)
-}
-
-/// `1 - Var(y - x) / Var(y)`; 0 when `y` does not vary.
-pub fn explained_variance(y: &[f32], x: &[f32]) -> f32 {
-    let n = y.len().min(x.len());
-    if n < 2 {
-        return 0.0;
-    }
-    let var = |v: &mut dyn Iterator<Item = f64>| {
-        let items: Vec<f64> = v.collect();
-        let mean = items.iter().sum::<f64>() / items.len() as f64;
-        items.iter().map(|a| (a - mean).powi(2)).sum::<f64>() / items.len() as f64
-    };
-    let vy = var(&mut y[..n].iter().map(|a| f64::from(*a)));
-    if vy <= 0.0 {
-        return 0.0;
-    }
-    let vd = var(&mut y[..n].iter().zip(&x[..n]).map(|(a, b)| f64::from(a - b)));
-    (1.0 - vd / vy) as f32
-}
-
-/// Where the observation statistics live in the `optimizer` group of a checkpoint.
-const OBS_STATS_PREFIX: &str = "obs_stats.";
-
-/// The smallest std the normaliser divides by (1 cm, or 1 cm/s): a feature that has not varied
-/// yet (a velocity component that is always 0) must not be scaled up without bound.
-const MIN_OBS_STD: f64 = 0.01;
-
-/// Running mean and variance of each observation feature over every state trained on
-/// (Chan et al.'s parallel update, in f64), for `ppo.normalize_observations`.
-#[derive(Debug, Clone, PartialEq, Default)]
-pub struct ObsStats {
-    count: f64,
-    mean: [f64; OBS_DIM],
-    m2: [f64; OBS_DIM],
-}
-
-impl ObsStats {
-    /// Adds a batch of observations.
-    pub fn add<'a>(&mut self, obs: impl Iterator<Item = &'a [f32]>) {
-        let (mut n, mut mean, mut m2) = (0.0f64, [0.0f64; OBS_DIM], [0.0f64; OBS_DIM]);
-        for o in obs {
-            n += 1.0;
-            for i in 0..OBS_DIM {
-                let x = f64::from(o[i]);
-                let d = x - mean[i];
-                mean[i] += d / n;
-                m2[i] += d * (x - mean[i]);
-            }
-        }
-        if n == 0.0 {
-            return;
-        }
-        let total = self.count + n;
-        for i in 0..OBS_DIM {
-            let d = mean[i] - self.mean[i];
-            self.mean[i] += d * n / total;
-            self.m2[i] += m2[i] + d * d * self.count * n / total;
-        }
-        self.count = total;
-    }
-
-    /// Observations seen.
-    pub fn count(&self) -> f64 {
-        self.count
-    }
-
-    /// The normaliser's mean and inverse std (std at least `MIN_OBS_STD`), as f32.
-    pub fn affine(&self) -> ([f32; OBS_DIM], [f32; OBS_DIM]) {
-        let mut mean = [0.0f32; OBS_DIM];
-        let mut inv = [1.0f32; OBS_DIM];
-        if self.count > 0.0 {
-            for i in 0..OBS_DIM {
-                mean[i] = self.mean[i] as f32;
-                let var = self.m2[i] / self.count;
-                inv[i] = (1.0 / var.sqrt().max(MIN_OBS_STD)) as f32;
-            }
-        }
-        (mean, inv)
-    }
-
-    fn tensors(&self, dev: &Device) -> Result<HashMap<String, Tensor>, CandleError> {
-        let mut out = HashMap::new();
-        out.insert("count".into(), Tensor::from_slice(&[self.count], 1, dev)?);
-        out.insert("mean".into(), Tensor::from_slice(&self.mean, OBS_DIM, dev)?);
-        out.insert("m2".into(), Tensor::from_slice(&self.m2, OBS_DIM, dev)?);
-        Ok(out)
-    }
-
-    fn from_tensors(t: &HashMap<String, Tensor>) -> Result<Self, AlgorithmError> {
-        let get = |name: &str, len: usize| -> Result<Vec<f64>, AlgorithmError> {
-            let v: Vec<f64> = t
-                .get(name)
-                .ok_or_else(|| AlgorithmError::Missing {
-                    group: "optimizer".into(),
-                    tensor: format!("{OBS_STATS_PREFIX}{name}"),
-                })?
-                .flatten_all()?
-                .to_dtype(DType::F64)?
-                .to_vec1()?;
-            if v.len() != len || v.iter().any(|x| !x.is_finite()) {
-                return Err(CandleError::Msg(format!(
-                    "{OBS_STATS_PREFIX}{name}: {} values, want {len} finite ones",
-                    v.len()
-                ))
-                .into());
-            }
-            Ok(v)
-        };
-        let mut s = Self {
-            count: get("count", 1)?[0],
-            ..Self::default()
-        };
-        s.mean.copy_from_slice(&get("mean", OBS_DIM)?);
-        s.m2.copy_from_slice(&get("m2", OBS_DIM)?);
-        Ok(s)
     }
 }
