@@ -52,6 +52,7 @@ macro_rules! multiversion {
 
 mod attention;
 pub mod bf16;
+mod bf16_cpu;
 mod bf16_dot;
 mod dense;
 mod lstm;
