@@ -2,6 +2,7 @@
 //! steps it with the newest policy and publishes transitions.
 #![warn(missing_docs)]
 
+pub mod cli;
 pub mod onpolicy;
 pub mod process;
 pub mod sim;

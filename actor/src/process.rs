@@ -55,7 +55,7 @@ pub struct ActorSettings {
 }
 
 /// What an actor did.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct ActorReport {
     /// Env steps taken (all environments).
     pub env_steps: u64,
@@ -184,11 +184,9 @@ impl Acting {
     }
 }
 
-/// Steps the environments until `shutdown` is triggered (or `max_env_steps`).
+/// Steps the environments until `shutdown` is triggered (or `max_env_steps`), publishing
+/// transitions for the replay server (PPO's actors run `onpolicy::run`; `cli::run` picks).
 pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, ActorError> {
-    if settings.config.learner.algorithm == alsac_common::config::AlgorithmKind::Ppo {
-        return crate::onpolicy::run(settings, shutdown);
-    }
     let config = &settings.config;
     let actor = settings.actor;
     let e = config.actor.envs_per_actor as usize;

@@ -5,6 +5,7 @@
 pub mod config;
 #[cfg(feature = "nets")]
 pub mod nets;
+pub mod process_args;
 pub mod rng;
 pub mod transport;
 pub mod wire;

@@ -9,7 +9,8 @@ use alsac_common::config::RunConfig;
 use alsac_common::nets::candle::{Device, Tensor};
 use alsac_common::rng::Rng;
 use alsac_common::wire::{ActorId, ACTION_DIM, OBS_DIM};
-use alsac_learner::algorithm::{build, TrainBatch};
+use alsac_learner::algorithm::TrainBatch;
+use alsac_learner::build;
 use anyhow::{Context, Result};
 
 /// `OBS=relative`: target and obstacle positions as offsets from the end effector (the same

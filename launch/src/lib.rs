@@ -11,7 +11,6 @@ pub mod plot;
 pub mod preflight;
 pub mod probe;
 pub mod progress;
-pub mod report;
 pub mod run_dir;
 pub mod supervisor;
 pub mod tools;

@@ -144,43 +144,13 @@ enum Command {
     },
     /// The replay server, as `alsac train` starts it.
     #[command(hide = true)]
-    ChildReplay {
-        #[command(flatten)]
-        common: alsac_launch::children::Common,
-        /// Folder for snapshots.
-        #[arg(long)]
-        snapshot_dir: PathBuf,
-    },
+    ChildReplay(alsac_replay::cli::ReplayArgs),
     /// The learner, as `alsac train` starts it.
     #[command(hide = true)]
-    ChildLearner {
-        #[command(flatten)]
-        common: alsac_launch::children::Common,
-        /// Folder of the checkpoints.
-        #[arg(long)]
-        checkpoint_dir: PathBuf,
-        /// The metrics CSV.
-        #[arg(long)]
-        metrics: PathBuf,
-        /// Stop after this many updates in total.
-        #[arg(long)]
-        max_updates: Option<u64>,
-    },
+    ChildLearner(alsac_learner::cli::LearnerArgs),
     /// One actor, as `alsac train` starts it.
     #[command(hide = true)]
-    ChildActor {
-        #[command(flatten)]
-        common: alsac_launch::children::Common,
-        /// This actor's id.
-        #[arg(long)]
-        actor: u32,
-        /// The robot description.
-        #[arg(long)]
-        urdf: Option<PathBuf>,
-        /// Stop after this many env steps.
-        #[arg(long)]
-        max_env_steps: Option<u64>,
-    },
+    ChildActor(alsac_actor::cli::ActorArgs),
     /// A transport peer role (used by the tests and `alsac bench transport`).
     #[command(hide = true)]
     TransportProbe {
@@ -354,7 +324,7 @@ fn main() -> Result<()> {
         Command::Experiment { file, report_only } => {
             if report_only {
                 let exp = alsac_launch::experiment::ExperimentConfig::from_file(&file)?;
-                alsac_launch::report::write(&exp, &exp.root())?;
+                alsac_launch::experiment::report::write(&exp, &exp.root())?;
                 println!("{}", exp.root().join("report.md").display());
             } else {
                 let root = alsac_launch::experiment::run(&file)?;
@@ -410,21 +380,8 @@ fn main() -> Result<()> {
             Ok(())
         }
         Command::TransportProbe { role } => alsac_launch::probe::run(role),
-        Command::ChildReplay {
-            common,
-            snapshot_dir,
-        } => alsac_launch::children::replay(&common, snapshot_dir),
-        Command::ChildLearner {
-            common,
-            checkpoint_dir,
-            metrics,
-            max_updates,
-        } => alsac_launch::children::learner(&common, checkpoint_dir, metrics, max_updates),
-        Command::ChildActor {
-            common,
-            actor,
-            urdf,
-            max_env_steps,
-        } => alsac_launch::children::actor(&common, actor, urdf, max_env_steps),
+        Command::ChildReplay(args) => alsac_launch::children::replay(&args),
+        Command::ChildLearner(args) => alsac_launch::children::learner(&args),
+        Command::ChildActor(args) => alsac_launch::children::actor(&args),
     }
 }

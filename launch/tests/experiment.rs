@@ -5,8 +5,8 @@
 use std::fs;
 use std::path::Path;
 
+use alsac_launch::experiment::report::{convergence_episode, write};
 use alsac_launch::experiment::ExperimentConfig;
-use alsac_launch::report::{convergence_episode, write};
 
 fn write_file(path: &Path, text: &str) {
     fs::create_dir_all(path.parent().expect("parent")).expect("mkdir");

@@ -4,15 +4,11 @@
 
 use std::collections::{BTreeMap, HashMap};
 
-use alsac_common::config::{AlgorithmKind, LearnerConfig, LearnerEngine, NetsConfig};
 use alsac_common::nets::adam::{Adam, AdamStateError};
 use alsac_common::nets::candle::{Device, Tensor, Var};
 use alsac_common::nets::candle_nn::VarMap;
 use alsac_common::rng::Rng;
 use alsac_common::wire::{ACTION_DIM, OBS_DIM};
-
-use crate::sac::Sac;
-use crate::td3::Td3;
 
 /// candle's error type.
 pub type CandleError = alsac_common::nets::candle::Error;
@@ -236,22 +232,6 @@ pub trait Algorithm: Send {
     fn state(&self) -> Result<AlgorithmState, AlgorithmError>;
     /// Continues from `state`; nothing changes unless every tensor fits.
     fn restore(&mut self, state: &AlgorithmState) -> Result<(), AlgorithmError>;
-}
-
-/// The algorithm `[learner] algorithm` names, on the networks of `[nets]`.
-pub fn build(
-    learner: &LearnerConfig,
-    nets: &NetsConfig,
-    seed: u64,
-) -> Result<Box<dyn Algorithm>, AlgorithmError> {
-    Ok(match learner.algorithm {
-        AlgorithmKind::Sac => match learner.engine {
-            LearnerEngine::Fused => Box::new(crate::fused::FusedSac::new(learner, nets, seed)?),
-            LearnerEngine::Candle => Box::new(Sac::new(learner, nets, seed)?),
-        },
-        AlgorithmKind::Td3 => Box::new(Td3::new(learner, nets, seed)?),
-        AlgorithmKind::Ppo => return Err(AlgorithmError::OnPolicy),
-    })
 }
 
 /// `n` standard-normal floats (Box-Muller) from `rng`.

@@ -5,6 +5,7 @@
 
 pub mod algorithm;
 pub mod checkpoint;
+pub mod cli;
 pub mod fused;
 pub mod ppo;
 pub mod ppo_process;
@@ -14,3 +15,21 @@ pub mod sac;
 pub mod td3;
 
 pub use algorithm::{Algorithm, AlgorithmError, AlgorithmState, TrainBatch, UpdateStats};
+
+use alsac_common::config::{AlgorithmKind, LearnerConfig, LearnerEngine, NetsConfig};
+
+/// The algorithm `[learner] algorithm` names, on the networks of `[nets]`.
+pub fn build(
+    learner: &LearnerConfig,
+    nets: &NetsConfig,
+    seed: u64,
+) -> Result<Box<dyn Algorithm>, AlgorithmError> {
+    Ok(match learner.algorithm {
+        AlgorithmKind::Sac => match learner.engine {
+            LearnerEngine::Fused => Box::new(fused::FusedSac::new(learner, nets, seed)?),
+            LearnerEngine::Candle => Box::new(sac::Sac::new(learner, nets, seed)?),
+        },
+        AlgorithmKind::Td3 => Box::new(td3::Td3::new(learner, nets, seed)?),
+        AlgorithmKind::Ppo => return Err(AlgorithmError::OnPolicy),
+    })
+}

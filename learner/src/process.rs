@@ -16,7 +16,8 @@ use alsac_common::transport::{Transport, TransportError};
 use alsac_common::wire::{LearnerStats, PolicyVersion, PriorityUpdate, SampleStatus, SenderId};
 use alsac_common::{RunId, Shutdown};
 
-use crate::algorithm::{build, Algorithm, AlgorithmError, TrainBatch, UpdateStats};
+use crate::algorithm::{Algorithm, AlgorithmError, TrainBatch, UpdateStats};
+use crate::build;
 use crate::checkpoint::{self, CheckpointError};
 
 /// Added to |TD error| so that no item's priority is ever 0.
@@ -41,7 +42,7 @@ pub struct LearnerSettings {
 }
 
 /// What the learner did, returned when it stops.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct LearnerReport {
     /// Updates in total (the checkpoint's included).
     pub updates: u64,
@@ -213,11 +214,9 @@ impl LocalBatch {
     }
 }
 
-/// Trains until `shutdown` is triggered (or `max_updates`), then writes a final checkpoint.
+/// Trains SAC or TD3 until `shutdown` is triggered (or `max_updates`), then writes a final
+/// checkpoint (PPO's loop is `ppo_process::run`; `cli::run` picks).
 pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerReport, LearnerError> {
-    if settings.config.learner.algorithm == alsac_common::config::AlgorithmKind::Ppo {
-        return crate::ppo_process::run(settings, shutdown);
-    }
     let config = &settings.config;
     let learner = &config.learner;
     let nets_hash = config_hash(&config.nets);

@@ -8,7 +8,8 @@ use std::path::Path;
 use alsac_common::config::{AlgorithmKind, EncoderKind, LearnerConfig, NetsConfig, RunConfig};
 use alsac_common::rng::Rng;
 use alsac_common::wire::OBS_DIM;
-use alsac_learner::algorithm::{build, Algorithm, AlgorithmState, TrainBatch};
+use alsac_learner::algorithm::{Algorithm, AlgorithmState, TrainBatch};
+use alsac_learner::build;
 use alsac_learner::checkpoint;
 use alsac_learner::process::{prepare, LearnerError};
 

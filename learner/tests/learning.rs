@@ -6,7 +6,8 @@ use alsac_common::config::{AlgorithmKind, EncoderKind, LearnerConfig, NetsConfig
 use alsac_common::nets::candle::{Device, Tensor};
 use alsac_common::rng::Rng;
 use alsac_common::wire::OBS_DIM;
-use alsac_learner::algorithm::{build, Algorithm, TrainBatch};
+use alsac_learner::algorithm::{Algorithm, TrainBatch};
+use alsac_learner::build;
 
 mod common;
 use common::{evaluate, window, PointToGoal};

@@ -4,6 +4,7 @@
 //! built for one machine.
 #![warn(missing_docs)]
 
+pub mod cli;
 pub mod log;
 pub mod rate_limiter;
 pub mod sampler;

@@ -28,7 +28,7 @@ pub struct ReplaySettings {
 }
 
 /// What the server did, returned when it stops.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct ReplayReport {
     /// Transitions held at the end.
     pub size: u64,

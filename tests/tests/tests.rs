@@ -1,6 +1,7 @@
 //! End-to-end scenarios against the real binaries, one module per area.
 
 mod experiment;
+mod modules;
 mod ppo;
 mod replay;
 mod system;

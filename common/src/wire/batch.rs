@@ -4,7 +4,7 @@
 //! for its keys.
 
 use super::{Header, WireError, WireHeader};
-use crate::transport::ZeroCopySend;
+use iceoryx2::prelude::ZeroCopySend;
 
 /// Asks the replay server for a batch.
 #[repr(C)]

@@ -3,7 +3,7 @@
 //! each service's user header.
 
 use super::{MessageKind, PolicyVersion, SenderId};
-use crate::transport::ZeroCopySend;
+use iceoryx2::prelude::ZeroCopySend;
 
 /// "ALSA" in ASCII: the first four bytes of every alsac header.
 pub const WIRE_MAGIC: u32 = 0x4153_4c41;

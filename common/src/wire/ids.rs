@@ -2,7 +2,7 @@
 
 use bytemuck::{Pod, Zeroable};
 
-use crate::transport::ZeroCopySend;
+use iceoryx2::prelude::ZeroCopySend;
 
 /// Identifies a running actor process (0-based, stable across restarts).
 #[repr(C)]

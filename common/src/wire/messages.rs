@@ -4,7 +4,7 @@
 use bytemuck::{Pod, Zeroable};
 
 use super::{ActorId, EnvId, EpisodeId, PolicyVersion, ACTION_DIM, OBS_DIM};
-use crate::transport::ZeroCopySend;
+use iceoryx2::prelude::ZeroCopySend;
 
 /// One environment step `(s, a, r, s')`, as an actor saw it.
 #[repr(C)]

@@ -22,6 +22,11 @@
 //! `header` ([`Header`], its validation, [`WireError`]), `messages` ([`Transition`],
 //! [`EpisodeSummary`], the statistics), `weights` ([`PolicyWeights`]), `batch` (the `samples`
 //! request, the sampled batch's layout, priority updates) and `rollout` (PPO's segment).
+//!
+//! The wire types derive iceoryx2's `ZeroCopySend` here, from iceoryx2's own trait, not from
+//! `transport`: the derive checks at compile time that every field is itself safe to share
+//! (`#[repr(C)]`, no pointers), which a hand-written `unsafe impl` in `transport` would not.
+//! So `wire` depends on iceoryx2's marker trait and `transport` on `wire`, never the reverse.
 
 mod batch;
 mod header;

@@ -8,7 +8,7 @@
 //! (V of the state after a truncated step, 0 elsewhere).
 
 use super::{ActorId, EnvId, Header, MessageKind, WireError, WireHeader, ACTION_DIM, OBS_DIM};
-use crate::transport::ZeroCopySend;
+use iceoryx2::prelude::ZeroCopySend;
 
 /// The user header of a rollout segment.
 #[repr(C)]

@@ -2,7 +2,7 @@
 //! their length and checksum checked on receipt.
 
 use super::{Header, WireError, WireHeader};
-use crate::transport::ZeroCopySend;
+use iceoryx2::prelude::ZeroCopySend;
 
 /// The header of a weights message; the payload is the safetensors file as bytes.
 #[repr(C)]

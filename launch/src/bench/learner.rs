@@ -8,44 +8,13 @@ use std::time::Instant;
 use alsac_common::config::{AlgorithmKind, EncoderKind, LearnerEngine, RunConfig};
 use alsac_common::rng::Rng;
 use alsac_common::wire::{ACTION_DIM, OBS_DIM};
-use alsac_learner::algorithm::{build, Algorithm, TrainBatch};
+use alsac_learner::algorithm::{Algorithm, TrainBatch};
+use alsac_learner::build;
 use alsac_learner::fused::FusedSac;
 use anyhow::{Context, Result};
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
-/// What `alsac bench learner` measures.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct LearnerBench {
-    /// `sac` or `td3` and the encoder.
-    pub algorithm: String,
-    /// Batch size.
-    pub batch_size: u32,
-    /// History length K.
-    pub history_len: u32,
-    /// Compute threads (RAYON_NUM_THREADS).
-    pub threads: usize,
-    /// Updates per second (median of 1-second windows).
-    pub updates_per_sec: f64,
-    /// Milliseconds per update (from the median).
-    pub ms_per_update: f64,
-    /// Updates timed.
-    pub updates: u64,
-    /// `fused` or `candle`.
-    pub engine: String,
-    /// `bf16` (the fused engine's products on AMX tiles) or `fp32`.
-    #[serde(default)]
-    pub precision: String,
-    /// FLOPs of one update (matrix products; the fused engine counts them).
-    pub flops_per_update: Option<f64>,
-    /// Achieved GFLOP/s of the matrix work.
-    pub gflops: Option<f64>,
-    /// PPO: env steps per second the learner consumes (a rollout per iteration).
-    #[serde(default)]
-    pub env_steps_per_sec: Option<f64>,
-    /// PPO: optimiser steps (minibatches) per second.
-    #[serde(default)]
-    pub minibatch_steps_per_sec: Option<f64>,
-}
+pub use super::LearnerBench;
 
 /// The learner's update rate on synthetic batches of the config's shape, in this process.
 pub fn learner(config: &RunConfig, seconds: f64) -> Result<LearnerBench> {

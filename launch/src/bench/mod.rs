@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 
 use alsac_common::wire::{ActorId, PolicyVersion, SampleStatus, SenderId, Transition};
 use anyhow::{bail, Context, Result};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::probe::{self, SubscribeReport};
 use alsac_common::config::{ReplayConfig, SamplerKind};
@@ -362,4 +362,38 @@ pub fn env(
         env_steps_per_sec: steps as f64 / start.elapsed().as_secs_f64(),
         envs,
     })
+}
+
+/// What `alsac bench learner` measures.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct LearnerBench {
+    /// `sac` or `td3` and the encoder.
+    pub algorithm: String,
+    /// Batch size.
+    pub batch_size: u32,
+    /// History length K.
+    pub history_len: u32,
+    /// Compute threads (RAYON_NUM_THREADS).
+    pub threads: usize,
+    /// Updates per second (median of 1-second windows).
+    pub updates_per_sec: f64,
+    /// Milliseconds per update (from the median).
+    pub ms_per_update: f64,
+    /// Updates timed.
+    pub updates: u64,
+    /// `fused` or `candle`.
+    pub engine: String,
+    /// `bf16` (the fused engine's products on AMX tiles) or `fp32`.
+    #[serde(default)]
+    pub precision: String,
+    /// FLOPs of one update (matrix products; the fused engine counts them).
+    pub flops_per_update: Option<f64>,
+    /// Achieved GFLOP/s of the matrix work.
+    pub gflops: Option<f64>,
+    /// PPO: env steps per second the learner consumes (a rollout per iteration).
+    #[serde(default)]
+    pub env_steps_per_sec: Option<f64>,
+    /// PPO: optimiser steps (minibatches) per second.
+    #[serde(default)]
+    pub minibatch_steps_per_sec: Option<f64>,
 }

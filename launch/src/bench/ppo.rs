@@ -14,7 +14,7 @@ use alsac_learner::ppo::Ppo;
 use alsac_learner::rollout_queue::Rollout;
 use anyhow::Result;
 
-use crate::bench::learner::LearnerBench;
+use crate::bench::LearnerBench;
 
 /// A rollout of `n` segments of `t` steps with windows of `k`, random states, actions drawn by
 /// `ppo` itself (so its log-probabilities and values are the collecting policy's), episodes of

@@ -11,7 +11,7 @@ use alsac_common::transport::Transport;
 use anyhow::{Context, Result};
 use serde::Serialize;
 
-use crate::bench::learner::LearnerBench;
+use crate::bench::LearnerBench;
 use crate::train::spawn_child;
 
 /// One phase of `alsac bench system`.

@@ -14,8 +14,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use serde::Serialize;
 
+use super::plan::{algo_name, baseline_file, env_name, Cell, ExperimentConfig, EVAL_FILE};
 use crate::eval::EvalReport;
-use crate::experiment::{algo_name, baseline_file, env_name, load_run, Cell, ExperimentConfig};
 use crate::train::EnvName;
 
 /// The window of the moving means, episodes.
@@ -544,4 +544,26 @@ fn write_curves(root: &Path, records: &[RunRecord]) -> Result<Vec<PathBuf>> {
         out.push(path);
     }
     Ok(out)
+}
+
+/// What the report needs of one run folder: its cell, metrics and evaluation.
+pub fn load_run(root: &Path, cell: &Cell) -> Option<RunRecord> {
+    let dir = root.join("runs").join(cell.name());
+    let eval: Option<EvalReport> = fs::read_to_string(dir.join(EVAL_FILE))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok());
+    let summary: Option<serde_json::Value> = fs::read_to_string(dir.join("summary.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok());
+    let episodes = read_episodes(&dir.join("metrics").join("episodes.csv")).ok()?;
+    if episodes.is_empty() {
+        return None;
+    }
+    Some(RunRecord {
+        cell: cell.clone(),
+        dir,
+        episodes,
+        summary,
+        eval,
+    })
 }

@@ -1,25 +1,18 @@
-//! `alsac experiment F.toml`: a grid of algorithm x env x reward preset x seed, each a real
-//! `alsac train` run with a fixed env-step budget, run one after another (each uses both
-//! cores), then evaluated, with the baselines beside them, into
-//! `<out_dir>/<name>/report.md`, `report.json` and PNG curves.
-//!
-//! Resumable: a run whose `summary.json` says it finished is kept, an interrupted one is
-//! continued with `alsac resume`, evaluations and baselines already written are not redone.
-//! A Ctrl-C stops the current run cleanly (the launcher's stop) and the experiment with it.
+//! What an experiment is: its file ([`ExperimentConfig`], with the presets), the grid's cells
+//! and where each run, evaluation and baseline lives under the experiment's folder. Read by
+//! the runner (`experiment`) and the report (`experiment::report`) alike.
 
 use std::collections::BTreeMap;
 use std::fs;
 use std::path::{Path, PathBuf};
 
 use alsac_actor::sim::baselines::Baseline;
-use alsac_common::config::{RewardVariant, RunConfig};
+use alsac_common::config::RewardVariant;
 use anyhow::{bail, Context, Result};
 use clap::ValueEnum;
 use serde::{Deserialize, Serialize};
 
-use crate::eval::{EvalOptions, EvalReport, PolicySource};
-use crate::report::{self, RunRecord};
-use crate::train::{Algo, EnvName, TrainOptions};
+use crate::train::{Algo, EnvName};
 
 /// The experiment file. Every key but `name` is optional.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -237,115 +230,11 @@ impl ExperimentConfig {
 /// The experiments shipped with alsac, by name.
 pub const PRESETS: [(&str, &str); 1] = [(
     "table2",
-    include_str!("../../assets/experiments/table2.toml"),
+    include_str!("../../../assets/experiments/table2.toml"),
 )];
 
 /// The evaluation file of a run.
-const EVAL_FILE: &str = "eval.json";
-
-/// Runs (or continues) the experiment of `path`, then writes its report. Returns the
-/// report's folder.
-pub fn run(path: &Path) -> Result<PathBuf> {
-    let (exp, text) = ExperimentConfig::load(path)?;
-    let root = exp.root();
-    fs::create_dir_all(root.join("runs"))
-        .with_context(|| format!("creating {}", root.display()))?;
-    fs::write(root.join("experiment.toml"), text)
-        .with_context(|| format!("copying {} into {}", path.display(), root.display()))?;
-    let cells = exp.cells()?;
-    let base = match &exp.config {
-        Some(c) => RunConfig::from_toml_file(c)?,
-        None => RunConfig::embedded(),
-    };
-    let episode_steps = u64::from(base.env.episode_steps.max(1));
-    let total: u64 = cells.iter().map(|c| exp.env_steps_for(c.algo)).sum();
-    eprintln!(
-        "alsac experiment {}: {} runs, {} env steps in all ({} per run unless [budgets] says), report in {}",
-        exp.name,
-        cells.len(),
-        total,
-        exp.env_steps,
-        root.display()
-    );
-    for (i, cell) in cells.iter().enumerate() {
-        let dir = root.join("runs").join(cell.name());
-        eprintln!(
-            "alsac experiment: run {}/{}: {}",
-            i + 1,
-            cells.len(),
-            cell.name()
-        );
-        let episodes = exp.env_steps_for(cell.algo).div_ceil(episode_steps);
-        if !finished(&dir, episodes) {
-            let outcome = if dir.join("config.toml").is_file() {
-                crate::train::resume(&dir, false)?
-            } else {
-                crate::train::train(&TrainOptions {
-                    config: exp.config.clone(),
-                    env: Some(cell.env),
-                    algo: Some(cell.algo),
-                    episodes: Some(episodes),
-                    seed: Some(cell.seed),
-                    reward: Some(cell.reward),
-                    run_dir: Some(dir.clone()),
-                    ..TrainOptions::default()
-                })?
-            };
-            if outcome.interrupted {
-                report::write(&exp, &root)?;
-                bail!(
-                    "stopped in run {}; continue with `alsac experiment {}`",
-                    cell.name(),
-                    path.display()
-                );
-            }
-        }
-        if !dir.join(EVAL_FILE).is_file() {
-            let r = crate::eval::eval(&EvalOptions {
-                source: PolicySource::Run(dir.clone()),
-                config: None,
-                env: None,
-                episodes: exp.eval_episodes,
-                seed: exp.eval_seed,
-                threads: exp.eval_threads,
-                plot: Some(dir.join("plots").join("eval-episode0.png")),
-            })?;
-            write_json(&dir.join(EVAL_FILE), &r)?;
-        }
-        report::write(&exp, &root)?;
-    }
-    let envs: Vec<EnvName> = {
-        let mut v: Vec<EnvName> = cells.iter().map(|c| c.env).collect();
-        v.dedup();
-        v
-    };
-    for env in envs {
-        for b in &exp.baselines {
-            let file = baseline_file(&root, env, b);
-            if file.is_file() {
-                continue;
-            }
-            let kind = Baseline::parse(b).with_context(|| format!("baseline {b:?}"))?;
-            if let Some(d) = file.parent() {
-                fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
-            }
-            eprintln!("alsac experiment: baseline {b} on {}", env_name(env));
-            let r = crate::eval::eval(&EvalOptions {
-                source: PolicySource::Baseline(kind),
-                config: exp.config.clone(),
-                env: Some(env),
-                episodes: exp.eval_episodes,
-                seed: exp.eval_seed,
-                threads: exp.eval_threads,
-                plot: Some(file.with_extension("png")),
-            })?;
-            write_json(&file, &r)?;
-            report::write(&exp, &root)?;
-        }
-    }
-    report::write(&exp, &root)?;
-    Ok(root)
-}
+pub(crate) const EVAL_FILE: &str = "eval.json";
 
 /// `<root>/baselines/<env>-<baseline>.json`.
 pub fn baseline_file(root: &Path, env: EnvName, baseline: &str) -> PathBuf {
@@ -361,49 +250,4 @@ pub fn baseline_file(root: &Path, env: EnvName, baseline: &str) -> PathBuf {
         .collect();
     root.join("baselines")
         .join(format!("{}-{clean}.json", env_name(env)))
-}
-
-fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
-    if let Some(d) = path.parent() {
-        fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
-    }
-    let tmp = path.with_extension("json.tmp");
-    fs::write(&tmp, serde_json::to_string_pretty(value)?)
-        .with_context(|| format!("writing {}", tmp.display()))?;
-    fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
-    Ok(())
-}
-
-/// True when the run in `dir` reached `episodes` and stopped by itself.
-fn finished(dir: &Path, episodes: u64) -> bool {
-    let Ok(text) = fs::read_to_string(dir.join("summary.json")) else {
-        return false;
-    };
-    let Ok(v) = serde_json::from_str::<serde_json::Value>(&text) else {
-        return false;
-    };
-    v["interrupted"] == serde_json::Value::Bool(false)
-        && v["episodes"].as_u64().is_some_and(|e| e >= episodes)
-}
-
-/// What the report needs of one run folder: its cell, metrics and evaluation.
-pub fn load_run(root: &Path, cell: &Cell) -> Option<RunRecord> {
-    let dir = root.join("runs").join(cell.name());
-    let eval: Option<EvalReport> = fs::read_to_string(dir.join(EVAL_FILE))
-        .ok()
-        .and_then(|t| serde_json::from_str(&t).ok());
-    let summary: Option<serde_json::Value> = fs::read_to_string(dir.join("summary.json"))
-        .ok()
-        .and_then(|t| serde_json::from_str(&t).ok());
-    let episodes = report::read_episodes(&dir.join("metrics").join("episodes.csv")).ok()?;
-    if episodes.is_empty() {
-        return None;
-    }
-    Some(RunRecord {
-        cell: cell.clone(),
-        dir,
-        episodes,
-        summary,
-        eval,
-    })
 }

@@ -1,0 +1,58 @@
+//! The actor process's one entry point: its command-line arguments and [`run`], which starts
+//! the process (config, run id, signal handlers) and runs the loop the config's algorithm
+//! needs: `process` (transitions for the replay server) or `onpolicy` (PPO's rollout
+//! segments). The `alsac-actor` binary and the launcher's `alsac child-actor` both call it.
+
+use std::path::PathBuf;
+
+use alsac_common::process_args::{ProcessArgs, StartError};
+use alsac_common::wire::ActorId;
+
+use crate::process::{ActorError, ActorReport, ActorSettings};
+
+/// An actor's arguments.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ActorArgs {
+    /// The run and its config.
+    #[command(flatten)]
+    pub process: ProcessArgs,
+    /// This actor's id, from 0.
+    #[arg(long)]
+    pub actor: u32,
+    /// The robot description (default: the config's `env.urdf`, resolved).
+    #[arg(long)]
+    pub urdf: Option<PathBuf>,
+    /// Stop after this many env steps.
+    #[arg(long)]
+    pub max_env_steps: Option<u64>,
+}
+
+/// Why an actor process stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum ActorCliError {
+    /// It could not start.
+    #[error(transparent)]
+    Start(#[from] StartError),
+    /// Its loop failed.
+    #[error(transparent)]
+    Actor(#[from] ActorError),
+}
+
+/// Starts the actor and runs it until SIGTERM / SIGINT (or `--max-env-steps`).
+pub fn run(args: &ActorArgs) -> Result<ActorReport, ActorCliError> {
+    let (config, run, shutdown) = args.process.start()?;
+    let urdf = args.urdf.clone().unwrap_or_else(|| config.env.urdf.clone());
+    let ppo = config.learner.algorithm == alsac_common::config::AlgorithmKind::Ppo;
+    let settings = ActorSettings {
+        run,
+        config,
+        actor: ActorId(args.actor),
+        urdf,
+        max_env_steps: args.max_env_steps,
+    };
+    Ok(if ppo {
+        crate::onpolicy::run(settings, shutdown)?
+    } else {
+        crate::process::run(settings, shutdown)?
+    })
+}
