@@ -1,8 +1,83 @@
-//! The progress line's estimate of the time left: the episode rate over a recent,
-//! exponentially weighted window (the random warm-up's fast episodes are forgotten within
-//! minutes, where a mean since the start kept them for the whole run), in human units.
+//! The progress of a run as a person sees it: on a terminal an `indicatif` bar redrawn in
+//! place, otherwise (a log file, a pipe) a plain line every 10 s; and the estimate of the time
+//! left: the episode rate over a recent, exponentially weighted window (the random warm-up's
+//! fast episodes are forgotten within minutes, where a mean since the start kept them for the
+//! whole run), in human units.
 
 use std::time::Duration;
+
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+/// Where the progress goes: a bar on a terminal, or plain lines.
+#[derive(Debug)]
+pub enum ProgressOutput {
+    /// An `indicatif` bar on stderr, redrawn in place.
+    Bar(ProgressBar),
+    /// A line on stderr each period.
+    Lines,
+}
+
+impl ProgressOutput {
+    /// A bar of `total` episodes, `done` of them finished, when stderr is a terminal; lines
+    /// otherwise.
+    pub fn new(total: u64, done: u64, terminal: bool) -> Self {
+        if !terminal {
+            return Self::Lines;
+        }
+        let bar = ProgressBar::with_draw_target(Some(total), ProgressDrawTarget::stderr());
+        let style = ProgressStyle::with_template("{bar:20} {pos}/{len} episodes | {wide_msg}")
+            .map(|s| s.progress_chars("#>."));
+        if let Ok(style) = style {
+            bar.set_style(style);
+        }
+        bar.set_position(done);
+        Self::Bar(bar)
+    }
+
+    /// How often the caller should call [`ProgressOutput::show`].
+    pub fn period(&self) -> Duration {
+        match self {
+            Self::Bar(_) => Duration::from_millis(500),
+            Self::Lines => Duration::from_secs(10),
+        }
+    }
+
+    /// Shows `done` of `total` episodes and the rest of the line.
+    pub fn show(&self, done: u64, total: u64, rest: &str) {
+        match self {
+            Self::Bar(bar) => {
+                bar.set_position(done);
+                bar.set_message(rest.to_string());
+            }
+            Self::Lines => eprintln!(
+                "{} {done}/{total} episodes | {rest}",
+                text_bar(done, total, 20)
+            ),
+        }
+    }
+
+    /// A message on its own line (above the bar on a terminal).
+    pub fn note(&self, message: &str) {
+        match self {
+            Self::Bar(bar) => bar.println(message),
+            Self::Lines => eprintln!("{message}"),
+        }
+    }
+
+    /// Leaves the bar on the screen at `done` episodes.
+    pub fn finish(&self, done: u64) {
+        if let Self::Bar(bar) = self {
+            bar.set_position(done);
+            bar.abandon();
+        }
+    }
+}
+
+/// `[#####...............]`: `done` of `total` in `width` characters, for plain lines.
+pub fn text_bar(done: u64, total: u64, width: usize) -> String {
+    let filled = ((done as f64 / total.max(1) as f64).min(1.0) * width as f64) as usize;
+    format!("[{}{}]", "#".repeat(filled), ".".repeat(width - filled))
+}
 
 /// The episode rate, weighted towards the last `window`.
 #[derive(Debug, Clone)]
@@ -92,6 +167,14 @@ mod tests {
         assert!(eta.remaining(10).is_none());
         eta.observe(15.0, 0);
         assert!(eta.remaining(10).is_none(), "a zero rate gives no time");
+    }
+
+    #[test]
+    fn the_plain_bar_fills_in_proportion_and_never_overflows() {
+        assert_eq!(text_bar(0, 10, 10), "[..........]");
+        assert_eq!(text_bar(3, 10, 10), "[###.......]");
+        assert_eq!(text_bar(25, 10, 10), "[##########]");
+        assert_eq!(text_bar(5, 0, 4), "[####]");
     }
 
     #[test]

@@ -152,11 +152,6 @@ pub struct RunOutcome {
     pub actors: Vec<Option<serde_json::Value>>,
 }
 
-fn bar(done: u64, total: u64, width: usize) -> String {
-    let filled = ((done as f64 / total.max(1) as f64).min(1.0) * width as f64) as usize;
-    format!("[{}{}]", "#".repeat(filled), ".".repeat(width - filled))
-}
-
 /// Starts the children, supervises them until the episode budget is reached or a signal
 /// arrives, then stops them cleanly.
 fn supervise(
@@ -308,7 +303,11 @@ fn supervise(
     let started = Instant::now();
     // The time left, from the episode rate of the last five minutes or so.
     let mut eta = crate::progress::Eta::new(Duration::from_secs(300));
-    let tty = std::io::stderr().is_terminal();
+    let progress = crate::progress::ProgressOutput::new(
+        config.run.episodes,
+        previous.len() as u64,
+        std::io::stderr().is_terminal(),
+    );
     let (mut last_progress, mut last_plot) = (Instant::now(), Instant::now());
     let mut last_pace = (Instant::now(), env_steps);
     let mut replay_stats = ReplayStats::default();
@@ -357,10 +356,10 @@ fn supervise(
             };
             c.restarts += 1;
             c.restart_at = Some(Instant::now() + backoff);
-            eprintln!(
-                "\nalsac: {msg}; restarting in {:.1} s",
+            progress.note(&format!(
+                "alsac: {msg}; restarting in {:.1} s",
                 backoff.as_secs_f64()
-            );
+            ));
         }
         if respawned {
             write_pids(dir, &children);
@@ -401,12 +400,7 @@ fn supervise(
             learner_updates = s.updates;
             updates_per_sec = s.updates_per_sec;
         }
-        let period = if tty {
-            Duration::from_millis(500)
-        } else {
-            Duration::from_secs(10)
-        };
-        if last_progress.elapsed() >= period {
+        if last_progress.elapsed() >= progress.period() {
             last_progress = Instant::now();
             let n = recent.len().max(1) as f64;
             let success = 100.0 * recent.iter().map(|r| r.0).sum::<f64>() / n;
@@ -432,18 +426,13 @@ fn supervise(
                     replay_stats.samples_per_sec
                 )
             };
-            let line = format!(
-                "{} {}/{} episodes | {} env steps | success {success:.1}% safety {safety:.1}% (last 20) | {pace} | lag {policy_lag} | ETA {eta}",
-                bar(episodes_done, target, 20),
+            progress.show(
                 episodes_done,
                 target,
-                env_steps,
+                &format!(
+                    "ETA {eta} | {env_steps} env steps | success {success:.1}% safety {safety:.1}% (last 20) | {pace} | lag {policy_lag}"
+                ),
             );
-            if tty {
-                eprint!("\r{line}\x1b[K");
-            } else {
-                eprintln!("{line}");
-            }
         }
         if last_plot.elapsed() >= Duration::from_secs(30) {
             last_plot = Instant::now();
@@ -452,9 +441,7 @@ fn supervise(
             }
         }
     }
-    if tty {
-        eprintln!();
-    }
+    progress.finish(episodes_done);
     let interrupted = episodes_done < target;
     event(&format!(
         "stopping after {episodes_done} episodes ({})",
