@@ -25,6 +25,10 @@ pub struct ActorArgs {
     /// Stop after this many env steps.
     #[arg(long)]
     pub max_env_steps: Option<u64>,
+    /// The transitions ledger that outlives the process (`ledger`; the launcher gives
+    /// `<run>/ledger/actor-N.bin`).
+    #[arg(long)]
+    pub ledger: Option<PathBuf>,
 }
 
 /// Why an actor process stopped with an error.
@@ -49,6 +53,7 @@ pub fn run(args: &ActorArgs) -> Result<ActorReport, ActorCliError> {
         actor: ActorId(args.actor),
         urdf,
         max_env_steps: args.max_env_steps,
+        ledger: args.ledger.clone(),
     };
     Ok(if ppo {
         crate::onpolicy::run(settings, shutdown)?

@@ -3,6 +3,7 @@
 #![warn(missing_docs)]
 
 pub mod cli;
+pub mod ledger;
 pub mod onpolicy;
 pub mod process;
 pub mod sim;

@@ -52,6 +52,8 @@ pub struct ActorSettings {
     pub urdf: PathBuf,
     /// Stop after this many env steps (None: until shut down).
     pub max_env_steps: Option<u64>,
+    /// The transitions ledger that outlives the process (`ledger`), if any.
+    pub ledger: Option<PathBuf>,
 }
 
 /// What an actor did.
@@ -92,6 +94,9 @@ pub enum ActorError {
         /// The weights version.
         version: u64,
     },
+    /// The transitions ledger could not be written.
+    #[error(transparent)]
+    Ledger(#[from] crate::ledger::LedgerError),
     /// A rollout segment buffer does not fit its layout (a bug, never user input).
     #[error("actor: rollout segment: {0}")]
     Segment(alsac_common::wire::WireError),
@@ -196,6 +201,11 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
     let mut envs = VecEnv::new(&config.env, &model, e, seed, actor)?;
     let mut rng = Rng::new(seed ^ 0x0ac7);
     let nets_hash = config_hash(&config.nets);
+    let mut ledger = settings
+        .ledger
+        .as_deref()
+        .map(crate::ledger::Ledger::open)
+        .transpose()?;
 
     let topology = Topology::new(config);
     let transport = Transport::connect(
@@ -338,11 +348,23 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
             }
         }
         if batch.len() >= batch_len {
+            let n = batch.len() as u64;
+            if let Some(l) = ledger.as_mut() {
+                l.sending(n)?;
+            }
             match transitions.publish(&batch) {
-                Ok(_) => report.published += batch.len() as u64,
+                Ok(_) => {
+                    report.published += n;
+                    if let Some(l) = ledger.as_mut() {
+                        l.sent(n)?;
+                    }
+                }
                 // Stopping while the rate limiter holds the queue full: nothing more goes in.
                 Err(TransportError::GaveUp { .. }) => {
-                    report.held_back += batch.len() as u64;
+                    report.held_back += n;
+                    if let Some(l) = ledger.as_mut() {
+                        l.held_back(n)?;
+                    }
                     batch.clear();
                     break;
                 }
@@ -359,9 +381,23 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
         }
     }
     if !batch.is_empty() {
+        let n = batch.len() as u64;
+        if let Some(l) = ledger.as_mut() {
+            l.sending(n)?;
+        }
         match transitions.publish(&batch) {
-            Ok(_) => report.published += batch.len() as u64,
-            Err(TransportError::GaveUp { .. }) => report.held_back += batch.len() as u64,
+            Ok(_) => {
+                report.published += n;
+                if let Some(l) = ledger.as_mut() {
+                    l.sent(n)?;
+                }
+            }
+            Err(TransportError::GaveUp { .. }) => {
+                report.held_back += n;
+                if let Some(l) = ledger.as_mut() {
+                    l.held_back(n)?;
+                }
+            }
             Err(e) => return Err(e.into()),
         }
     }

@@ -40,6 +40,10 @@ impl RunDir {
     pub fn logs(&self) -> PathBuf {
         self.root.join("logs")
     }
+    /// `ledger/`: each actor's transitions ledger (`actor::ledger`).
+    pub fn ledger(&self) -> PathBuf {
+        self.root.join("ledger")
+    }
     pub(crate) fn run_id_file(&self) -> PathBuf {
         self.root.join("run_id")
     }

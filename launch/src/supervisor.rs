@@ -16,36 +16,63 @@ use anyhow::{Context, Result};
 
 use crate::run_dir::RunDir;
 
-/// Restarts of one child within [`RESTART_WINDOW`] before the run gives up on it.
-pub(crate) const MAX_RESTARTS: u32 = 5;
-/// The window [`MAX_RESTARTS`] counts over: a child that crashes now and then over a run of
-/// days is restarted each time; one that crashes on every start stops the run within minutes.
-pub(crate) const RESTART_WINDOW: Duration = Duration::from_secs(600);
-
 /// One child's recent restarts: the back-off before the next, or none when the budget of the
-/// window is spent. The back-off doubles with each restart in the window (0.5 s, 1 s, ... 16 s).
-#[derive(Debug, Default)]
+/// window is spent (`run.max_restarts` within `run.restart_window_secs`). The back-off doubles
+/// with each restart in the window (by default 0.5 s, 1 s, ... 16 s).
+#[derive(Debug)]
 pub(crate) struct RestartBudget {
+    max: u32,
+    window: Duration,
+    first_backoff: Duration,
     recent: VecDeque<Instant>,
 }
 
 impl RestartBudget {
+    /// `max` restarts within `window`, the first after `first_backoff`.
+    pub(crate) fn new(max: u32, window: Duration, first_backoff: Duration) -> Self {
+        Self {
+            max,
+            window,
+            first_backoff,
+            recent: VecDeque::new(),
+        }
+    }
+
+    /// The budget `[run]` gives.
+    pub(crate) fn of(run: &alsac_common::config::RunSection) -> Self {
+        Self::new(
+            run.max_restarts,
+            Duration::from_secs(run.restart_window_secs),
+            Duration::from_millis(run.restart_backoff_ms),
+        )
+    }
+
+    /// Restarts allowed within the window.
+    pub(crate) fn max(&self) -> u32 {
+        self.max
+    }
+
+    /// The window.
+    pub(crate) fn window(&self) -> Duration {
+        self.window
+    }
+
     /// Counts a restart at `now` and returns its back-off, or `None` (and counts nothing) when
-    /// [`MAX_RESTARTS`] restarts already fall within the last [`RESTART_WINDOW`].
+    /// `max` restarts already fall within the last `window`.
     pub(crate) fn next(&mut self, now: Instant) -> Option<Duration> {
         while self
             .recent
             .front()
-            .is_some_and(|t| now.duration_since(*t) >= RESTART_WINDOW)
+            .is_some_and(|t| now.duration_since(*t) >= self.window)
         {
             self.recent.pop_front();
         }
         let n = self.recent.len() as u32;
-        if n >= MAX_RESTARTS {
+        if n >= self.max {
             return None;
         }
         self.recent.push_back(now);
-        Some(Duration::from_millis(500 * (1 << n.min(5))))
+        Some(self.first_backoff * (1 << n.min(5)))
     }
 }
 /// The niceness actors run at (`spawn_child` sets it).
@@ -61,7 +88,7 @@ pub(crate) struct Supervised {
     pub(crate) log: PathBuf,
     pub(crate) child: Option<Child>,
     pub(crate) restarts: u32,
-    /// The restarts of the last [`RESTART_WINDOW`], for the budget and the back-off.
+    /// The restarts of the recent window, for the budget and the back-off.
     pub(crate) budget: RestartBudget,
     /// When a child that died is due to start again (its back-off).
     pub(crate) restart_at: Option<Instant>,
@@ -208,7 +235,9 @@ mod tests {
     #[test]
     fn the_restart_budget_counts_only_the_recent_window_and_backs_off() {
         let t0 = Instant::now();
-        let mut b = RestartBudget::default();
+        let window = Duration::from_secs(600);
+        let budget = || RestartBudget::new(5, window, Duration::from_millis(500));
+        let mut b = budget();
         let backoffs: Vec<Option<Duration>> = (0..6)
             .map(|i| b.next(t0 + Duration::from_secs(i)))
             .collect();
@@ -222,16 +251,20 @@ mod tests {
             "five restarts in a minute, then the budget is spent"
         );
         // Ten minutes after the first, one restart has left the window.
-        let later = t0 + RESTART_WINDOW;
+        let later = t0 + window;
         assert_eq!(b.next(later), Some(Duration::from_millis(8000)));
         assert_eq!(b.next(later), None);
         // A child that crashes once an hour is restarted for ever, at the shortest back-off.
-        let mut rare = RestartBudget::default();
+        let mut rare = budget();
         for h in 0..100u64 {
             assert_eq!(
                 rare.next(t0 + Duration::from_secs(3600 * h)),
                 Some(Duration::from_millis(500))
             );
         }
+        // The back-off stops doubling at 32 times the first.
+        let mut many = RestartBudget::new(100, window, Duration::from_millis(10));
+        let last = (0..20).filter_map(|_| many.next(t0)).last();
+        assert_eq!(last, Some(Duration::from_millis(320)));
     }
 }

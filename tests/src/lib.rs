@@ -133,6 +133,11 @@ impl Proc {
         Ok(())
     }
 
+    /// True once the child has exited (its status is kept for [`Proc::wait`]).
+    pub fn exited(&mut self) -> Result<bool> {
+        Ok(self.child.try_wait()?.is_some())
+    }
+
     /// The child's pid.
     pub fn pid(&self) -> u32 {
         self.child.id()

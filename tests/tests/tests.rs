@@ -4,5 +4,6 @@ mod experiment;
 mod modules;
 mod ppo;
 mod replay;
+mod soak;
 mod system;
 mod transport;

@@ -94,6 +94,15 @@ pub struct RunSection {
     /// Stop after this many episodes in total over all environments. Default 2000 (200,000 env
     /// steps, a few hours with SAC on 2 cores; the paper trained 10,000).
     pub episodes: u64,
+    /// Restarts of one child within `restart_window_secs` before the launcher gives up on it
+    /// and stops the run. Default 5: a child that crashes on every start stops the run within
+    /// minutes, one that crashes now and then over days is restarted each time.
+    pub max_restarts: u32,
+    /// The window `max_restarts` counts over, in seconds. Default 600.
+    pub restart_window_secs: u64,
+    /// The back-off before a child's first restart in the window, in milliseconds; it doubles
+    /// with each further restart in the window, up to 32 times this. Default 500.
+    pub restart_backoff_ms: u64,
 }
 
 impl Default for RunSection {
@@ -104,6 +113,9 @@ impl Default for RunSection {
             seed: 0,
             actors: 2,
             episodes: 2_000,
+            max_restarts: 5,
+            restart_window_secs: 600,
+            restart_backoff_ms: 500,
         }
     }
 }
@@ -480,6 +492,22 @@ impl RunConfig {
         }
         at_least("run.actors", r.actors as u64, 1)?;
         at_least("run.episodes", r.episodes, 1)?;
+        at_least("run.restart_window_secs", r.restart_window_secs, 1)?;
+        if r.max_restarts > 10_000 {
+            return Err(invalid(
+                "run.max_restarts",
+                format!("must be at most 10000, got {}", r.max_restarts),
+            ));
+        }
+        if r.restart_backoff_ms > 600_000 {
+            return Err(invalid(
+                "run.restart_backoff_ms",
+                format!(
+                    "must be at most 600000 (10 min), got {}",
+                    r.restart_backoff_ms
+                ),
+            ));
+        }
 
         let e = &self.env;
         positive("env.goal_threshold_m", e.delta_m() as f64)?;

@@ -30,9 +30,7 @@ pub use crate::preflight::{check_resources, preflight, ACTOR_BYTES, MAX_ACTORS_P
 use crate::run_dir::new_run_id;
 pub use crate::run_dir::{lock, RunDir, RunLock};
 pub use crate::supervisor::ACTOR_NICE;
-use crate::supervisor::{
-    install_stop_flag, write_pids, RestartBudget, Supervised, MAX_RESTARTS, RESTART_WINDOW,
-};
+use crate::supervisor::{install_stop_flag, write_pids, RestartBudget, Supervised};
 pub(crate) use crate::supervisor::{last_json_line, spawn_child};
 
 use options::algo_name;
@@ -150,6 +148,14 @@ pub struct RunOutcome {
     pub learner: Option<serde_json::Value>,
     /// The actors' final report lines.
     pub actors: Vec<Option<serde_json::Value>>,
+    /// Each actor's transitions ledger over all its starts (killed ones included): what it
+    /// published, held back, and sent when a kill came (`actor::ledger`). Empty for PPO.
+    pub ledgers: Vec<alsac_actor::ledger::LedgerCounts>,
+}
+
+/// `<run>/ledger/actor-N.bin`.
+fn ledger_path(dir: &RunDir, actor: u32) -> PathBuf {
+    dir.ledger().join(format!("actor-{actor}.bin"))
 }
 
 /// Starts the children, supervises them until the episode budget is reached or a signal
@@ -231,7 +237,7 @@ fn supervise(
         log: dir.logs().join("replay.log"),
         child: None,
         restarts: 0,
-        budget: RestartBudget::default(),
+        budget: RestartBudget::of(&config.run),
         restart_at: None,
     }));
     let mut learner_cmd = common("child-learner");
@@ -249,7 +255,7 @@ fn supervise(
         log: dir.logs().join("learner.log"),
         child: None,
         restarts: 0,
-        budget: RestartBudget::default(),
+        budget: RestartBudget::of(&config.run),
         restart_at: None,
     });
     for a in 0..config.run.actors {
@@ -259,6 +265,8 @@ fn supervise(
             os(&a.to_string()),
             os("--urdf"),
             urdf.as_os_str().to_owned(),
+            os("--ledger"),
+            ledger_path(dir, a).into_os_string(),
         ]);
         children.push(Supervised {
             name: format!("actor-{a}"),
@@ -268,7 +276,7 @@ fn supervise(
             log: dir.logs().join(format!("actor-{a}.log")),
             child: None,
             restarts: 0,
-            budget: RestartBudget::default(),
+            budget: RestartBudget::of(&config.run),
             restart_at: None,
         });
     }
@@ -349,8 +357,10 @@ fn supervise(
             event(&msg);
             let Some(backoff) = c.budget.next(Instant::now()) else {
                 failure = Some(format!(
-                    "{msg}; restart budget of {MAX_RESTARTS} in {} min spent",
-                    RESTART_WINDOW.as_secs() / 60
+                    "{msg}; restart budget of {} in {} s spent (run.max_restarts, \
+                     run.restart_window_secs)",
+                    c.budget.max(),
+                    c.budget.window().as_secs()
                 ));
                 break;
             };
@@ -519,6 +529,9 @@ fn supervise(
             .iter()
             .filter(|c| c.name.starts_with("actor-"))
             .map(|c| last_json_line(&c.log))
+            .collect(),
+        ledgers: (0..config.run.actors)
+            .filter_map(|a| alsac_actor::ledger::read(&ledger_path(dir, a)).ok())
             .collect(),
     };
     fs::write(
