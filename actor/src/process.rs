@@ -70,7 +70,8 @@ pub struct ActorReport {
     /// Weights messages refused (wrong network, NaN).
     pub refused_weights: u64,
     /// Transitions dropped at the stop because the replay server's rate limiter was holding
-    /// inserts back and the queue stayed full (never stored, never learned from).
+    /// inserts back and the queue stayed full, or no replay server was there to take them
+    /// (never stored, never learned from).
     pub held_back: u64,
 }
 

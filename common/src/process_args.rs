@@ -50,6 +50,22 @@ impl ProcessArgs {
         for signal in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
             signal_hook::flag::register(signal, shutdown.flag()).map_err(StartError::Signals)?;
         }
+        // The launcher starts its children with SIGTERM blocked (so that its death between the
+        // fork and the exec cannot be lost); with the handler in place it may come now, and a
+        // pending one is delivered at once.
+        // SAFETY: changes only this thread's signal mask; the set is initialised first.
+        let unblocked = unsafe {
+            let mut set: libc::sigset_t = std::mem::zeroed();
+            libc::sigemptyset(&mut set);
+            libc::sigaddset(&mut set, libc::SIGTERM);
+            libc::sigaddset(&mut set, libc::SIGINT);
+            libc::pthread_sigmask(libc::SIG_UNBLOCK, &set, std::ptr::null_mut())
+        };
+        if unblocked != 0 {
+            return Err(StartError::Signals(std::io::Error::from_raw_os_error(
+                unblocked,
+            )));
+        }
         Ok((config, run, shutdown))
     }
 }

@@ -163,12 +163,22 @@ pub(crate) fn spawn_child(
         .stdout(out)
         .stderr(err);
     let launcher = std::process::id() as libc::pid_t;
-    // SAFETY: prctl, getppid and _exit are async-signal-safe; the closure allocates nothing.
-    // The child gets SIGTERM when the launcher dies, so none outlives it holding shared
-    // memory. A launcher that died between the fork and the prctl sends no signal: the child
-    // then has another parent already and exits at once, before it starts anything.
+    // SAFETY: sigprocmask, prctl, getppid and _exit are async-signal-safe; the closure
+    // allocates nothing. The child gets SIGTERM when the launcher dies, so none outlives it
+    // holding shared memory. A launcher that died between the fork and the prctl sends no
+    // signal: the child then has another parent already and exits at once, before it starts
+    // anything. One that dies after the prctl but before the exec sends its SIGTERM to a child
+    // that still runs the launcher's own handler, which would swallow it: so SIGTERM is blocked
+    // first, stays pending across the exec, and reaches the child's handler when the child
+    // unblocks it once that is installed (`common::process_args`).
     unsafe {
         cmd.pre_exec(move || {
+            let mut term: libc::sigset_t = std::mem::zeroed();
+            libc::sigemptyset(&mut term);
+            libc::sigaddset(&mut term, libc::SIGTERM);
+            if libc::sigprocmask(libc::SIG_BLOCK, &term, std::ptr::null_mut()) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
             if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
                 return Err(std::io::Error::last_os_error());
             }

@@ -204,3 +204,44 @@ fn fifty_random_kills_and_the_run_still_finishes_with_its_counts_adding_up() -> 
     let _ = std::fs::remove_dir_all(&root);
     Ok(())
 }
+
+#[test]
+fn a_launcher_killed_while_it_starts_many_actors_leaves_no_process_behind() -> Result<()> {
+    let root = scratch("orphans");
+    let run = root.join("run");
+    let config = soak_config(&root)?;
+    // As many actors as this machine allows (preflight's per-core bound), so that the kill
+    // lands while the launcher is still starting them.
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get()) as u32;
+    let actors = alsac_launch::preflight::MAX_ACTORS_PER_CORE * cores;
+    let mut cmd = Command::new(alsac()?);
+    cmd.args(["train", "--config"])
+        .arg(&config)
+        .arg("--run-dir")
+        .arg(&run)
+        .args(["--episodes", "1000000", "--actors", &actors.to_string()]);
+    let mut launcher = Proc::spawn(cmd)?;
+    // The launcher and its first children are up (the launcher's own command line names the
+    // run too): it is starting the rest, and those started are still in their own start-up.
+    let started_before_kill = wait_for("the first children", Duration::from_secs(60), || {
+        let n = processes_of(&run).len();
+        (n >= 3).then_some(n)
+    })?;
+    launcher.kill()?;
+    let gone = Instant::now();
+    wait_for(
+        "every child of the killed launcher to exit",
+        Duration::from_secs(5),
+        || processes_of(&run).is_empty().then_some(()),
+    )
+    .with_context(|| {
+        format!(
+            "{started_before_kill} processes of the run when the launcher was killed, {:?} left \
+             after {:.1} s",
+            processes_of(&run),
+            gone.elapsed().as_secs_f64()
+        )
+    })?;
+    let _ = std::fs::remove_dir_all(&root);
+    Ok(())
+}

@@ -47,9 +47,9 @@ pub enum TransportError {
         /// How long was waited.
         waited: Duration,
     },
-    /// A send blocked by a full queue gave up because the process is stopping; the message
-    /// was not delivered.
-    #[error("service {service}: the send gave up waiting for room (the process is stopping)")]
+    /// A send blocked by a full queue, or waiting for a subscriber, gave up because the process
+    /// is stopping; the message was not delivered.
+    #[error("service {service}: the send gave up waiting for room or a subscriber (the process is stopping)")]
     GaveUp {
         /// Full service name.
         service: String,

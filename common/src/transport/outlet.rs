@@ -204,7 +204,14 @@ impl<P: Debug + IceoryxSend + ?Sized + 'static, H: WireHeader> Outlet<P, H> {
                 return Ok(recipients);
             }
             // Nobody holds it: either no subscriber yet, or one that has not connected and
-            // whose buffer is full. Resend the same message; the order is kept.
+            // whose buffer is full. Resend the same message; the order is kept. A process that
+            // is stopping does not wait for a subscriber that may never come (its launcher and
+            // the replay server died with it): the message is given up, and counted so.
+            if self.give_up.as_ref().is_some_and(Shutdown::is_triggered) {
+                return Err(TransportError::GaveUp {
+                    service: self.service.clone(),
+                });
+            }
             if start.elapsed() > self.send_timeout {
                 return Err(TransportError::NotDelivered {
                     service: self.service.clone(),
