@@ -16,6 +16,22 @@
 //! [`Sac`] hold the names and shapes, and are written from the flat storage when the weights
 //! are broadcast or a checkpoint is taken.
 //!
+//! Each fused piece has a twin in `common::nets` (candle), named alike, and
+//! `learner/tests/fused.rs` checks them equal through whole updates (every gradient of one
+//! update for the mlp, lstm and attn-lstm encoders, `one_update_moves_every_parameter_as_the_reference_does`;
+//! ten updates' parameters and actions, `ten_updates_give_the_reference_parameters_and_actions`):
+//!
+//! | fused | candle twin |
+//! |---|---|
+//! | `kernels::Linear` | `candle_nn::Linear` |
+//! | `kernels::Mlp` | `common::nets::Mlp` |
+//! | `kernels::Attention` | `common::nets::EntityAttention` |
+//! | `kernels::Lstm` | `common::nets::MaskedLstm` |
+//! | `nets::Encoder` | `common::nets::Encoder` |
+//! | `nets::GaussianPolicy` | `common::nets::GaussianPolicy` |
+//! | `nets::QNetwork` (two: the twin critics) | `common::nets::QNetwork` (`TwinQ`) |
+//! | [`FusedSac`] | [`crate::sac::Sac`] |
+//!
 //! The update's phases share one workspace struct; the layer code is in `kernels`, the flat
 //! parameter groups and their Adam in `group`, what `learner.precision` gives on this CPU in
 //! `precision`.
@@ -47,7 +63,7 @@ use crate::sac::Sac;
 use group::{FlatAdam, Group};
 use kernels::Threads;
 use layout::{Layout, LayoutError};
-use nets::{EncoderTape, Policy, PolicyTape, QNet, QTape};
+use nets::{EncoderTape, GaussianPolicy, GaussianPolicyTape, QNetwork, QNetworkTape};
 
 impl From<LayoutError> for AlgorithmError {
     fn from(e: LayoutError) -> Self {
@@ -66,8 +82,8 @@ struct Workspace {
     noise_next: Vec<f32>,
     noise: Vec<f32>,
     actor_enc: EncoderTape,
-    pi_next: PolicyTape,
-    pi: PolicyTape,
+    pi_next: GaussianPolicyTape,
+    pi: GaussianPolicyTape,
     critics: [CriticWork; 2],
     y: Vec<f32>,
     dq: [Vec<f32>; 2],
@@ -79,10 +95,10 @@ struct Workspace {
 #[derive(Default)]
 struct CriticWork {
     target_enc: EncoderTape,
-    target_q: QTape,
+    target_q: QNetworkTape,
     enc: EncoderTape,
-    q: QTape,
-    pi_q: QTape,
+    q: QNetworkTape,
+    pi_q: QNetworkTape,
     dq: Vec<f32>,
     denc: Vec<f32>,
     /// A whole-layout gradient buffer of which this critic writes only its own range.
@@ -100,7 +116,7 @@ struct CriticInputs<'a> {
 
 impl CriticWork {
     /// Q'(s', a') of the target network.
-    fn target(&mut self, q: &QNet, pt: &[f32], next_action: &[f32], x: &CriticInputs) {
+    fn target(&mut self, q: &QNetwork, pt: &[f32], next_action: &[f32], x: &CriticInputs) {
         let (st, mask, b, k, th) = (x.states, x.mask, x.b, x.k, x.th);
         q.encoder
             .features(pt, st, 1, k + 1, b, &mut self.target_enc, th);
@@ -121,7 +137,7 @@ impl CriticWork {
     #[allow(clippy::too_many_arguments)]
     fn online(
         &mut self,
-        q: &QNet,
+        q: &QNetwork,
         pc: &[f32],
         range: std::ops::Range<usize>,
         batch: &TrainBatch,
@@ -167,8 +183,8 @@ fn both<A: Send>(
 /// SAC with the fused engine; the same results as [`Sac`] to float rounding.
 pub struct FusedSac {
     plain: Sac,
-    actor: Policy,
-    critics: [QNet; 2],
+    actor: GaussianPolicy,
+    critics: [QNetwork; 2],
     actor_g: Group,
     critic_g: Group,
     target_p: Vec<f32>,
@@ -217,10 +233,10 @@ impl FusedSac {
         let critic_g = Group::new(plain.critic_vars(), learner.critic_lr)?;
         let target_layout = Layout::of(plain.target_vars())?;
         let target_p = target_layout.pull(plain.target_vars())?;
-        let actor = Policy::new(cfg, &actor_g.layout)?;
+        let actor = GaussianPolicy::new(cfg, &actor_g.layout)?;
         let critics = [
-            QNet::new(cfg, &critic_g.layout, "q1")?,
-            QNet::new(cfg, &critic_g.layout, "q2")?,
+            QNetwork::new(cfg, &critic_g.layout, "q1")?,
+            QNetwork::new(cfg, &critic_g.layout, "q2")?,
         ];
         let split = critic_g
             .layout

@@ -10,7 +10,7 @@ use alsac_common::config::{EncoderKind, NetsConfig};
 use alsac_common::wire::{ACTION_DIM, OBS_DIM};
 
 use super::kernels::{
-    ensure, relu_back, Attention, AttentionTape, Dense, Lstm, LstmInput, LstmTape, Mlp, MlpTape,
+    ensure, relu_back, Attention, AttentionTape, Linear, Lstm, LstmInput, LstmTape, Mlp, MlpTape,
     Threads,
 };
 use super::layout::{Layout, LayoutError};
@@ -21,7 +21,7 @@ pub enum Encoder {
     /// The last state of the window.
     Mlp,
     /// Linear embedding with ReLU, then the LSTM.
-    Lstm(Dense, Lstm),
+    Lstm(Linear, Lstm),
     /// Entity attention, then the LSTM.
     AttnLstm(Attention, Lstm),
 }
@@ -54,7 +54,7 @@ impl Encoder {
         Ok(match cfg.encoder {
             EncoderKind::Mlp => Encoder::Mlp,
             EncoderKind::Lstm => Encoder::Lstm(
-                Dense::new(layout, &format!("{prefix}.embed"))?,
+                Linear::new(layout, &format!("{prefix}.embed"))?,
                 Lstm::new(layout, &format!("{prefix}.lstm"))?,
             ),
             EncoderKind::AttnLstm => Encoder::AttnLstm(
@@ -208,19 +208,19 @@ impl Encoder {
 
 /// SAC's actor: encoder, trunk, mean and log-std heads, tanh squash.
 #[derive(Debug, Clone)]
-pub struct Policy {
+pub struct GaussianPolicy {
     /// Its encoder.
     pub encoder: Encoder,
     trunk: Mlp,
-    mean: Dense,
-    log_std: Dense,
+    mean: Linear,
+    log_std: Linear,
     lo: f32,
     hi: f32,
 }
 
 /// One evaluation of the actor's heads on encoded states.
 #[derive(Debug, Default)]
-pub struct PolicyTape {
+pub struct GaussianPolicyTape {
     trunk: MlpTape,
     mean: Vec<f32>,
     lsz: Vec<f32>,
@@ -245,14 +245,14 @@ fn log_one_minus_tanh_sq(u: f32) -> f32 {
     ((-u) - softplus) * 2.0 + 2.0 * std::f32::consts::LN_2
 }
 
-impl Policy {
+impl GaussianPolicy {
     /// The actor of `cfg` in `layout`.
     pub fn new(cfg: &NetsConfig, layout: &Layout) -> Result<Self, LayoutError> {
         Ok(Self {
             encoder: Encoder::new(cfg, layout, "encoder")?,
             trunk: Mlp::new(layout, "trunk", true)?,
-            mean: Dense::new(layout, "mean")?,
-            log_std: Dense::new(layout, "log_std")?,
+            mean: Linear::new(layout, "mean")?,
+            log_std: Linear::new(layout, "log_std")?,
             lo: cfg.log_std_min,
             hi: cfg.log_std_max,
         })
@@ -270,7 +270,7 @@ impl Policy {
         enc: &[f32],
         noise: &[f32],
         b: usize,
-        tape: &mut PolicyTape,
+        tape: &mut GaussianPolicyTape,
         th: Threads,
     ) {
         tape.b = b;
@@ -319,7 +319,7 @@ impl Policy {
         noise: &[f32],
         daction: &[f32],
         dlog_prob: f32,
-        tape: &mut PolicyTape,
+        tape: &mut GaussianPolicyTape,
         th: Threads,
     ) {
         let b = tape.b;
@@ -368,7 +368,7 @@ impl Policy {
 
 /// One Q network: encoder, then an MLP of the encoding and the action.
 #[derive(Debug, Clone)]
-pub struct QNet {
+pub struct QNetwork {
     /// Its encoder.
     pub encoder: Encoder,
     head: Mlp,
@@ -376,7 +376,7 @@ pub struct QNet {
 
 /// One evaluation of a Q head.
 #[derive(Debug, Default)]
-pub struct QTape {
+pub struct QNetworkTape {
     input: Vec<f32>,
     mlp: MlpTape,
     /// `[B, out + 3]` the gradient of the head's input after a backward pass.
@@ -384,14 +384,14 @@ pub struct QTape {
     b: usize,
 }
 
-impl QTape {
+impl QNetworkTape {
     /// `[B]` Q values.
     pub fn q(&self) -> &[f32] {
         self.mlp.output()
     }
 }
 
-impl QNet {
+impl QNetwork {
     /// The critic under `prefix` (`q1`, `q2`).
     pub fn new(cfg: &NetsConfig, layout: &Layout, prefix: &str) -> Result<Self, LayoutError> {
         Ok(Self {
@@ -412,7 +412,7 @@ impl QNet {
         enc: &[f32],
         actions: &[f32],
         b: usize,
-        tape: &mut QTape,
+        tape: &mut QNetworkTape,
         th: Threads,
     ) {
         let e = self.encoder.out_dim();
@@ -434,7 +434,7 @@ impl QNet {
         p: &[f32],
         g: Option<&mut [f32]>,
         dq: &[f32],
-        tape: &mut QTape,
+        tape: &mut QNetworkTape,
         th: Threads,
     ) {
         ensure(&mut tape.dinput, tape.b * self.head.inp());
@@ -443,7 +443,7 @@ impl QNet {
     }
 
     /// The encoding part of the input gradient, `[B, out]`, into `out`.
-    pub fn denc(&self, tape: &QTape, out: &mut Vec<f32>) {
+    pub fn denc(&self, tape: &QNetworkTape, out: &mut Vec<f32>) {
         let e = self.encoder.out_dim();
         let w = e + ACTION_DIM;
         ensure(out, tape.b * e);
@@ -453,7 +453,7 @@ impl QNet {
     }
 
     /// Adds the action part of the input gradient to `da[B, 3]`.
-    pub fn add_daction(&self, tape: &QTape, da: &mut [f32]) {
+    pub fn add_daction(&self, tape: &QNetworkTape, da: &mut [f32]) {
         let e = self.encoder.out_dim();
         let w = e + ACTION_DIM;
         for r in 0..tape.b {

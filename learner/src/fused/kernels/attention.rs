@@ -1,7 +1,7 @@
 //! [`Attention`]: `common::nets::EntityAttention` with the query-key fold, its tape, and the
 //! multiversioned per-state score and mixing passes.
 
-use super::dense::Dense;
+use super::linear::Linear;
 use super::math::{add_rows, ensure, relu_back};
 use super::matmul::{mm, Threads};
 use crate::fused::layout::{Layout, LayoutError};
@@ -9,13 +9,13 @@ use crate::fused::layout::{Layout, LayoutError};
 /// `common::nets::EntityAttention` over states of 5 tokens of 6 floats.
 #[derive(Debug, Clone, Copy)]
 pub struct Attention {
-    embed_in: Dense,
+    embed_in: Linear,
     entity: usize,
-    embed_out: Dense,
-    q: Dense,
-    k: Dense,
-    v: Dense,
-    pool: Dense,
+    embed_out: Linear,
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    pool: Linear,
     /// Token width d.
     pub dim: usize,
 }
@@ -58,17 +58,17 @@ pub struct AttentionTape {
 impl Attention {
     /// The attention named `prefix`.
     pub fn new(layout: &Layout, prefix: &str) -> Result<Self, LayoutError> {
-        let embed_in = Dense::new(layout, &format!("{prefix}.embed.0"))?;
+        let embed_in = Linear::new(layout, &format!("{prefix}.embed.0"))?;
         let (entity, _) = layout.find(&format!("{prefix}.entity"), 2)?;
         let dim = embed_in.out;
         let attention = Self {
             embed_in,
             entity,
-            embed_out: Dense::new(layout, &format!("{prefix}.embed.1"))?,
-            q: Dense::new(layout, &format!("{prefix}.q"))?,
-            k: Dense::new(layout, &format!("{prefix}.k"))?,
-            v: Dense::new(layout, &format!("{prefix}.v"))?,
-            pool: Dense::new(layout, &format!("{prefix}.pool"))?,
+            embed_out: Linear::new(layout, &format!("{prefix}.embed.1"))?,
+            q: Linear::new(layout, &format!("{prefix}.q"))?,
+            k: Linear::new(layout, &format!("{prefix}.k"))?,
+            v: Linear::new(layout, &format!("{prefix}.v"))?,
+            pool: Linear::new(layout, &format!("{prefix}.pool"))?,
             dim,
         };
         for (layer, name) in [
@@ -92,7 +92,7 @@ impl Attention {
     /// values, the pool, `N`, and the scores and mixing of each state).
     pub fn flops(&self, n: usize) -> f64 {
         let (t, d) = ((n * TOKENS) as f64, self.dim as f64);
-        let dense = |l: &Dense| 2.0 * (l.inp * l.out) as f64;
+        let dense = |l: &Linear| 2.0 * (l.inp * l.out) as f64;
         t * (dense(&self.embed_in) + 3.0 * dense(&self.embed_out))
             + n as f64 * dense(&self.pool)
             + 2.0 * 2.0 * (n * TOKENS * TOKENS) as f64 * d

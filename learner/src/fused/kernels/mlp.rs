@@ -1,6 +1,6 @@
-//! [`Mlp`]: `common::nets::Mlp` on [`Dense`] layers, with its tape.
+//! [`Mlp`]: `common::nets::Mlp` on [`Linear`] layers, with its tape.
 
-use super::dense::Dense;
+use super::linear::Linear;
 use super::math::{ensure, relu_back};
 use super::matmul::Threads;
 use crate::fused::layout::{Layout, LayoutError};
@@ -8,7 +8,7 @@ use crate::fused::layout::{Layout, LayoutError};
 /// `common::nets::Mlp`: layers with ReLU between them (and after the last with `relu_last`).
 #[derive(Debug, Clone)]
 pub struct Mlp {
-    layers: Vec<Dense>,
+    layers: Vec<Linear>,
     relu_last: bool,
 }
 
@@ -32,7 +32,7 @@ impl Mlp {
     pub fn new(layout: &Layout, prefix: &str, relu_last: bool) -> Result<Self, LayoutError> {
         let mut layers = Vec::new();
         while layout.has(&format!("{prefix}.{}.weight", layers.len())) {
-            layers.push(Dense::new(layout, &format!("{prefix}.{}", layers.len()))?);
+            layers.push(Linear::new(layout, &format!("{prefix}.{}", layers.len()))?);
         }
         if layers.is_empty() {
             return Err(LayoutError::Missing(format!("{prefix}.0.weight")));

@@ -10,7 +10,7 @@
 //! rounding; `learner/tests/fused.rs` checks that, gradient by gradient.
 //!
 //! The files: `matmul` ([`mm`], [`Threads`]), `math` (the element-wise loops and functions
-//! every layer shares), one per layer (`dense`, `mlp`, `lstm`, `attention`), each with its tape
+//! every layer shares), one per layer (`linear`, `mlp`, `lstm`, `attention`), each with its tape
 //! and its own element-wise passes.
 
 /// Compiles `fn name(args) body` three times: for AVX-512, for AVX2, and for the baseline
@@ -54,14 +54,14 @@ mod attention;
 pub mod bf16;
 mod bf16_cpu;
 mod bf16_dot;
-mod dense;
+mod linear;
 mod lstm;
 mod math;
 mod matmul;
 mod mlp;
 
 pub use attention::{Attention, AttentionTape, TOKENS};
-pub use dense::Dense;
+pub use linear::Linear;
 pub use lstm::{Lstm, LstmInput, LstmTape};
 pub use math::{adam_update, add_rows, ensure, exp, polyak, relu_back, sigmoid, tanh};
 pub use matmul::{mm, mm_w, Threads};

@@ -1,4 +1,4 @@
-//! [`Dense`]: candle's `Linear` over flat parameters, forward and backward.
+//! [`Linear`]: candle's `Linear` over flat parameters, forward and backward.
 
 use super::math::{add_rows, bias_act};
 use super::matmul::{mm, mm_w, Threads};
@@ -6,7 +6,7 @@ use crate::fused::layout::{Layout, LayoutError};
 
 /// `y = x W^T + b`: candle's `Linear`, weight `[out, in]`.
 #[derive(Debug, Clone, Copy)]
-pub struct Dense {
+pub struct Linear {
     pub(super) w: usize,
     pub(super) b: usize,
     /// Input width.
@@ -15,7 +15,7 @@ pub struct Dense {
     pub out: usize,
 }
 
-impl Dense {
+impl Linear {
     /// The `Linear` named `prefix` (`prefix.weight`, `prefix.bias`).
     pub fn new(layout: &Layout, prefix: &str) -> Result<Self, LayoutError> {
         let (w, shape) = layout.find(&format!("{prefix}.weight"), 2)?;
