@@ -13,7 +13,10 @@ use alsac_common::config::{RunConfig, SamplerKind};
 use alsac_common::nets::{config_hash, export_safetensors, WeightsError};
 use alsac_common::transport::topology::Topology;
 use alsac_common::transport::{Transport, TransportError};
-use alsac_common::wire::{LearnerStats, PolicyVersion, PriorityUpdate, SampleStatus, SenderId};
+use alsac_common::wire::{
+    BatchLayout, LearnerStats, OwnedBatch, PolicyVersion, PriorityUpdate, SampleStatus,
+    SampledBatch, SenderId, ACTION_DIM, OBS_DIM,
+};
 use alsac_common::{RunId, Shutdown};
 
 use crate::algorithm::{Algorithm, AlgorithmError, TrainBatch, UpdateStats};
@@ -179,38 +182,15 @@ impl Metrics {
     }
 }
 
-/// A sampled batch copied out of shared memory (168 kB at the paper's sizes), so that the
-/// response can be released and the next request sent before the update runs.
-#[derive(Default)]
-struct LocalBatch {
-    keys: Vec<u64>,
-    states: Vec<f32>,
-    mask: Vec<f32>,
-    actions: Vec<f32>,
-    rewards: Vec<f32>,
-    terminals: Vec<f32>,
-    weights: Vec<f32>,
-}
-
-impl LocalBatch {
-    /// Copies `b`, with its rewards multiplied by `reward_scale`.
-    fn fill(&mut self, b: &alsac_common::wire::SampledBatch, reward_scale: f32) {
-        fn copy<T: Copy>(dst: &mut Vec<T>, src: &[T]) {
-            dst.clear();
-            dst.extend_from_slice(src);
+/// Copies a sampled batch out of shared memory (168 kB at the paper's sizes) into `local`, so
+/// that the response can be released and the next request sent before the update runs; the
+/// rewards multiplied by `reward_scale`.
+fn copy_scaled(local: &mut OwnedBatch, b: &SampledBatch<'_>, reward_scale: f32) {
+    local.copy_from(b);
+    if reward_scale != 1.0 {
+        for r in &mut local.rewards {
+            *r *= reward_scale;
         }
-        copy(&mut self.keys, b.keys);
-        copy(&mut self.states, b.states);
-        copy(&mut self.mask, b.mask);
-        copy(&mut self.actions, b.actions);
-        copy(&mut self.rewards, b.rewards);
-        if reward_scale != 1.0 {
-            for r in &mut self.rewards {
-                *r *= reward_scale;
-            }
-        }
-        copy(&mut self.terminals, b.terminals);
-        copy(&mut self.weights, b.weights);
     }
 }
 
@@ -310,7 +290,12 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
     // server draws it while the learner computes: the sample round trip leaves the critical
     // path. (Priorities of a batch therefore reach the sampler one batch later.)
     let mut pending: Option<alsac_common::transport::PendingSample> = None;
-    let mut local = LocalBatch::default();
+    let mut local = OwnedBatch::zeroed(BatchLayout {
+        batch_size: 0,
+        history_len: k as usize,
+        obs_dim: OBS_DIM,
+        action_dim: ACTION_DIM,
+    });
     while !shutdown.is_triggered() && settings.max_updates.is_none_or(|m| algorithm.updates() < m) {
         let beta = config.replay.importance_beta(algorithm.updates());
         let policy = PolicyVersion(algorithm.updates());
@@ -354,7 +339,7 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
                 found: batch.layout.history_len as u32,
             });
         }
-        local.fill(&batch, config.learner.reward_scale as f32);
+        copy_scaled(&mut local, &batch, config.learner.reward_scale as f32);
         drop(response);
         pending = Some(client.request(b, beta, max_wait, PolicyVersion(algorithm.updates()))?);
         let train = TrainBatch {
@@ -450,8 +435,8 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
 
 #[cfg(test)]
 mod tests {
-    use super::LocalBatch;
-    use alsac_common::wire::{BatchLayout, SampledBatch};
+    use super::copy_scaled;
+    use alsac_common::wire::{BatchLayout, OwnedBatch, SampledBatch};
 
     #[test]
     fn the_reward_scale_multiplies_only_the_rewards() {
@@ -477,13 +462,13 @@ mod tests {
             truncations: &zeros,
             weights: &ones,
         };
-        let mut local = LocalBatch::default();
-        local.fill(&batch, 0.5);
+        let mut local = OwnedBatch::zeroed(batch.layout);
+        copy_scaled(&mut local, &batch, 0.5);
         assert_eq!(local.rewards, vec![-150.0, 7.5]);
         assert_eq!(local.states, states.to_vec());
         assert_eq!(local.actions, actions.to_vec());
         assert_eq!(local.weights, ones.to_vec());
-        local.fill(&batch, 1.0);
+        copy_scaled(&mut local, &batch, 1.0);
         assert_eq!(local.rewards, rewards.to_vec());
     }
 }

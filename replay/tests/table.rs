@@ -3,8 +3,8 @@
 
 use alsac_common::config::{ReplayConfig, SamplerKind};
 use alsac_common::wire::{
-    ActorId, BatchLayout, EnvId, EpisodeId, PriorityUpdate, SampledBatchMut, Transition,
-    ACTION_DIM, OBS_DIM,
+    ActorId, BatchLayout, EnvId, EpisodeId, OwnedBatch, PriorityUpdate, Transition, ACTION_DIM,
+    OBS_DIM,
 };
 use alsac_replay::snapshot;
 use alsac_replay::ReplayTable;
@@ -35,32 +35,14 @@ fn config(capacity: u64, sampler: SamplerKind) -> ReplayConfig {
     }
 }
 
-struct Batch {
-    storage: Vec<u64>,
-    layout: BatchLayout,
-}
-
-impl Batch {
-    fn new(batch_size: usize, history_len: usize) -> Self {
-        let layout = BatchLayout {
-            batch_size,
-            history_len,
-            obs_dim: OBS_DIM,
-            action_dim: ACTION_DIM,
-        };
-        Self {
-            storage: vec![0; layout.byte_len().div_ceil(8)],
-            layout,
-        }
-    }
-    fn columns(&mut self) -> SampledBatchMut<'_> {
-        let n = self.layout.byte_len();
-        SampledBatchMut::parse(
-            self.layout,
-            &mut bytemuck::cast_slice_mut(&mut self.storage)[..n],
-        )
-        .expect("layout fits")
-    }
+/// Owned columns of `batch_size` windows of K = `history_len`.
+fn batch(batch_size: usize, history_len: usize) -> OwnedBatch {
+    OwnedBatch::zeroed(BatchLayout {
+        batch_size,
+        history_len,
+        obs_dim: OBS_DIM,
+        action_dim: ACTION_DIM,
+    })
 }
 
 #[test]
@@ -78,11 +60,11 @@ fn sampled_windows_never_mix_episodes_or_actors() {
         }
     }
     let k = 4;
-    let mut batch = Batch::new(256, k);
+    let mut batch = batch(256, k);
     for _ in 0..20 {
-        let cols = batch.columns();
+        let cols = batch.view_mut();
         replay.sample_into(cols, 1.0);
-        let cols = batch.columns();
+        let cols = batch.view_mut();
         for i in 0..256 {
             let states = &cols.states[i * (k + 1) * OBS_DIM..(i + 1) * (k + 1) * OBS_DIM];
             let mask = &cols.mask[i * (k + 1)..(i + 1) * (k + 1)];
@@ -128,10 +110,10 @@ fn uniform_sampling_is_uniform() {
         replay.insert(&tagged(0, 0, 0, step, false));
     }
     let mut counts = vec![0u64; n as usize];
-    let mut batch = Batch::new(256, 1);
+    let mut batch = batch(256, 1);
     for _ in 0..400 {
-        replay.sample_into(batch.columns(), 1.0);
-        let cols = batch.columns();
+        replay.sample_into(batch.view_mut(), 1.0);
+        let cols = batch.view_mut();
         for key in cols.keys.iter() {
             counts[*key as usize] += 1;
         }
@@ -182,10 +164,10 @@ fn prioritized_sampling_follows_priorities_and_weights_match_the_formula() {
     let max_w = (n as f64 * min_p).powf(-beta);
 
     let mut counts = vec![0u64; n];
-    let mut batch = Batch::new(256, 1);
+    let mut batch = batch(256, 1);
     for _ in 0..400 {
-        replay.sample_into(batch.columns(), beta);
-        let cols = batch.columns();
+        replay.sample_into(batch.view_mut(), beta);
+        let cols = batch.view_mut();
         for (key, w) in cols.keys.iter().zip(cols.weights.iter()) {
             let i = *key as usize;
             counts[i] += 1;
@@ -253,8 +235,8 @@ fn filled(sampler: SamplerKind, items: u32) -> ReplayTable {
             step % 20 == 19,
         ));
     }
-    let mut batch = Batch::new(64, 2);
-    replay.sample_into(batch.columns(), 0.5);
+    let mut batch = batch(64, 2);
+    replay.sample_into(batch.view_mut(), 0.5);
     if sampler == SamplerKind::Prioritized {
         replay.update_priorities(&[PriorityUpdate {
             key: 3,

@@ -145,54 +145,110 @@ impl BatchLayout {
     }
 }
 
-/// A sampled batch, borrowed from shared memory: named columns, never a tuple.
+/// A sampled batch's named columns over any storage, never a tuple: borrowed from shared
+/// memory ([`SampledBatch`]), writable over the server's loaned response ([`SampledBatchMut`]),
+/// or owned ([`OwnedBatch`], a copy a learner keeps while its next batch is drawn). One
+/// declaration of the columns serves all three.
 ///
 /// Item `i`'s window is `states[i]`, K + 1 states `s_{t-K+1} .. s_t, s_{t+1}`; the state window
 /// is its first K, the next-state window its last K. `mask` is 1 for real states and 0 for the
 /// zero padding before an episode's start.
-#[derive(Debug, Clone, Copy)]
-pub struct SampledBatch<'a> {
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BatchColumns<K, F> {
     /// The shape of every column.
     pub layout: BatchLayout,
     /// Table keys of the items, for priority updates.
-    pub keys: &'a [u64],
+    pub keys: K,
     /// `[B][K+1][D]` state windows.
-    pub states: &'a [f32],
+    pub states: F,
     /// `[B][K+1]`: 1 for a real state, 0 for padding.
-    pub mask: &'a [f32],
+    pub mask: F,
     /// `[B][A]` actions taken at `s_t`.
-    pub actions: &'a [f32],
+    pub actions: F,
     /// `[B]` rewards.
-    pub rewards: &'a [f32],
+    pub rewards: F,
     /// `[B]` 1.0 where `s_{t+1}` is terminal.
-    pub terminals: &'a [f32],
+    pub terminals: F,
     /// `[B]` 1.0 where the episode was truncated after `t`.
-    pub truncations: &'a [f32],
+    pub truncations: F,
     /// `[B]` importance-sampling weights (all 1 for uniform sampling).
-    pub weights: &'a [f32],
+    pub weights: F,
 }
 
+/// A sampled batch borrowed from shared memory.
+pub type SampledBatch<'a> = BatchColumns<&'a [u64], &'a [f32]>;
+
 /// The writable form of a [`SampledBatch`], over the server's loaned response memory.
-#[derive(Debug)]
-pub struct SampledBatchMut<'a> {
-    /// The shape of every column.
-    pub layout: BatchLayout,
-    /// See [`SampledBatch::keys`].
-    pub keys: &'a mut [u64],
-    /// See [`SampledBatch::states`].
-    pub states: &'a mut [f32],
-    /// See [`SampledBatch::mask`].
-    pub mask: &'a mut [f32],
-    /// See [`SampledBatch::actions`].
-    pub actions: &'a mut [f32],
-    /// See [`SampledBatch::rewards`].
-    pub rewards: &'a mut [f32],
-    /// See [`SampledBatch::terminals`].
-    pub terminals: &'a mut [f32],
-    /// See [`SampledBatch::truncations`].
-    pub truncations: &'a mut [f32],
-    /// See [`SampledBatch::weights`].
-    pub weights: &'a mut [f32],
+pub type SampledBatchMut<'a> = BatchColumns<&'a mut [u64], &'a mut [f32]>;
+
+/// A sampled batch in its own memory.
+pub type OwnedBatch = BatchColumns<Vec<u64>, Vec<f32>>;
+
+impl OwnedBatch {
+    /// Zeroed columns of `layout`'s sizes.
+    pub fn zeroed(layout: BatchLayout) -> Self {
+        let [states, mask, actions, rewards, terminals, truncations, weights] =
+            layout.float_counts().map(|n| vec![0.0f32; n]);
+        Self {
+            layout,
+            keys: vec![0; layout.batch_size],
+            states,
+            mask,
+            actions,
+            rewards,
+            terminals,
+            truncations,
+            weights,
+        }
+    }
+
+    /// Copies `b` into these columns, reusing their memory (no allocation once they are as
+    /// large as `b`).
+    pub fn copy_from(&mut self, b: &SampledBatch<'_>) {
+        fn copy<T: Copy>(dst: &mut Vec<T>, src: &[T]) {
+            dst.clear();
+            dst.extend_from_slice(src);
+        }
+        self.layout = b.layout;
+        copy(&mut self.keys, b.keys);
+        copy(&mut self.states, b.states);
+        copy(&mut self.mask, b.mask);
+        copy(&mut self.actions, b.actions);
+        copy(&mut self.rewards, b.rewards);
+        copy(&mut self.terminals, b.terminals);
+        copy(&mut self.truncations, b.truncations);
+        copy(&mut self.weights, b.weights);
+    }
+
+    /// The columns, borrowed.
+    pub fn view(&self) -> SampledBatch<'_> {
+        BatchColumns {
+            layout: self.layout,
+            keys: &self.keys,
+            states: &self.states,
+            mask: &self.mask,
+            actions: &self.actions,
+            rewards: &self.rewards,
+            terminals: &self.terminals,
+            truncations: &self.truncations,
+            weights: &self.weights,
+        }
+    }
+
+    /// The columns, writable.
+    pub fn view_mut(&mut self) -> SampledBatchMut<'_> {
+        BatchColumns {
+            layout: self.layout,
+            keys: &mut self.keys,
+            states: &mut self.states,
+            mask: &mut self.mask,
+            actions: &mut self.actions,
+            rewards: &mut self.rewards,
+            terminals: &mut self.terminals,
+            truncations: &mut self.truncations,
+            weights: &mut self.weights,
+        }
+    }
 }
 
 impl BatchLayout {
@@ -227,7 +283,7 @@ const MISALIGNED: WireError = WireError::Misaligned {
     message: "SampledBatch",
 };
 
-impl<'a> SampledBatch<'a> {
+impl<'a> BatchColumns<&'a [u64], &'a [f32]> {
     /// Reads the columns out of payload bytes laid out by `layout`.
     pub fn parse(layout: BatchLayout, bytes: &'a [u8]) -> Result<Self, WireError> {
         let (key_bytes, rest) = bytes.split_at(layout.check(bytes.len())?);
@@ -248,7 +304,7 @@ impl<'a> SampledBatch<'a> {
     }
 }
 
-impl<'a> SampledBatchMut<'a> {
+impl<'a> BatchColumns<&'a mut [u64], &'a mut [f32]> {
     /// Splits payload bytes laid out by `layout` into writable columns.
     pub fn parse(layout: BatchLayout, bytes: &'a mut [u8]) -> Result<Self, WireError> {
         let (key_bytes, rest) = bytes.split_at_mut(layout.check(bytes.len())?);

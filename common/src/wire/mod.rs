@@ -36,8 +36,8 @@ pub mod rollout;
 mod weights;
 
 pub use batch::{
-    BatchLayout, PriorityUpdate, SampleRequest, SampleStatus, SampledBatch, SampledBatchHeader,
-    SampledBatchMut,
+    BatchColumns, BatchLayout, OwnedBatch, PriorityUpdate, SampleRequest, SampleStatus,
+    SampledBatch, SampledBatchHeader, SampledBatchMut,
 };
 pub use header::{Header, WireError, WireHeader, WIRE_MAGIC, WIRE_VERSION};
 pub use ids::{ActorId, EnvId, EpisodeId, PolicyVersion, SenderId};
