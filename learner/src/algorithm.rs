@@ -35,7 +35,22 @@ pub struct TrainBatch<'a> {
     pub weights: &'a [f32],
 }
 
-impl TrainBatch<'_> {
+impl<'a> TrainBatch<'a> {
+    /// The columns of a sampled batch an update reads: the keys serve the process's priority
+    /// updates, and a truncation bootstraps like any other step, so only `terminals` stops it.
+    pub fn of(b: &alsac_common::wire::SampledBatch<'a>) -> Self {
+        Self {
+            batch_size: b.layout.batch_size,
+            history_len: b.layout.history_len,
+            states: b.states,
+            mask: b.mask,
+            actions: b.actions,
+            rewards: b.rewards,
+            terminals: b.terminals,
+            weights: b.weights,
+        }
+    }
+
     /// Fails unless every column has the length B and K imply.
     pub fn check(&self) -> Result<(), AlgorithmError> {
         let (b, k) = (self.batch_size, self.history_len);

@@ -342,16 +342,7 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
         copy_scaled(&mut local, &batch, config.learner.reward_scale as f32);
         drop(response);
         pending = Some(client.request(b, beta, max_wait, PolicyVersion(algorithm.updates()))?);
-        let train = TrainBatch {
-            batch_size: local.keys.len(),
-            history_len: k as usize,
-            states: &local.states,
-            mask: &local.mask,
-            actions: &local.actions,
-            rewards: &local.rewards,
-            terminals: &local.terminals,
-            weights: &local.weights,
-        };
+        let train = TrainBatch::of(&local.view());
         let stats = algorithm.update(&train)?;
         sampled_here += train.batch_size as u64;
         updates_here += 1;
