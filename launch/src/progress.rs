@@ -159,6 +159,45 @@ mod tests {
         assert!((9_000.0..11_000.0).contains(&left), "{left}");
     }
 
+    /// The stated window: after a tenfold drop of the rate, the estimate is within 10% of the
+    /// new rate after 4.5 time constants (22.5 min with the launcher's 5 min): the old rate's
+    /// weight has fallen to e^-4.5 = 1.1%, which times a ninefold excess is 10%.
+    #[test]
+    fn after_a_tenfold_drop_the_estimate_follows_within_four_and_a_half_windows() {
+        let window = 300.0;
+        let mut eta = Eta::new(Duration::from_secs(300));
+        // A warm-up at 1 episode/s for 10 minutes, observed every 10 s.
+        let mut done = 0u64;
+        let mut t = 0.0;
+        eta.observe(t, done);
+        while t < 600.0 {
+            t += 10.0;
+            done += 10;
+            eta.observe(t, done);
+        }
+        assert!((eta.rate().expect("a rate") - 1.0).abs() < 1e-9);
+        // Then 0.1 episode/s.
+        let drop_at = t;
+        let mut followed_at = None;
+        while t < drop_at + 3_600.0 {
+            t += 10.0;
+            done += 1;
+            eta.observe(t, done);
+            let rate = eta.rate().expect("a rate");
+            if followed_at.is_none() && (rate - 0.1).abs() <= 0.01 {
+                followed_at = Some(t - drop_at);
+            }
+        }
+        let followed = followed_at.expect("the estimate follows the drop");
+        assert!(
+            followed <= 4.5 * window + 10.0,
+            "within 10% of the new rate only after {followed} s"
+        );
+        // Not at once either (it is a window, not the last sample); a mean since the start would
+        // still say 0.23/s an hour after the drop.
+        assert!(followed >= 3.0 * window, "{followed}");
+    }
+
     #[test]
     fn no_estimate_before_a_rate_is_measured() {
         let mut eta = Eta::new(Duration::from_secs(60));
