@@ -190,6 +190,37 @@ impl Acting {
     }
 }
 
+/// Sends one batch of transitions, counting it in the report and the ledger as published, or
+/// as held back when the send gave up because the process is stopping (returns true then).
+fn publish(
+    transitions: &mut alsac_common::transport::TransitionsPublisher,
+    batch: &[Transition],
+    mut ledger: Option<&mut crate::ledger::Ledger>,
+    report: &mut ActorReport,
+) -> Result<bool, ActorError> {
+    let n = batch.len() as u64;
+    if let Some(l) = ledger.as_deref_mut() {
+        l.sending(n)?;
+    }
+    match transitions.publish(batch) {
+        Ok(_) => {
+            report.published += n;
+            if let Some(l) = ledger {
+                l.sent(n)?;
+            }
+            Ok(false)
+        }
+        Err(TransportError::GaveUp { .. }) => {
+            report.held_back += n;
+            if let Some(l) = ledger {
+                l.held_back(n)?;
+            }
+            Ok(true)
+        }
+        Err(e) => Err(e.into()),
+    }
+}
+
 /// Steps the environments until `shutdown` is triggered (or `max_env_steps`), publishing
 /// transitions for the replay server (PPO's actors run `onpolicy::run`; `cli::run` picks).
 pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, ActorError> {
@@ -349,29 +380,12 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
             }
         }
         if batch.len() >= batch_len {
-            let n = batch.len() as u64;
-            if let Some(l) = ledger.as_mut() {
-                l.sending(n)?;
-            }
-            match transitions.publish(&batch) {
-                Ok(_) => {
-                    report.published += n;
-                    if let Some(l) = ledger.as_mut() {
-                        l.sent(n)?;
-                    }
-                }
-                // Stopping while the rate limiter holds the queue full: nothing more goes in.
-                Err(TransportError::GaveUp { .. }) => {
-                    report.held_back += n;
-                    if let Some(l) = ledger.as_mut() {
-                        l.held_back(n)?;
-                    }
-                    batch.clear();
-                    break;
-                }
-                Err(e) => return Err(e.into()),
-            }
+            let gave_up = publish(&mut transitions, &batch, ledger.as_mut(), &mut report)?;
             batch.clear();
+            // Stopping while the rate limiter holds the queue full: nothing more goes in.
+            if gave_up {
+                break;
+            }
         }
         if last_log.elapsed() > Duration::from_secs(30) {
             eprintln!(
@@ -382,25 +396,7 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
         }
     }
     if !batch.is_empty() {
-        let n = batch.len() as u64;
-        if let Some(l) = ledger.as_mut() {
-            l.sending(n)?;
-        }
-        match transitions.publish(&batch) {
-            Ok(_) => {
-                report.published += n;
-                if let Some(l) = ledger.as_mut() {
-                    l.sent(n)?;
-                }
-            }
-            Err(TransportError::GaveUp { .. }) => {
-                report.held_back += n;
-                if let Some(l) = ledger.as_mut() {
-                    l.held_back(n)?;
-                }
-            }
-            Err(e) => return Err(e.into()),
-        }
+        publish(&mut transitions, &batch, ledger.as_mut(), &mut report)?;
     }
     // Let the replay server take what was just sent before the publisher goes away.
     transitions.close(Duration::from_millis(500))?;
