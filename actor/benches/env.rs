@@ -1,4 +1,5 @@
-//! Env step: one env, a VecEnv of 8, and the split of a step into physics, IK and distances.
+//! Env step: one env, a VecEnv of 8, and the split of a step into physics, IK and distances;
+//! and what the transitions ledger adds to each published batch (its two `pwrite`s).
 
 use std::path::Path;
 
@@ -70,5 +71,18 @@ fn env_step(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, env_step);
+/// The ledger's cost per published batch: `sending` then `sent`, as the actor does.
+fn ledger(c: &mut Criterion) {
+    let dir = std::env::temp_dir().join(format!("alsac-ledger-bench-{}", std::process::id()));
+    let mut l = alsac_actor::ledger::Ledger::open(&dir.join("actor-0.bin")).expect("ledger");
+    c.bench_function("ledger_batch", |b| {
+        b.iter(|| {
+            l.sending(64).expect("sending");
+            l.sent(64).expect("sent");
+        })
+    });
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+criterion_group!(benches, env_step, ledger);
 criterion_main!(benches);

@@ -5,7 +5,7 @@
 
 use std::path::PathBuf;
 
-use alsac_common::process_args::{ProcessArgs, StartError};
+use alsac_common::process_args::{ProcessArgs, ProcessError};
 use alsac_common::wire::ActorId;
 
 use crate::process::{ActorError, ActorReport, ActorSettings};
@@ -31,19 +31,8 @@ pub struct ActorArgs {
     pub ledger: Option<PathBuf>,
 }
 
-/// Why an actor process stopped with an error.
-#[derive(Debug, thiserror::Error)]
-pub enum ActorCliError {
-    /// It could not start.
-    #[error(transparent)]
-    Start(#[from] StartError),
-    /// Its loop failed.
-    #[error(transparent)]
-    Actor(#[from] ActorError),
-}
-
 /// Starts the actor and runs it until SIGTERM / SIGINT (or `--max-env-steps`).
-pub fn run(args: &ActorArgs) -> Result<ActorReport, ActorCliError> {
+pub fn run(args: &ActorArgs) -> Result<ActorReport, ProcessError<ActorError>> {
     let (config, run, shutdown) = args.process.start()?;
     let urdf = args.urdf.clone().unwrap_or_else(|| config.env.urdf.clone());
     let ppo = config.learner.algorithm == alsac_common::config::AlgorithmKind::Ppo;
@@ -55,9 +44,10 @@ pub fn run(args: &ActorArgs) -> Result<ActorReport, ActorCliError> {
         max_env_steps: args.max_env_steps,
         ledger: args.ledger.clone(),
     };
-    Ok(if ppo {
-        crate::onpolicy::run(settings, shutdown)?
+    if ppo {
+        crate::onpolicy::run(settings, shutdown)
     } else {
-        crate::process::run(settings, shutdown)?
-    })
+        crate::process::run(settings, shutdown)
+    }
+    .map_err(ProcessError::Failed)
 }

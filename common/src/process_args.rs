@@ -38,6 +38,18 @@ pub enum StartError {
     Signals(std::io::Error),
 }
 
+/// Why a process stopped with an error: it could not start, or its loop (`E`) failed. Each
+/// process's `cli::run` returns it.
+#[derive(Debug, thiserror::Error)]
+pub enum ProcessError<E: std::error::Error + 'static> {
+    /// It could not start.
+    #[error(transparent)]
+    Start(#[from] StartError),
+    /// Its loop failed.
+    #[error(transparent)]
+    Failed(E),
+}
+
 impl ProcessArgs {
     /// Reads the config, checks the run id and installs the signal handlers.
     pub fn start(&self) -> Result<(RunConfig, RunId, Shutdown), StartError> {

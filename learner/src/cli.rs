@@ -6,7 +6,7 @@
 
 use std::path::PathBuf;
 
-use alsac_common::process_args::{ProcessArgs, StartError};
+use alsac_common::process_args::{ProcessArgs, ProcessError};
 
 use crate::process::{LearnerError, LearnerReport, LearnerSettings};
 
@@ -27,26 +27,10 @@ pub struct LearnerArgs {
     pub max_updates: Option<u64>,
 }
 
-/// Why a learner process stopped with an error.
-#[derive(Debug, thiserror::Error)]
-pub enum LearnerCliError {
-    /// It could not start.
-    #[error(transparent)]
-    Start(#[from] StartError),
-    /// Its loop failed (boxed: `LearnerError` is large, and this is returned once).
-    #[error(transparent)]
-    Learner(Box<LearnerError>),
-}
-
-impl From<LearnerError> for LearnerCliError {
-    fn from(e: LearnerError) -> Self {
-        Self::Learner(Box::new(e))
-    }
-}
-
 /// Starts the learner and trains until SIGTERM / SIGINT (or `--max-updates`); the last
-/// checkpoint is written before it returns.
-pub fn run(args: &LearnerArgs) -> Result<LearnerReport, LearnerCliError> {
+/// checkpoint is written before it returns. `LearnerError` is boxed: it is large, and this is
+/// returned once.
+pub fn run(args: &LearnerArgs) -> Result<LearnerReport, ProcessError<Box<LearnerError>>> {
     let (config, run, shutdown) = args.process.start()?;
     let ppo = config.learner.algorithm == alsac_common::config::AlgorithmKind::Ppo;
     let settings = LearnerSettings {
@@ -56,9 +40,10 @@ pub fn run(args: &LearnerArgs) -> Result<LearnerReport, LearnerCliError> {
         metrics_path: args.metrics.clone(),
         max_updates: args.max_updates,
     };
-    Ok(if ppo {
-        crate::ppo_process::run(settings, shutdown)?
+    if ppo {
+        crate::ppo_process::run(settings, shutdown)
     } else {
-        crate::process::run(settings, shutdown)?
-    })
+        crate::process::run(settings, shutdown)
+    }
+    .map_err(|e| ProcessError::Failed(Box::new(e)))
 }

@@ -4,7 +4,7 @@
 
 use std::path::PathBuf;
 
-use alsac_common::process_args::{ProcessArgs, StartError};
+use alsac_common::process_args::{ProcessArgs, ProcessError};
 
 use crate::server::{ReplayReport, ReplaySettings};
 use crate::ReplayError;
@@ -20,27 +20,17 @@ pub struct ReplayArgs {
     pub snapshot_dir: PathBuf,
 }
 
-/// Why a replay server process stopped with an error.
-#[derive(Debug, thiserror::Error)]
-pub enum ReplayCliError {
-    /// It could not start.
-    #[error(transparent)]
-    Start(#[from] StartError),
-    /// Serving failed.
-    #[error(transparent)]
-    Replay(#[from] ReplayError),
-}
-
 /// Starts the server and serves until SIGTERM / SIGINT; the final snapshot is written before
 /// it returns.
-pub fn run(args: &ReplayArgs) -> Result<ReplayReport, ReplayCliError> {
+pub fn run(args: &ReplayArgs) -> Result<ReplayReport, ProcessError<ReplayError>> {
     let (config, run, shutdown) = args.process.start()?;
-    Ok(crate::server::run(
+    crate::server::run(
         ReplaySettings {
             run,
             config,
             snapshot_dir: args.snapshot_dir.clone(),
         },
         shutdown,
-    )?)
+    )
+    .map_err(ProcessError::Failed)
 }

@@ -91,3 +91,8 @@ pub fn u(v: &Value, path: &[&str]) -> u64 {
     }
     x.as_u64().unwrap_or_else(|| panic!("{path:?} in {v}"))
 }
+
+/// `assets/configs/smoke.toml`: the whole system in seconds.
+pub fn smoke_config() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../assets/configs/smoke.toml")
+}

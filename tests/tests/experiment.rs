@@ -32,7 +32,7 @@ fn run(args: &[&str]) -> Result<String> {
 #[test]
 fn an_experiment_trains_evaluates_and_reports_and_a_second_call_redoes_nothing() -> Result<()> {
     let root = scratch("grid");
-    let smoke = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../assets/configs/smoke.toml");
+    let smoke = alsac_tests::run::smoke_config();
     let file = root.join("e.toml");
     std::fs::write(
         &file,

@@ -14,7 +14,7 @@ use anyhow::{bail, Context, Result};
 /// The smoke config with PPO's segments cut to 40 steps (2 actors x 2 envs: 160 env steps an
 /// iteration).
 fn ppo_smoke(root: &Path) -> Result<PathBuf> {
-    let smoke = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../assets/configs/smoke.toml");
+    let smoke = alsac_tests::run::smoke_config();
     let mut text = std::fs::read_to_string(&smoke)?;
     text.push_str("\n[ppo]\nsegment_steps = 40\nminibatch_size = 32\nepochs = 4\n");
     let path = root.join("ppo-smoke.toml");

@@ -29,7 +29,7 @@ const ACTORS: u64 = 2;
 
 /// The smoke config with the append log, short queues and a restart budget for 50 kills.
 fn soak_config(dir: &Path) -> Result<PathBuf> {
-    let smoke = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../assets/configs/smoke.toml");
+    let smoke = alsac_tests::run::smoke_config();
     let text = std::fs::read_to_string(&smoke)?;
     let text = text
         .replace(

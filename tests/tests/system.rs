@@ -12,7 +12,7 @@ use anyhow::{bail, Context, Result};
 use serde_json::Value;
 
 fn smoke() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../assets/configs/smoke.toml")
+    alsac_tests::run::smoke_config()
 }
 
 fn train(run_dir: &Path, episodes: u64) -> Result<Proc> {

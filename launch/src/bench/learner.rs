@@ -14,7 +14,7 @@ use alsac_learner::fused::FusedSac;
 use anyhow::{Context, Result};
 use serde::Serialize;
 
-pub use super::LearnerBench;
+use super::LearnerBench;
 
 /// The learner's update rate on synthetic batches of the config's shape, in this process.
 pub fn learner(config: &RunConfig, seconds: f64) -> Result<LearnerBench> {
