@@ -6,6 +6,7 @@
 //! its role and print its report as JSON.
 
 use alsac_actor::cli::ActorArgs;
+use alsac_bridge::cli::BridgeArgs;
 use alsac_learner::cli::LearnerArgs;
 use alsac_replay::cli::ReplayArgs;
 use anyhow::Result;
@@ -41,6 +42,14 @@ pub fn learner(args: &LearnerArgs) -> Result<()> {
 pub fn actor(args: &ActorArgs) -> Result<()> {
     name_process(&format!("alsac-actor-{}", args.actor));
     let report = alsac_actor::cli::run(args)?;
+    println!("{}", serde_json::to_string(&report)?);
+    Ok(())
+}
+
+/// The bridge to other hosts (either side).
+pub fn bridge(args: &BridgeArgs) -> Result<()> {
+    name_process("alsac-bridge");
+    let report = alsac_bridge::cli::run(args)?;
     println!("{}", serde_json::to_string(&report)?);
     Ok(())
 }

@@ -11,6 +11,7 @@ pub mod plot;
 pub mod preflight;
 pub mod probe;
 pub mod progress;
+pub mod remote;
 pub mod run_dir;
 pub mod supervisor;
 pub mod tools;

@@ -51,6 +51,41 @@ enum Command {
         /// The run directory (default `runs/<name>`).
         #[arg(long)]
         run_dir: Option<PathBuf>,
+        /// Also take actors of other hosts (`alsac actors --connect`) on this endpoint,
+        /// `tcp/ADDR:PORT` or `tls/ADDR:PORT`; it listens nowhere else.
+        #[arg(long)]
+        listen: Option<String>,
+        /// Remote actor ids to accept (default 8 when listening).
+        #[arg(long)]
+        remote_actors: Option<u32>,
+    },
+    /// Run actors on this host for a learner host's run (`alsac train --listen`).
+    Actors {
+        /// The learner host's endpoint, `tcp/ADDR:PORT` or `tls/ADDR:PORT`.
+        #[arg(long)]
+        connect: String,
+        /// Actor processes on this host.
+        #[arg(long, default_value_t = 2)]
+        actors: u32,
+        /// Environments per actor (default: the run's).
+        #[arg(long)]
+        envs_per_actor: Option<u32>,
+        /// This host's name; a restarted host with the same name gets its actor ids back
+        /// (default: the host name).
+        #[arg(long)]
+        name: Option<String>,
+        /// The learner host's run id (when more than one could answer).
+        #[arg(long)]
+        run: Option<String>,
+        /// A config file whose `[remote]` section (credentials, TLS) this host uses.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// This host's run directory (default `runs/remote-<run>-<name>`).
+        #[arg(long)]
+        run_dir: Option<PathBuf>,
+        /// Seconds to wait for the learner host to answer.
+        #[arg(long, default_value_t = 60)]
+        patience_secs: u64,
     },
     /// Evaluate a policy on fresh episodes: a trained one (deterministic) or a baseline.
     Eval {
@@ -151,6 +186,9 @@ enum Command {
     /// One actor, as `alsac train` starts it.
     #[command(hide = true)]
     ChildActor(alsac_actor::cli::ActorArgs),
+    /// The bridge to other hosts, as `alsac train --listen` and `alsac actors` start it.
+    #[command(hide = true)]
+    ChildBridge(alsac_bridge::cli::BridgeArgs),
     /// A transport peer role (used by the tests and `alsac bench transport`).
     #[command(hide = true)]
     TransportProbe {
@@ -270,8 +308,12 @@ fn main() -> Result<()> {
             seed,
             reward,
             run_dir,
+            listen,
+            remote_actors,
         } => {
             let outcome = alsac_launch::train::train(&alsac_launch::train::TrainOptions {
+                listen,
+                remote_actors,
                 config,
                 env,
                 algo,
@@ -283,6 +325,38 @@ fn main() -> Result<()> {
                 run_dir,
             })?;
             finish(&outcome)
+        }
+        Command::Actors {
+            connect,
+            actors,
+            envs_per_actor,
+            name,
+            run,
+            config,
+            run_dir,
+            patience_secs,
+        } => {
+            let outcome = alsac_launch::remote::actors(&alsac_launch::remote::ActorsOptions {
+                connect,
+                actors,
+                envs_per_actor,
+                name,
+                run,
+                config,
+                run_dir,
+                patience: std::time::Duration::from_secs(patience_secs),
+            })?;
+            println!("{}", serde_json::to_string(&outcome)?);
+            eprintln!(
+                "alsac: actors stopped ({}) after {} episodes on this host",
+                if outcome.stopped_by_learner {
+                    "the learner host's run ended"
+                } else {
+                    "signal"
+                },
+                outcome.episodes
+            );
+            Ok(())
         }
         Command::Eval {
             run,
@@ -383,5 +457,6 @@ fn main() -> Result<()> {
         Command::ChildReplay(args) => alsac_launch::children::replay(&args),
         Command::ChildLearner(args) => alsac_launch::children::learner(&args),
         Command::ChildActor(args) => alsac_launch::children::actor(&args),
+        Command::ChildBridge(args) => alsac_launch::children::bridge(&args),
     }
 }

@@ -1,6 +1,7 @@
 //! End-to-end scenarios against the real binaries, one module per area.
 
 mod experiment;
+mod hosts;
 mod modules;
 mod ppo;
 mod replay;

@@ -14,8 +14,10 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 mod ppo;
+mod remote;
 mod task;
 pub use ppo::PpoConfig;
+pub use remote::RemoteConfig;
 pub use task::{BaseAction, ObservationKind, RewardVariant, RewardWeights, Task, TaskConfig};
 
 /// Why a config was refused.
@@ -74,6 +76,8 @@ pub struct RunConfig {
     pub transport: TransportConfig,
     /// PPO and its on-policy data path (`[ppo]`), read when `learner.algorithm = "ppo"`.
     pub ppo: PpoConfig,
+    /// Actors on other hosts (`[remote]`), read by the bridge.
+    pub remote: RemoteConfig,
 }
 
 /// `[run]`: identity and size of the run.
@@ -490,7 +494,10 @@ impl RunConfig {
         if !r.name.is_empty() {
             crate::RunId::new(&r.name).map_err(|e| invalid("run.name", e.to_string()))?;
         }
-        at_least("run.actors", r.actors as u64, 1)?;
+        // A learner host that takes actors of other hosts may run none itself.
+        if self.remote.listen.is_none() {
+            at_least("run.actors", r.actors as u64, 1)?;
+        }
         at_least("run.episodes", r.episodes, 1)?;
         at_least("run.restart_window_secs", r.restart_window_secs, 1)?;
         if r.max_restarts > 10_000 {
@@ -661,6 +668,7 @@ impl RunConfig {
         }
 
         self.ppo.validate(origin)?;
+        self.remote.validate(origin)?;
         let l = &self.learner;
         positive("learner.actor_lr", l.actor_lr)?;
         positive("learner.critic_lr", l.critic_lr)?;

@@ -77,7 +77,9 @@ impl Topology {
     /// The services of a run with this config.
     pub fn new(config: &RunConfig) -> Self {
         let t = &config.transport;
-        let actors = config.run.actors as usize;
+        // Remote actors (`[remote]`) publish through the learner host's bridge, one publisher
+        // per remote actor id, as local ones do.
+        let actors = config.run.actors as usize + config.remote.actors as usize;
         let spares = t.spare_publishers as usize;
         let actor_slots = actors + spares;
         // Every process, plus restarted ones whose dead predecessors are not yet cleaned up,

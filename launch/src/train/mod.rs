@@ -148,6 +148,8 @@ pub struct RunOutcome {
     pub learner: Option<serde_json::Value>,
     /// The actors' final report lines.
     pub actors: Vec<Option<serde_json::Value>>,
+    /// The bridge's final report line (`--listen`): what came from other hosts.
+    pub bridge: Option<serde_json::Value>,
     /// Each actor's transitions ledger over all its starts (killed ones included): what it
     /// published, held back, and sent when a kill came (`actor::ledger`). Empty for PPO.
     pub ledgers: Vec<alsac_actor::ledger::LedgerCounts>,
@@ -258,6 +260,33 @@ fn supervise(
         budget: RestartBudget::of(&config.run),
         restart_at: None,
     });
+    // Actors of other hosts come in through the bridge, which stops with the local actors
+    // (their last batches go in before the replay server's final snapshot).
+    let finished = dir.root.join("finished");
+    let _ = fs::remove_file(&finished);
+    if let Some(endpoint) = &config.remote.listen {
+        let mut cmd = common("listen");
+        cmd.insert(1, os("child-bridge"));
+        cmd.extend([
+            os("--endpoint"),
+            os(endpoint),
+            os("--hosts-file"),
+            dir.root.join("remote-hosts.json").into_os_string(),
+            os("--finished-marker"),
+            finished.clone().into_os_string(),
+        ]);
+        children.push(Supervised {
+            name: "bridge".into(),
+            arg0: "alsac-bridge".into(),
+            command: cmd,
+            threads: 1,
+            log: dir.logs().join("bridge.log"),
+            child: None,
+            restarts: 0,
+            budget: RestartBudget::of(&config.run),
+            restart_at: None,
+        });
+    }
     for a in 0..config.run.actors {
         let mut cmd = common("child-actor");
         cmd.extend([
@@ -453,6 +482,11 @@ fn supervise(
     }
     progress.finish(episodes_done);
     let interrupted = episodes_done < target;
+    if !interrupted {
+        // The bridge tells the actor hosts the run has ended (they wait for a resume otherwise).
+        fs::write(&finished, b"episode budget reached\n")
+            .with_context(|| format!("writing {}", finished.display()))?;
+    }
     event(&format!(
         "stopping after {episodes_done} episodes ({})",
         failure.as_deref().unwrap_or(if interrupted {
@@ -485,8 +519,11 @@ fn supervise(
             }
         }
     };
-    let (services, actors) = children.split_at_mut(2);
-    stop_group(actors, Duration::from_secs(20));
+    // Actors and the bridge first, then the learner and the replay server.
+    let (mut services, mut actors): (Vec<Supervised>, Vec<Supervised>) = children
+        .into_iter()
+        .partition(|c| c.name == "replay" || c.name == "learner");
+    stop_group(&mut actors, Duration::from_secs(20));
     // Episodes the actors finished while stopping.
     let mut rows: Vec<EpisodeCsvRow> = Vec::new();
     episodes_in.drain(usize::MAX, |h, s: &EpisodeSummary| {
@@ -505,8 +542,9 @@ fn supervise(
         episodes_csv.append(r)?;
     }
     episodes_csv.flush()?;
-    stop_group(services, Duration::from_secs(60));
+    stop_group(&mut services, Duration::from_secs(60));
     write_plots(dir)?;
+    let children: Vec<Supervised> = services.into_iter().chain(actors).collect();
 
     let outcome = RunOutcome {
         run_dir: dir.root.clone(),
@@ -530,6 +568,10 @@ fn supervise(
             .filter(|c| c.name.starts_with("actor-"))
             .map(|c| last_json_line(&c.log))
             .collect(),
+        bridge: children
+            .iter()
+            .find(|c| c.name == "bridge")
+            .and_then(|c| last_json_line(&c.log)),
         ledgers: (0..config.run.actors)
             .filter_map(|a| alsac_actor::ledger::read(&ledger_path(dir, a)).ok())
             .collect(),

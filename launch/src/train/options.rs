@@ -52,7 +52,15 @@ pub struct TrainOptions {
     pub reward: Option<RewardVariant>,
     /// `--run-dir`.
     pub run_dir: Option<PathBuf>,
+    /// `--listen`: accept actors of other hosts on this endpoint (sets `remote.listen`).
+    pub listen: Option<String>,
+    /// `--remote-actors`: how many (sets `remote.actors`; default 8 when listening).
+    pub remote_actors: Option<u32>,
 }
+
+/// Remote actor slots a listening learner host opens when neither `--remote-actors` nor
+/// `remote.actors` says.
+pub const DEFAULT_REMOTE_ACTORS: u32 = 8;
 
 /// The config of a new run: the file (or the embedded defaults) with the options applied.
 pub fn resolve_config(opts: &TrainOptions) -> Result<RunConfig> {
@@ -94,6 +102,21 @@ pub fn resolve_config(opts: &TrainOptions) -> Result<RunConfig> {
     }
     if let Some(r) = opts.reward {
         config.env.reward = r;
+    }
+    if let Some(l) = &opts.listen {
+        config.remote.listen = Some(l.clone());
+        if config.remote.actors == 0 {
+            config.remote.actors = DEFAULT_REMOTE_ACTORS;
+        }
+    }
+    if let Some(n) = opts.remote_actors {
+        config.remote.actors = n;
+    }
+    if config.remote.listen.is_some() && config.learner.algorithm == AlgorithmKind::Ppo {
+        anyhow::bail!(
+            "remote.listen: actors on other hosts carry transitions to the replay server; \
+             PPO's rollout segments are not bridged (yet): train PPO on one host"
+        );
     }
     config
         .validate(&origin)

@@ -1,0 +1,470 @@
+//! The learner host's bridge: remote batches in, weights out.
+//!
+//! One thread, one loop over three zenoh queryables and one iceoryx2 subscriber:
+//! - `hello`: an actor host joins with its name and actor count and gets its block of actor
+//!   ids (kept per name in `hosts_file` for the run's life, so a restarted host gets the same
+//!   ids) and the run's config;
+//! - `up/<host>`: one batch per query, decoded and checked ([`crate::envelope`]), dropped if its
+//!   sequence number was already stored, else published into the local `transitions` (one
+//!   publisher per remote actor id, as if the actor were local) or `episodes` service, and only
+//!   then acknowledged. The publish blocks while the replay's rate limiter holds inserts back,
+//!   so the acknowledgements stop and the actor hosts, out of credits, stop sending;
+//! - `weights`: the newest weights, for a host that joins between two publications;
+//! - the local `weights` service: each new version is put to every actor host.
+//!
+//! At the stop, if the launcher marked the run finished (`finished_marker`), a `Stop` goes to
+//! the actor hosts, and the bridge goes on taking batches until every actor host that sent any
+//! has said it is `Done` (its actors stopped and their last batches acknowledged), at most
+//! [`DRAIN_SECS`]; the launcher stops the replay server and the learner only after that.
+//! Otherwise (Ctrl-C, a kill) the actor hosts keep their batches and wait for the learner host
+//! to come back.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::PathBuf;
+use std::time::Duration;
+
+use alsac_common::config::RunConfig;
+use alsac_common::transport::topology::Topology;
+use alsac_common::transport::{EpisodesPublisher, TransitionsPublisher, Transport};
+use alsac_common::wire::{ActorId, PolicyVersion, SenderId, WIRE_VERSION};
+use alsac_common::{RunId, Shutdown};
+use serde::Serialize;
+use zenoh::query::Query;
+use zenoh::Wait;
+
+use crate::envelope::{
+    decode, decode_control, encode, encode_control, Ack, EnvelopeError, EnvelopeHeader, Hello,
+    Join, RemoteKind,
+};
+use crate::keys::Keys;
+use crate::seen::Seen;
+use crate::session::{open, Side};
+use crate::BridgeError;
+
+/// What the learner host's bridge needs.
+#[derive(Debug, Clone)]
+pub struct ListenSettings {
+    /// The run.
+    pub run: RunId,
+    /// Its config (with `remote.actors` > 0).
+    pub config: RunConfig,
+    /// The config file's text, sent to joining hosts.
+    pub config_toml: String,
+    /// `tcp/ADDR:PORT` or `tls/ADDR:PORT`.
+    pub endpoint: String,
+    /// Where the blocks of actor ids given to hosts are kept (JSON).
+    pub hosts_file: PathBuf,
+    /// A file the launcher creates when the run reached its budget.
+    pub finished_marker: Option<PathBuf>,
+}
+
+/// What the learner host's bridge did.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct ListenReport {
+    /// The endpoint it listened on.
+    pub endpoint: String,
+    /// Batch queries received (valid or not).
+    pub batches_received: u64,
+    /// Transitions published into the local services, by remote actor id.
+    pub transitions_stored: BTreeMap<u32, u64>,
+    /// Episode summaries published.
+    pub episodes_stored: u64,
+    /// Batches received again after they were stored (acknowledged, not stored).
+    pub duplicates: u64,
+    /// Batches rejected (another run or wire version, malformed, an actor id not granted).
+    pub rejected: u64,
+    /// The newest rejection's reason.
+    pub last_rejection: Option<String>,
+    /// Weights versions put to the actor hosts.
+    pub weights_sent: u64,
+    /// Hosts that joined: name -> their actor ids.
+    pub hosts: BTreeMap<String, HostBlock>,
+    /// Whether the stop was sent to the actor hosts.
+    pub stop_sent: bool,
+    /// Actor hosts that had not said they were done when the drain after the stop ended.
+    pub hosts_not_done: u64,
+}
+
+/// How long a finished learner host waits for its actor hosts' last batches.
+pub const DRAIN_SECS: u64 = 15;
+
+/// Runs the bridge until `shutdown`.
+pub fn run(settings: ListenSettings, shutdown: &Shutdown) -> Result<ListenReport, BridgeError> {
+    let config = &settings.config;
+    if config.remote.actors == 0 {
+        return Err(BridgeError::Config(
+            "remote.actors is 0: the learner host accepts no remote actor".into(),
+        ));
+    }
+    let first_remote = config.run.actors;
+    let keys = Keys::new(&settings.run);
+    let session = open(Side::Listen, &settings.endpoint, &config.remote)?;
+    let transport = Transport::connect(
+        &settings.run,
+        Topology::new(config),
+        Duration::from_secs(config.transport.send_timeout_secs),
+        "bridge",
+    )?;
+    let zerr = |what: &'static str| {
+        move |e: zenoh::Error| BridgeError::Zenoh {
+            what,
+            message: e.to_string(),
+        }
+    };
+    let hello_q = session
+        .declare_queryable(keys.hello())
+        .wait()
+        .map_err(zerr("declaring the hello queryable"))?;
+    let up_q = session
+        .declare_queryable(keys.up_any())
+        .wait()
+        .map_err(zerr("declaring the batches queryable"))?;
+    let weights_q = session
+        .declare_queryable(keys.weights())
+        .wait()
+        .map_err(zerr("declaring the weights queryable"))?;
+    let weights_out = session
+        .declare_publisher(keys.weights())
+        .wait()
+        .map_err(zerr("declaring the weights publisher"))?;
+    let mut weights_in = transport.weights_subscriber()?;
+    let mut episodes_out = transport.episodes_publisher(SenderId::actor(ActorId(first_remote)))?;
+
+    let mut report = ListenReport {
+        endpoint: settings.endpoint.clone(),
+        hosts: read_hosts(&settings.hosts_file)?,
+        ..ListenReport::default()
+    };
+    let mut state = Inbound {
+        run: settings.run.as_str().to_string(),
+        granted: first_remote..first_remote + config.remote.actors,
+        transitions: HashMap::new(),
+        seen: HashMap::new(),
+        active: std::collections::HashSet::new(),
+    };
+    let mut latest_weights: Option<(u64, Vec<u8>)> = None;
+    let host_epoch = crate::host_epoch();
+    // After the stop: until every actor host that sent batches has said it is done.
+    let mut draining: Option<std::time::Instant> = None;
+    loop {
+        if shutdown.is_triggered() && draining.is_none() {
+            let finished = settings
+                .finished_marker
+                .as_ref()
+                .is_some_and(|m| m.exists());
+            if !finished {
+                break;
+            }
+            let h = EnvelopeHeader::new(
+                RemoteKind::Stop,
+                settings.run.as_str(),
+                host_epoch,
+                u32::MAX,
+                &[],
+            );
+            session
+                .put(keys.stop(), encode(&h, &[]))
+                .wait()
+                .map_err(zerr("putting the stop"))?;
+            report.stop_sent = true;
+            draining = Some(std::time::Instant::now() + Duration::from_secs(DRAIN_SECS));
+        }
+        if let Some(deadline) = draining {
+            if state.active.is_empty() || std::time::Instant::now() >= deadline {
+                report.hosts_not_done = state.active.len() as u64;
+                break;
+            }
+        }
+        let mut busy = false;
+        while let Ok(Some(q)) = hello_q.try_recv() {
+            busy = true;
+            answer_hello(&q, &settings, &mut report)?;
+        }
+        // New weights out first: a host waiting for its first weights is not held up by batches.
+        let fresh = weights_in.latest_weights(|w| {
+            let version = w.header.header.policy_version.0;
+            let mut h = EnvelopeHeader::new(
+                RemoteKind::Weights,
+                settings.run.as_str(),
+                host_epoch,
+                u32::MAX,
+                w.safetensors,
+            );
+            h.sequence = version;
+            h.policy_version = version;
+            h.nets_hash = w.header.nets_hash;
+            (version, encode(&h, w.safetensors))
+        })?;
+        if let Some((version, bytes)) = fresh {
+            if latest_weights.as_ref().is_none_or(|(v, _)| version > *v) {
+                weights_out
+                    .put(bytes.clone())
+                    .wait()
+                    .map_err(zerr("putting weights"))?;
+                report.weights_sent += 1;
+                latest_weights = Some((version, bytes));
+                busy = true;
+            }
+        }
+        while let Ok(Some(q)) = weights_q.try_recv() {
+            if let Some((_, bytes)) = &latest_weights {
+                q.reply(keys.weights(), bytes.clone())
+                    .wait()
+                    .map_err(zerr("replying with weights"))?;
+            }
+        }
+        // A bounded number of batches per pass, so weights and joins are never starved.
+        for _ in 0..64 {
+            let Ok(Some(q)) = up_q.try_recv() else { break };
+            busy = true;
+            report.batches_received += 1;
+            let ack = state.take(&q, &mut episodes_out, &transport, shutdown, &mut report);
+            if let Ack::Rejected(reason) = &ack {
+                report.rejected += 1;
+                report.last_rejection = Some(reason.clone());
+            }
+            q.reply(q.key_expr().clone(), encode_control(&ack))
+                .wait()
+                .map_err(zerr("acknowledging a batch"))?;
+        }
+        if !busy {
+            std::thread::sleep(Duration::from_micros(500));
+        }
+    }
+    let _ = session.close().wait();
+    Ok(report)
+}
+
+/// The publishing side of the learner host: one transitions publisher per remote actor id,
+/// and the stored sequence numbers of every sending bridge.
+struct Inbound {
+    run: String,
+    granted: std::ops::Range<u32>,
+    transitions: HashMap<u32, TransitionsPublisher>,
+    seen: HashMap<(u64, RemoteKind), Seen>,
+    /// Actor hosts (by epoch) that sent batches and have not said they are done.
+    active: std::collections::HashSet<u64>,
+}
+
+impl Inbound {
+    /// Checks, de-duplicates and publishes one batch; the acknowledgement to send.
+    fn take(
+        &mut self,
+        q: &Query,
+        episodes_out: &mut EpisodesPublisher,
+        transport: &Transport,
+        shutdown: &Shutdown,
+        report: &mut ListenReport,
+    ) -> Ack {
+        let bytes = q.payload().map(|p| p.to_bytes()).unwrap_or_default();
+        let env = match decode(&bytes, &self.run) {
+            Ok(e) => e,
+            Err(e) => return Ack::Rejected(e.to_string()),
+        };
+        let h = &env.header;
+        if h.kind == RemoteKind::Done {
+            self.active.remove(&h.host);
+            return Ack::Stored;
+        }
+        self.active.insert(h.host);
+        let key = (h.host, h.kind);
+        if self.seen.get(&key).is_some_and(|s| s.contains(h.sequence)) {
+            report.duplicates += 1;
+            return Ack::Duplicate;
+        }
+        let stored = match h.kind {
+            RemoteKind::Transitions => {
+                if !self.granted.contains(&h.sender) {
+                    return Ack::Rejected(format!(
+                        "actor {} is not a remote actor of this run (granted {:?})",
+                        h.sender, self.granted
+                    ));
+                }
+                let batch = match env.transitions() {
+                    Ok(b) => b,
+                    Err(e) => return Ack::Rejected(e.to_string()),
+                };
+                let publisher = match self.transitions.entry(h.sender) {
+                    std::collections::hash_map::Entry::Occupied(o) => o.into_mut(),
+                    std::collections::hash_map::Entry::Vacant(v) => {
+                        match transport.transitions_publisher_until(
+                            SenderId::actor(ActorId(h.sender)),
+                            shutdown,
+                        ) {
+                            Ok(p) => v.insert(p),
+                            Err(e) => return Ack::Rejected(format!("local transitions: {e}")),
+                        }
+                    }
+                };
+                match publisher.publish(&batch) {
+                    Ok(_) => {
+                        *report.transitions_stored.entry(h.sender).or_default() +=
+                            batch.len() as u64;
+                        true
+                    }
+                    // Not stored (the stop came while the replay held inserts back): not
+                    // acknowledged as stored, so the actor host keeps it and sends it again.
+                    Err(e) => return Ack::Rejected(format!("retry: local transitions: {e}")),
+                }
+            }
+            RemoteKind::Episodes => {
+                let episodes = match env.episodes() {
+                    Ok(e) => e,
+                    Err(e) => return Ack::Rejected(e.to_string()),
+                };
+                if let Some(e) = episodes.iter().find(|e| !self.granted.contains(&e.actor)) {
+                    return Ack::Rejected(format!(
+                        "episode of actor {}, not a remote actor of this run",
+                        e.actor
+                    ));
+                }
+                for e in &episodes {
+                    if let Err(err) =
+                        episodes_out.publish(e.summary(), PolicyVersion(e.policy_version))
+                    {
+                        return Ack::Rejected(format!("retry: local episodes: {err}"));
+                    }
+                    report.episodes_stored += 1;
+                }
+                true
+            }
+            other => {
+                return Ack::Rejected(
+                    EnvelopeError::WrongKind {
+                        found: other,
+                        expected: RemoteKind::Transitions,
+                    }
+                    .to_string(),
+                )
+            }
+        };
+        if stored {
+            self.seen.entry(key).or_default().insert(h.sequence);
+        }
+        Ack::Stored
+    }
+}
+
+/// Gives a joining host its block of ids (the same block to the same name) and the config.
+fn answer_hello(
+    q: &Query,
+    settings: &ListenSettings,
+    report: &mut ListenReport,
+) -> Result<(), BridgeError> {
+    let bytes = q.payload().map(|p| p.to_bytes()).unwrap_or_default();
+    let reply = match decode_control::<Join>(&bytes) {
+        Err(e) => Err(format!("malformed join: {e}")),
+        Ok(j) if j.wire_version != WIRE_VERSION => Err(format!(
+            "wire version {} (the learner host speaks {WIRE_VERSION})",
+            j.wire_version
+        )),
+        Ok(j) => grant(&j, settings, &mut report.hosts).map(|first| Hello {
+            wire_version: WIRE_VERSION,
+            run_id: settings.run.as_str().to_string(),
+            first_actor: first,
+            actors: j.actors,
+            config_toml: settings.config_toml.clone(),
+        }),
+    };
+    let zerr = |e: zenoh::Error| BridgeError::Zenoh {
+        what: "answering a join",
+        message: e.to_string(),
+    };
+    match reply {
+        Ok(hello) => {
+            write_hosts(&settings.hosts_file, &report.hosts)?;
+            q.reply(q.key_expr().clone(), encode_control(&hello))
+                .wait()
+                .map_err(zerr)
+        }
+        Err(reason) => {
+            report.rejected += 1;
+            report.last_rejection = Some(reason.clone());
+            q.reply_err(reason).wait().map_err(zerr)
+        }
+    }
+}
+
+/// The first actor id of `join`'s block: its old block if the name has one (and the count
+/// matches), else the next free ids, else an error saying how many are left.
+fn grant(
+    join: &Join,
+    settings: &ListenSettings,
+    hosts: &mut BTreeMap<String, HostBlock>,
+) -> Result<u32, String> {
+    let remote = &settings.config.remote;
+    let first_remote = settings.config.run.actors;
+    if join.name.is_empty() || join.name.len() > 64 {
+        return Err(format!("host name {:?}: 1..=64 bytes", join.name));
+    }
+    if join.actors == 0 {
+        return Err("a host with 0 actors".into());
+    }
+    if let Some(b) = hosts.get(&join.name) {
+        if join.actors != b.actors {
+            return Err(format!(
+                "host {:?} joined before with {} actors and now asks for {}",
+                join.name, b.actors, join.actors
+            ));
+        }
+        return Ok(b.first);
+    }
+    let next_free = hosts
+        .values()
+        .map(|b| b.first + b.actors)
+        .max()
+        .unwrap_or(first_remote);
+    let end = first_remote + remote.actors;
+    if next_free + join.actors > end {
+        return Err(format!(
+            "host {:?} asks for {} actors; {} of remote.actors = {} are left",
+            join.name,
+            join.actors,
+            end.saturating_sub(next_free),
+            remote.actors
+        ));
+    }
+    hosts.insert(
+        join.name.clone(),
+        HostBlock {
+            first: next_free,
+            actors: join.actors,
+        },
+    );
+    Ok(next_free)
+}
+
+/// The actor ids one host was given.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
+pub struct HostBlock {
+    /// The first id.
+    pub first: u32,
+    /// How many.
+    pub actors: u32,
+}
+
+fn read_hosts(path: &std::path::Path) -> Result<BTreeMap<String, HostBlock>, BridgeError> {
+    match std::fs::read_to_string(path) {
+        Ok(text) => serde_json::from_str(&text)
+            .map_err(|e| BridgeError::Config(format!("{}: not a hosts file: {e}", path.display()))),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(BTreeMap::new()),
+        Err(source) => Err(BridgeError::Io {
+            path: path.to_path_buf(),
+            source,
+        }),
+    }
+}
+
+fn write_hosts(
+    path: &std::path::Path,
+    hosts: &BTreeMap<String, HostBlock>,
+) -> Result<(), BridgeError> {
+    let io = |source| BridgeError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let tmp = path.with_extension("json.tmp");
+    let text = serde_json::to_string_pretty(hosts).unwrap_or_default();
+    std::fs::write(&tmp, text).map_err(io)?;
+    std::fs::rename(&tmp, path).map_err(io)
+}

@@ -1,0 +1,206 @@
+//! The decoder of everything a remote peer sends: round trips, every rejection by name, and
+//! random and mutated samples (proptest), which must never panic and never decode into
+//! something that was not sent.
+
+use alsac_bridge::envelope::{
+    decode, encode, encode_control, Ack, EnvelopeError, EnvelopeHeader, RemoteEpisode, RemoteKind,
+    MAX_HEADER_BYTES,
+};
+use alsac_common::wire::{ActorId, PolicyVersion, Transition, WIRE_VERSION};
+use proptest::prelude::*;
+
+const RUN: &str = "run-a";
+
+fn transitions(actor: u32, n: usize) -> Vec<Transition> {
+    (0..n)
+        .map(|i| {
+            let mut t = Transition {
+                actor: ActorId(actor),
+                step: i as u32,
+                reward: i as f32 * 0.5 - 1.0,
+                policy_version: PolicyVersion(7),
+                ..Transition::default()
+            };
+            t.obs[3] = i as f32;
+            t.next_obs[4] = -(i as f32);
+            t.action = [0.1, -0.2, 0.3];
+            t
+        })
+        .collect()
+}
+
+fn batch_envelope(actor: u32, batch: &[Transition]) -> Vec<u8> {
+    let payload: &[u8] = bytemuck::cast_slice(batch);
+    let mut h = EnvelopeHeader::new(RemoteKind::Transitions, RUN, 42, actor, payload);
+    h.sequence = 3;
+    h.policy_version = 7;
+    encode(&h, payload)
+}
+
+#[test]
+fn a_batch_of_transitions_round_trips_bit_for_bit() {
+    let batch = transitions(5, 64);
+    let bytes = batch_envelope(5, &batch);
+    let env = decode(&bytes, RUN).expect("valid envelope");
+    assert_eq!(env.header.kind, RemoteKind::Transitions);
+    assert_eq!(
+        (env.header.host, env.header.sequence, env.header.sender),
+        (42, 3, 5)
+    );
+    assert_eq!(env.transitions().expect("valid transitions"), batch);
+}
+
+#[test]
+fn episode_summaries_round_trip() {
+    let episodes: Vec<RemoteEpisode> = (0..3)
+        .map(|i| RemoteEpisode {
+            actor: 2,
+            env: i,
+            episode: 10 + u64::from(i),
+            episode_return: 12.5,
+            success_rate: 0.9,
+            safety_rate: 0.8,
+            collision_steps: 20,
+            length_steps: 100,
+            final_distance_m: 0.03,
+            diverged_resets: 0,
+            policy_version: 99,
+        })
+        .collect();
+    let payload = encode_control(&episodes);
+    let h = EnvelopeHeader::new(RemoteKind::Episodes, RUN, 1, u32::MAX, &payload);
+    let bytes = encode(&h, &payload);
+    let env = decode(&bytes, RUN).expect("valid");
+    assert_eq!(env.episodes().expect("valid summaries"), episodes);
+    // The summary the learner host publishes keeps every field.
+    let s = episodes[1].summary();
+    assert_eq!(
+        (s.actor.0, s.env.0, s.episode.0, s.length_steps),
+        (2, 1, 11, 100)
+    );
+}
+
+#[test]
+fn each_kind_of_bad_envelope_is_rejected_by_name() {
+    let batch = transitions(5, 4);
+    let good = batch_envelope(5, &batch);
+
+    assert!(matches!(
+        decode(&good, "run-b"),
+        Err(EnvelopeError::WrongRun { .. })
+    ));
+    assert!(matches!(
+        decode(&good[..3], RUN),
+        Err(EnvelopeError::Truncated { .. })
+    ));
+    let mut long = good.clone();
+    long[..4].copy_from_slice(&(MAX_HEADER_BYTES as u32 + 1).to_le_bytes());
+    assert!(matches!(
+        decode(&long, RUN),
+        Err(EnvelopeError::HeaderTooLong(_))
+    ));
+
+    let payload: &[u8] = bytemuck::cast_slice(&batch);
+    let mut h = EnvelopeHeader::new(RemoteKind::Transitions, RUN, 42, 5, payload);
+    h.magic ^= 1;
+    assert!(matches!(
+        decode(&encode(&h, payload), RUN),
+        Err(EnvelopeError::BadMagic(_))
+    ));
+    let mut h = EnvelopeHeader::new(RemoteKind::Transitions, RUN, 42, 5, payload);
+    h.wire_version = WIRE_VERSION + 1;
+    assert!(matches!(
+        decode(&encode(&h, payload), RUN),
+        Err(EnvelopeError::Version { .. })
+    ));
+
+    // A flipped payload byte fails the checksum; a missing one the length.
+    let mut flipped = good.clone();
+    let last = flipped.len() - 1;
+    flipped[last] ^= 0x40;
+    assert!(matches!(
+        decode(&flipped, RUN),
+        Err(EnvelopeError::Checksum { .. })
+    ));
+    assert!(matches!(
+        decode(&good[..good.len() - 1], RUN),
+        Err(EnvelopeError::PayloadLength { .. })
+    ));
+
+    // Checked payloads: a NaN, another actor's transition, a partial transition, a flag of 2.
+    let mut nan = batch.clone();
+    nan[1].obs[0] = f32::NAN;
+    let mut other = batch.clone();
+    other[2].actor = ActorId(6);
+    let mut flag = batch.clone();
+    flag[0].terminal = 2;
+    for bad in [nan, other, flag] {
+        let bytes = batch_envelope(5, &bad);
+        let env = decode(&bytes, RUN).expect("framing is valid");
+        assert!(matches!(
+            env.transitions(),
+            Err(EnvelopeError::Payload { .. })
+        ));
+    }
+    let partial = &payload[..payload.len() - 1];
+    let h = EnvelopeHeader::new(RemoteKind::Transitions, RUN, 42, 5, partial);
+    let bytes = encode(&h, partial);
+    assert!(matches!(
+        decode(&bytes, RUN).expect("framing").transitions(),
+        Err(EnvelopeError::Payload { .. })
+    ));
+    // A control message where transitions belong is the wrong kind.
+    let ack = encode_control(&Ack::Stored);
+    let h = EnvelopeHeader::new(RemoteKind::Weights, RUN, 42, 5, &ack);
+    let bytes = encode(&h, &ack);
+    assert!(matches!(
+        decode(&bytes, RUN).expect("framing").transitions(),
+        Err(EnvelopeError::WrongKind { .. })
+    ));
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 2_000, ..ProptestConfig::default() })]
+
+    #[test]
+    fn random_bytes_never_panic(bytes in proptest::collection::vec(any::<u8>(), 0..2_048)) {
+        if let Ok(env) = decode(&bytes, RUN) {
+            let _ = env.transitions();
+            let _ = env.episodes();
+        }
+    }
+
+    #[test]
+    fn a_mutated_envelope_is_rejected_or_decodes_to_what_it_says(
+        n in 1usize..32,
+        edits in proptest::collection::vec((any::<usize>(), any::<u8>()), 1..8),
+        cut in proptest::option::of(any::<usize>()),
+    ) {
+        let batch = transitions(3, n);
+        let mut bytes = batch_envelope(3, &batch);
+        for (at, v) in edits {
+            let i = at % bytes.len();
+            bytes[i] ^= v | 1;
+        }
+        if let Some(c) = cut {
+            bytes.truncate(c % (bytes.len() + 1));
+        }
+        // Whatever passes the checks is self-consistent: the checksum holds and every
+        // transition is of the header's actor and finite.
+        if let Ok(env) = decode(&bytes, RUN) {
+            prop_assert_eq!(crc32fast::hash(env.payload), env.header.crc32);
+            if let Ok(ts) = env.transitions() {
+                prop_assert!(ts.iter().all(|t| t.actor.0 == env.header.sender));
+                prop_assert!(ts.iter().all(|t| t.reward.is_finite()));
+            }
+        }
+    }
+
+    #[test]
+    fn a_header_announcing_a_huge_payload_allocates_nothing(len in any::<u64>()) {
+        let mut h = EnvelopeHeader::new(RemoteKind::Transitions, RUN, 1, 1, &[]);
+        h.payload_len = len;
+        let bytes = encode(&h, &[0u8; 16]);
+        prop_assert!(decode(&bytes, RUN).is_err());
+    }
+}
