@@ -50,6 +50,22 @@ pub enum SideArgs {
         #[arg(long)]
         stopped_marker: PathBuf,
     },
+    /// For tests: a stranger that sends bad input to a learner host and listens for weights.
+    #[command(hide = true)]
+    Probe {
+        /// The learner host's endpoint.
+        #[arg(long)]
+        endpoint: String,
+        /// The learner host's run id.
+        #[arg(long)]
+        remote_run: String,
+        /// A config whose `[remote]` section (credentials) the probe uses.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Seconds to listen for weights.
+        #[arg(long, default_value_t = 3)]
+        listen_secs: u64,
+    },
 }
 
 /// What either side reports at its end.
@@ -60,6 +76,8 @@ pub enum BridgeReport {
     Listen(crate::listen::ListenReport),
     /// An actor host's.
     Connect(crate::connect::ConnectReport),
+    /// The probe's.
+    Probe(crate::probe::ProbeReport),
 }
 
 /// Runs one side until SIGTERM / SIGINT (or, for an actor host, the learner host's stop).
@@ -116,6 +134,35 @@ pub fn run(args: &BridgeArgs) -> Result<BridgeReport, ProcessError<BridgeError>>
             )
             .map(BridgeReport::Connect)
             .map_err(ProcessError::Failed)
+        }
+        SideArgs::Probe {
+            endpoint,
+            remote_run,
+            config,
+            listen_secs,
+        } => {
+            let failed = |e: BridgeError| ProcessError::Failed(e);
+            let remote = match config {
+                Some(p) => {
+                    alsac_common::config::RunConfig::from_toml_file(p)
+                        .map_err(|e| failed(BridgeError::Config(e.to_string())))?
+                        .remote
+                }
+                None => Default::default(),
+            };
+            let run = RunId::new(remote_run).map_err(|e| {
+                failed(BridgeError::Config(format!(
+                    "--remote-run {remote_run:?}: {e}"
+                )))
+            })?;
+            crate::probe::run(
+                endpoint,
+                &remote,
+                &run,
+                std::time::Duration::from_secs(*listen_secs),
+            )
+            .map(BridgeReport::Probe)
+            .map_err(failed)
         }
     }
 }

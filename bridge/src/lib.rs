@@ -9,6 +9,7 @@
 //! - `listen`: the learner host's bridge (remote batches in, weights and the stop out).
 //! - `connect`: an actor host's bridge (local batches out under a credit window, weights in),
 //!   and `join`, the question an actor host asks before its actors start.
+//! - `probe`: a stranger that sends bad input and listens for weights (the tests' tool).
 //! - `cli`: the process's one entry point (`alsac-bridge`, `alsac child-bridge`).
 //!
 //! zenoh's API is used synchronously (`Wait`) from the bridge's one thread, which also owns
@@ -20,6 +21,7 @@ pub mod envelope;
 pub mod join;
 pub mod keys;
 pub mod listen;
+pub mod probe;
 pub mod seen;
 pub mod session;
 

@@ -225,13 +225,17 @@ mod tests {
     #[test]
     fn a_tls_endpoint_without_its_files_is_refused_naming_the_field() {
         let r = RemoteConfig::default();
-        let e = config(Side::Listen, "tls/127.0.0.1:7447", &r).unwrap_err();
+        let Err(e) = config(Side::Listen, "tls/127.0.0.1:7447", &r) else {
+            panic!("a tls endpoint without a CA was accepted")
+        };
         assert!(e.to_string().contains("remote.tls_root_ca"), "{e}");
         let r = RemoteConfig {
             credentials_file: Some("/nonexistent/alsac-credentials".into()),
             ..RemoteConfig::default()
         };
-        let e = config(Side::Listen, "tcp/127.0.0.1:7447", &r).unwrap_err();
+        let Err(e) = config(Side::Listen, "tcp/127.0.0.1:7447", &r) else {
+            panic!("a missing credentials file was accepted")
+        };
         assert!(e.to_string().contains("credentials_file"), "{e}");
     }
 }

@@ -53,6 +53,7 @@ fn a_bad_experiment_file_names_the_field() {
             "{text}: {err}"
         );
     }
+    let _ = fs::remove_dir_all(&dir);
 }
 
 fn tempdir(stem: &str) -> std::path::PathBuf {
@@ -151,6 +152,7 @@ fn a_report_shows_every_run_its_group_and_the_baselines() {
         "{md}"
     );
     assert!(root.join("curves/sac-env1-additive.png").is_file());
+    let _ = fs::remove_dir_all(&root_parent);
 }
 
 #[test]

@@ -21,6 +21,8 @@ const ACTOR_ADDR: &str = "192.0.2.2";
 struct Hosts {
     learner: String,
     actor: String,
+    /// The learner host's end of the veth pair.
+    learner_dev: String,
 }
 
 fn ip(args: &[&str]) -> Result<()> {
@@ -42,11 +44,12 @@ impl Hosts {
     /// The two hosts, or why they cannot be made here.
     fn create(tag: &str) -> Result<Self, String> {
         let n = std::process::id() % 100_000;
+        let (vl, va) = (format!("al{tag}{n}"), format!("aa{tag}{n}"));
         let hosts = Self {
             learner: format!("alsac-l{tag}{n}"),
             actor: format!("alsac-a{tag}{n}"),
+            learner_dev: vl.clone(),
         };
-        let (vl, va) = (format!("al{tag}{n}"), format!("aa{tag}{n}"));
         let steps: Vec<Vec<&str>> = vec![
             vec!["netns", "add", &hosts.learner],
             vec!["netns", "add", &hosts.actor],
@@ -218,4 +221,280 @@ fn remote_actors_feed_the_learner_and_every_published_transition_arrives() -> Re
     assert_eq!(total, u(sent, &["transitions_sent"]), "{sent}");
     let _ = std::fs::remove_dir_all(&root);
     Ok(())
+}
+
+/// `alsac child-bridge probe` on host `ns`: bad input to the run, then weights for 3 s.
+fn probe(
+    hosts: &Hosts,
+    ns: &str,
+    endpoint: &str,
+    run: &str,
+    config: Option<&str>,
+) -> Result<Value> {
+    let mut args = vec![
+        "child-bridge",
+        "probe",
+        "--endpoint",
+        endpoint,
+        "--remote-run",
+        run,
+    ];
+    if let Some(c) = config {
+        args.extend(["--config", c]);
+    }
+    let mut p = hosts.alsac(ns, &args)?;
+    finish(&mut p, "the probe", Duration::from_secs(120))
+}
+
+#[test]
+fn a_peer_without_the_credentials_gets_nothing_in_and_no_weights() -> Result<()> {
+    let hosts = match Hosts::create("c") {
+        Ok(h) => h,
+        Err(why) => {
+            eprintln!("SKIPPED a_peer_without_the_credentials...: cannot create network namespaces here: {why}");
+            return Ok(());
+        }
+    };
+    let root = scratch("auth");
+    let (learner_dir, actor_dir) = (root.join("learner"), root.join("actor-host"));
+    // The learner host accepts one user; the actor host has its password, the stranger not.
+    std::fs::write(root.join("credentials"), "actors:s3cret-pw\n")?;
+    std::fs::write(root.join("password"), "s3cret-pw\n")?;
+    let smoke = read(&alsac_tests::run::smoke_config());
+    let learner_cfg = root.join("learner.toml");
+    std::fs::write(
+        &learner_cfg,
+        format!(
+            "{smoke}\n[remote]\ncredentials_file = {:?}\n",
+            root.join("credentials")
+        ),
+    )?;
+    let actor_cfg = root.join("actor.toml");
+    std::fs::write(
+        &actor_cfg,
+        format!(
+            "[remote]\nuser = \"actors\"\npassword_file = {:?}\n",
+            root.join("password")
+        ),
+    )?;
+    let endpoint = format!("tcp/{LEARNER_ADDR}:7447");
+    let mut learner = hosts.alsac(
+        &hosts.learner,
+        &[
+            "train",
+            "--config",
+            &learner_cfg.to_string_lossy(),
+            "--actors",
+            "0",
+            "--episodes",
+            "1500",
+            "--listen",
+            &endpoint,
+            "--remote-actors",
+            "2",
+            "--run-dir",
+            &learner_dir.to_string_lossy(),
+        ],
+    )?;
+    let mut actor_host = hosts.alsac(
+        &hosts.actor,
+        &[
+            "actors",
+            "--connect",
+            &endpoint,
+            "--actors",
+            "2",
+            "--name",
+            "host-b",
+            "--config",
+            &actor_cfg.to_string_lossy(),
+            "--run-dir",
+            &actor_dir.to_string_lossy(),
+        ],
+    )?;
+    let run_id =
+        alsac_tests::run::wait_for("the learner host's run id", Duration::from_secs(60), || {
+            std::fs::read_to_string(learner_dir.join("run_id"))
+                .ok()
+                .map(|s| s.trim().to_string())
+        })?;
+    // Weights are flowing to the actor host before the strangers come.
+    alsac_tests::run::wait_for(
+        "episodes from the actor host",
+        Duration::from_secs(120),
+        || {
+            read(&learner_dir.join("metrics/episodes.csv"))
+                .lines()
+                .nth(20)
+                .map(|_| ())
+        },
+    )?;
+    let stranger = probe(&hosts, &hosts.actor, &endpoint, &run_id, None)?;
+    let insider = probe(
+        &hosts,
+        &hosts.actor,
+        &endpoint,
+        &run_id,
+        Some(&actor_cfg.to_string_lossy()),
+    )?;
+    let run = finish(&mut learner, "the learner host", Duration::from_secs(600))?;
+    let host = finish(&mut actor_host, "the actor host", Duration::from_secs(120))?;
+
+    // Without the password: no answer to anything, and no weights.
+    let answers = stranger["answers"].as_array().context("answers")?;
+    assert_eq!(answers.len(), 6, "{stranger}");
+    for a in answers {
+        assert_eq!(a[1], "none", "a stranger got an answer: {stranger}");
+    }
+    assert_eq!(u(&stranger, &["weights_received"]), 0, "{stranger}");
+    // With it, every bad input is refused by name, and weights arrive.
+    for a in insider["answers"].as_array().context("answers")? {
+        let text = a[1].as_str().unwrap_or_default();
+        assert!(
+            text.starts_with("rejected: "),
+            "{a} was not rejected: {insider}"
+        );
+    }
+    assert!(u(&insider, &["weights_received"]) > 0, "{insider}");
+    // The learner host counted the refusals; nothing bad reached the replay, and what the
+    // actor host's actors published is all there.
+    let got = &run["bridge"];
+    assert!(u(got, &["rejected"]) >= 6, "{got}");
+    assert_eq!(u(&run, &["replay", "rejected_non_finite"]), 0, "{run}");
+    assert_eq!(host["stopped_by_learner"], true, "{host}");
+    let mut published = 0;
+    for a in [0u32, 1] {
+        let ledger = alsac_actor::ledger::read(&actor_dir.join(format!("ledger/actor-{a}.bin")))?;
+        assert_eq!(
+            u(got, &["transitions_stored", &a.to_string()]),
+            ledger.published
+        );
+        published += ledger.published;
+    }
+    assert_eq!(u(&run, &["replay", "inserted"]), published, "{run}");
+    let _ = std::fs::remove_dir_all(&root);
+    Ok(())
+}
+
+fn episodes_in(dir: &std::path::Path) -> usize {
+    read(&dir.join("metrics/episodes.csv"))
+        .lines()
+        .count()
+        .saturating_sub(1)
+}
+
+#[test]
+fn the_link_down_for_10_s_blocks_the_remote_actors_and_loses_nothing() -> Result<()> {
+    let hosts = match Hosts::create("d") {
+        Ok(h) => h,
+        Err(why) => {
+            eprintln!("SKIPPED the_link_down...: cannot create network namespaces here: {why}");
+            return Ok(());
+        }
+    };
+    let root = scratch("link");
+    let (learner_dir, actor_dir) = (root.join("learner"), root.join("actor-host"));
+    let smoke = alsac_tests::run::smoke_config();
+    let endpoint = format!("tcp/{LEARNER_ADDR}:7447");
+    let mut learner = hosts.alsac(
+        &hosts.learner,
+        &[
+            "train",
+            "--config",
+            &smoke.to_string_lossy(),
+            "--actors",
+            "0",
+            "--episodes",
+            "600",
+            "--listen",
+            &endpoint,
+            "--remote-actors",
+            "2",
+            "--run-dir",
+            &learner_dir.to_string_lossy(),
+        ],
+    )?;
+    let mut actor_host = hosts.alsac(
+        &hosts.actor,
+        &[
+            "actors",
+            "--connect",
+            &endpoint,
+            "--actors",
+            "2",
+            "--name",
+            "host-b",
+            "--run-dir",
+            &actor_dir.to_string_lossy(),
+        ],
+    )?;
+    alsac_tests::run::wait_for("60 episodes", Duration::from_secs(180), || {
+        (episodes_in(&learner_dir) >= 60).then_some(())
+    })?;
+    ip(&[
+        "-n",
+        &hosts.learner,
+        "link",
+        "set",
+        &hosts.learner_dev,
+        "down",
+    ])?;
+    // What was on the way when the link went down settles within a few seconds; the
+    // remaining six must see nothing move.
+    std::thread::sleep(Duration::from_secs(4));
+    let (episodes_at_cut, published_at_cut) = (episodes_in(&learner_dir), published(&actor_dir));
+    std::thread::sleep(Duration::from_secs(6));
+    // Nothing crossed, and the remote actors stopped publishing: their window and queues are
+    // full, their sends blocked (not dropped).
+    assert_eq!(
+        episodes_in(&learner_dir),
+        episodes_at_cut,
+        "episodes crossed a link that was down"
+    );
+    assert_eq!(
+        published(&actor_dir),
+        published_at_cut,
+        "the actors went on publishing"
+    );
+    ip(&[
+        "-n",
+        &hosts.learner,
+        "link",
+        "set",
+        &hosts.learner_dev,
+        "up",
+    ])?;
+    let run = finish(&mut learner, "the learner host", Duration::from_secs(600))
+        .with_context(|| read(&learner_dir.join("logs/bridge.log")))?;
+    let host = finish(&mut actor_host, "the actor host", Duration::from_secs(120))?;
+    assert!(u(&run, &["episodes"]) >= 600, "the run went on: {run}");
+    let (got, sent) = (&run["bridge"], &host["bridge"]);
+    assert_eq!(u(got, &["rejected"]), 0, "{got}");
+    assert_eq!(u(sent, &["unacknowledged_at_exit"]), 0, "{sent}");
+    for a in [0u32, 1] {
+        let ledger = alsac_actor::ledger::read(&actor_dir.join(format!("ledger/actor-{a}.bin")))?;
+        assert_eq!(
+            u(got, &["transitions_stored", &a.to_string()]),
+            ledger.published,
+            "actor {a}: lost or duplicated across the cut: {got} {sent}"
+        );
+    }
+    eprintln!(
+        "link down 10 s: resent {}, duplicates {}",
+        u(sent, &["resent"]),
+        u(sent, &["duplicates"])
+    );
+    let _ = std::fs::remove_dir_all(&root);
+    Ok(())
+}
+
+/// Transitions the actor host's actors published so far (their ledgers).
+fn published(actor_dir: &std::path::Path) -> u64 {
+    [0u32, 1]
+        .iter()
+        .filter_map(|a| {
+            alsac_actor::ledger::read(&actor_dir.join(format!("ledger/actor-{a}.bin"))).ok()
+        })
+        .map(|l| l.published)
+        .sum()
 }
