@@ -210,8 +210,10 @@ pub fn run(settings: ConnectSettings, shutdown: &Shutdown) -> Result<ConnectRepo
                     Ok(Some(reply)) => Some(match reply.result() {
                         Ok(sample) => decode_control::<Ack>(&sample.payload().to_bytes())
                             .unwrap_or_else(|e| Ack::Rejected(format!("retry: bad ack: {e}"))),
+                        // zenoh's own error replies (a timeout): the learner host refuses
+                        // batches only with `Ack::Rejected`, so this one is sent again.
                         Err(e) => Ack::Rejected(format!(
-                            "{}",
+                            "retry: {}",
                             String::from_utf8_lossy(&e.payload().to_bytes())
                         )),
                     }),

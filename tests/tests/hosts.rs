@@ -498,3 +498,98 @@ fn published(actor_dir: &std::path::Path) -> u64 {
         .map(|l| l.published)
         .sum()
 }
+
+#[test]
+fn a_killed_actor_host_rejoins_with_its_ids_and_waits_for_a_resumed_learner_host() -> Result<()> {
+    let hosts = match Hosts::create("k") {
+        Ok(h) => h,
+        Err(why) => {
+            eprintln!(
+                "SKIPPED a_killed_actor_host...: cannot create network namespaces here: {why}"
+            );
+            return Ok(());
+        }
+    };
+    let root = scratch("rejoin");
+    let (learner_dir, actor_dir) = (root.join("learner"), root.join("actor-host"));
+    let smoke = alsac_tests::run::smoke_config();
+    let endpoint = format!("tcp/{LEARNER_ADDR}:7447");
+    let learner_dir_s = learner_dir.to_string_lossy().into_owned();
+    let mut learner = hosts.alsac(
+        &hosts.learner,
+        &[
+            "train",
+            "--config",
+            &smoke.to_string_lossy(),
+            "--actors",
+            "0",
+            "--episodes",
+            "500",
+            "--listen",
+            &endpoint,
+            "--remote-actors",
+            "2",
+            "--run-dir",
+            &learner_dir_s,
+        ],
+    )?;
+    let actor_args = [
+        "actors",
+        "--connect",
+        &endpoint,
+        "--actors",
+        "2",
+        "--name",
+        "host-b",
+        "--run-dir",
+        &actor_dir.to_string_lossy(),
+    ];
+    let mut actor_host = hosts.alsac(&hosts.actor, &actor_args)?;
+    alsac_tests::run::wait_for("40 episodes", Duration::from_secs(180), || {
+        (episodes_in(&learner_dir) >= 40).then_some(())
+    })?;
+    // The actor host dies at once; a new one with the same name gets the same ids back.
+    actor_host.kill()?;
+    let mut actor_host = hosts.alsac(&hosts.actor, &actor_args)?;
+    alsac_tests::run::wait_for(
+        "episodes of the rejoined host",
+        Duration::from_secs(120),
+        || (episodes_in(&learner_dir) >= 120).then_some(()),
+    )?;
+    // The learner host stops on a signal (not at its budget): the actor host waits.
+    alsac_tests::run::sigint(learner.pid() as i32);
+    let stopped = finish(
+        &mut learner,
+        "the interrupted learner host",
+        Duration::from_secs(120),
+    )?;
+    assert_eq!(stopped["interrupted"], true, "{stopped}");
+    std::thread::sleep(Duration::from_secs(3));
+    assert!(
+        !actor_host.exited()?,
+        "the actor host gave up on a learner host that is away"
+    );
+    let mut resumed = hosts.alsac(&hosts.learner, &["resume", &learner_dir_s])?;
+    let run = finish(
+        &mut resumed,
+        "the resumed learner host",
+        Duration::from_secs(600),
+    )?;
+    let host = finish(
+        &mut actor_host,
+        "the rejoined actor host",
+        Duration::from_secs(120),
+    )?;
+    assert!(u(&run, &["episodes"]) >= 500, "{run}");
+    assert_eq!(host["actor_ids"], serde_json::json!([0, 1]), "{host}");
+    assert_eq!(host["stopped_by_learner"], true, "{host}");
+    let sent = &host["bridge"];
+    assert_eq!(u(sent, &["unacknowledged_at_exit"]), 0, "{sent}");
+    assert_eq!(u(sent, &["rejected"]), 0, "{sent}");
+    // The resumed learner host stored remote transitions of both actors.
+    for a in ["0", "1"] {
+        assert!(u(&run["bridge"], &["transitions_stored", a]) > 0, "{run}");
+    }
+    let _ = std::fs::remove_dir_all(&root);
+    Ok(())
+}
