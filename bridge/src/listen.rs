@@ -241,7 +241,8 @@ struct Inbound {
     run: String,
     granted: std::ops::Range<u32>,
     transitions: HashMap<u32, TransitionsPublisher>,
-    seen: HashMap<(u64, RemoteKind), Seen>,
+    /// Stored sequence numbers per sending bridge (one counter for all its kinds).
+    seen: HashMap<u64, Seen>,
     /// Actor hosts (by epoch) that sent batches and have not said they are done.
     active: std::collections::HashSet<u64>,
 }
@@ -267,7 +268,7 @@ impl Inbound {
             return Ack::Stored;
         }
         self.active.insert(h.host);
-        let key = (h.host, h.kind);
+        let key = h.host;
         if self.seen.get(&key).is_some_and(|s| s.contains(h.sequence)) {
             report.duplicates += 1;
             return Ack::Duplicate;
