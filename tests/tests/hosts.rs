@@ -1,6 +1,9 @@
 //! Actors on another host (issue 18), with real processes and a real network stack on one
 //! machine: two network namespaces joined by a veth pair, each host in its own mount namespace
-//! with a private `/dev/shm` and `/tmp`, so the only path between them is the network. The
+//! with a private `/dev/shm` and `/tmp/iceoryx2` (where iceoryx2 keeps all its files), so no
+//! shared memory or iceoryx2 file joins them and the only path between them is the network.
+//! The rest of `/tmp` stays shared: the binary and the run folders may live there (a clone
+//! under `/tmp`), and neither host reads the other's folder. The
 //! addresses (192.0.2.0/24, TEST-NET-1) exist only inside the namespaces the test creates,
 //! which are removed at the end. Where namespaces cannot be created (not root, no `ip`), the
 //! test says so on stderr and does nothing else.
@@ -85,7 +88,7 @@ impl Hosts {
         Ok(hosts)
     }
 
-    /// `alsac ARGS` on host `ns`, with a private /dev/shm and /tmp.
+    /// `alsac ARGS` on host `ns`, with a private /dev/shm and /tmp/iceoryx2.
     fn alsac(&self, ns: &str, args: &[&str]) -> Result<Proc> {
         let mut cmd = Command::new("ip");
         cmd.args([
@@ -100,7 +103,7 @@ impl Hosts {
         .args([
             "sh",
             "-c",
-            "mount -t tmpfs alsac-shm /dev/shm && mount -t tmpfs alsac-tmp /tmp && exec \"$@\"",
+            "mkdir -p /tmp/iceoryx2 && mount -t tmpfs alsac-shm /dev/shm && mount -t tmpfs alsac-ipc /tmp/iceoryx2 && exec \"$@\"",
             "sh",
         ])
         .arg(alsac()?)
@@ -117,7 +120,7 @@ impl Drop for Hosts {
     }
 }
 
-/// A run directory outside /tmp (each host's /tmp is its own).
+/// A run directory for one test.
 fn scratch(name: &str) -> PathBuf {
     let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
         .join(format!("hosts-{name}-{}", std::process::id()));
