@@ -434,6 +434,7 @@ fn the_link_down_for_10_s_blocks_the_remote_actors_and_loses_nothing() -> Result
     alsac_tests::run::wait_for("60 episodes", Duration::from_secs(180), || {
         (episodes_in(&learner_dir) >= 60).then_some(())
     })?;
+    let published_before = published(&actor_dir);
     ip(&[
         "-n",
         &hosts.learner,
@@ -443,21 +444,25 @@ fn the_link_down_for_10_s_blocks_the_remote_actors_and_loses_nothing() -> Result
         "down",
     ])?;
     // What was on the way when the link went down settles within a few seconds; the
-    // remaining six must see nothing move.
+    // remaining six must see no episode cross.
     std::thread::sleep(Duration::from_secs(4));
-    let (episodes_at_cut, published_at_cut) = (episodes_in(&learner_dir), published(&actor_dir));
+    let episodes_at_cut = episodes_in(&learner_dir);
     std::thread::sleep(Duration::from_secs(6));
-    // Nothing crossed, and the remote actors stopped publishing: their window and queues are
-    // full, their sends blocked (not dropped).
     assert_eq!(
         episodes_in(&learner_dir),
         episodes_at_cut,
         "episodes crossed a link that was down"
     );
-    assert_eq!(
-        published(&actor_dir),
-        published_at_cut,
-        "the actors went on publishing"
+    // The remote actors block once the bridge's window and the local queue are full: over
+    // the 10 s they publish at most what those hold (how soon they fill depends on the load).
+    let smoke_batch = 16; // smoke.toml: actor.publish_batch_transitions
+                          // Each actor's connection to the bridge has its own queue of transitions_buffer (64)
+                          // batches, the bridge's window holds 16 more, and each actor one in its hand.
+    let buffers = (2 * 64 + 16 + 2) * smoke_batch;
+    let grew = published(&actor_dir) - published_before;
+    assert!(
+        grew <= buffers,
+        "the actors published {grew} transitions while the link was down (the buffers hold {buffers})"
     );
     ip(&[
         "-n",
