@@ -23,7 +23,9 @@ use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
 use crate::run_dir::{lock, new_run_id, RunDir};
-use crate::supervisor::{install_stop_flag, last_json_line, write_pids, RestartBudget, Supervised};
+use crate::supervisor::{
+    install_stop_flag, last_json_line, stop_group, write_pids, RestartBudget, Supervised,
+};
 use crate::tools::resolve_asset;
 
 /// What `alsac actors` was asked.
@@ -287,27 +289,8 @@ pub fn actors(opts: &ActorsOptions) -> Result<ActorsOutcome> {
     let grace = Duration::from_secs(20);
     let (mut bridge, mut actor_children): (Vec<Supervised>, Vec<Supervised>) =
         children.into_iter().partition(|c| c.name == "bridge");
-    for group in [&mut actor_children, &mut bridge] {
-        for c in group.iter() {
-            c.signal(libc::SIGTERM);
-        }
-        let deadline = Instant::now() + grace;
-        for c in group.iter_mut() {
-            if let Some(child) = c.child.as_mut() {
-                loop {
-                    match child.try_wait() {
-                        Ok(Some(_)) | Err(_) => break,
-                        Ok(None) if Instant::now() >= deadline => {
-                            let _ = child.kill();
-                            let _ = child.wait();
-                            break;
-                        }
-                        Ok(None) => std::thread::sleep(Duration::from_millis(20)),
-                    }
-                }
-            }
-        }
-    }
+    stop_group(&mut actor_children, grace);
+    stop_group(&mut bridge, grace);
     let children: Vec<Supervised> = bridge.into_iter().chain(actor_children).collect();
     let outcome = ActorsOutcome {
         run_dir: dir.root.clone(),

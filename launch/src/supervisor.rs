@@ -238,6 +238,30 @@ pub(crate) fn install_stop_flag() -> Result<Arc<AtomicBool>> {
     Ok(flag)
 }
 
+/// Stops a group of children: SIGTERM to all, then waits up to `grace` for each, and SIGKILLs
+/// (and reaps) whoever is still running at the deadline.
+pub(crate) fn stop_group(group: &mut [Supervised], grace: Duration) {
+    for c in group.iter() {
+        c.signal(libc::SIGTERM);
+    }
+    let deadline = Instant::now() + grace;
+    for c in group.iter_mut() {
+        if let Some(child) = c.child.as_mut() {
+            loop {
+                match child.try_wait() {
+                    Ok(Some(_)) | Err(_) => break,
+                    Ok(None) if Instant::now() >= deadline => {
+                        let _ = child.kill();
+                        let _ = child.wait();
+                        break;
+                    }
+                    Ok(None) => std::thread::sleep(Duration::from_millis(20)),
+                }
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -30,7 +30,7 @@ pub use crate::preflight::{check_resources, preflight, ACTOR_BYTES, MAX_ACTORS_P
 use crate::run_dir::new_run_id;
 pub use crate::run_dir::{lock, RunDir, RunLock};
 pub use crate::supervisor::ACTOR_NICE;
-use crate::supervisor::{install_stop_flag, write_pids, RestartBudget, Supervised};
+use crate::supervisor::{install_stop_flag, stop_group, write_pids, RestartBudget, Supervised};
 pub(crate) use crate::supervisor::{last_json_line, spawn_child};
 
 use options::algo_name;
@@ -498,27 +498,6 @@ fn supervise(
 
     // Clean stop: actors first (their last batches reach the replay server), then the
     // learner (final checkpoint) and the replay server (final snapshot).
-    let stop_group = |group: &mut [Supervised], grace: Duration| {
-        for c in group.iter() {
-            c.signal(libc::SIGTERM);
-        }
-        let deadline = Instant::now() + grace;
-        for c in group.iter_mut() {
-            if let Some(child) = c.child.as_mut() {
-                loop {
-                    match child.try_wait() {
-                        Ok(Some(_)) | Err(_) => break,
-                        Ok(None) if Instant::now() >= deadline => {
-                            let _ = child.kill();
-                            let _ = child.wait();
-                            break;
-                        }
-                        Ok(None) => std::thread::sleep(Duration::from_millis(20)),
-                    }
-                }
-            }
-        }
-    };
     // Actors and the bridge first, then the learner and the replay server.
     let (mut services, mut actors): (Vec<Supervised>, Vec<Supervised>) = children
         .into_iter()
