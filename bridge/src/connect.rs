@@ -147,15 +147,17 @@ pub fn run(settings: ConnectSettings, shutdown: &Shutdown) -> Result<ConnectRepo
         }
         let mut busy = false;
         // Weights: pushed ones, and the newest on request while none has come yet.
-        let mut samples: Vec<Vec<u8>> = Vec::new();
+        // Payloads are kept as zenoh delivered them (`ZBytes` shares its buffers) and read in
+        // place below: weights are megabytes, and a copy here would be one more per version.
+        let mut samples: Vec<ZBytes> = Vec::new();
         while let Ok(Some(s)) = weights_sub.try_recv() {
-            samples.push(s.payload().to_bytes().into_owned());
+            samples.push(s.payload().clone());
         }
         if newest_weights == 0 {
             if let Some((replies, _)) = &weights_query {
                 while let Ok(Some(r)) = replies.try_recv() {
                     if let Ok(s) = r.result() {
-                        samples.push(s.payload().to_bytes().into_owned());
+                        samples.push(s.payload().clone());
                     }
                 }
             }
@@ -169,8 +171,9 @@ pub fn run(settings: ConnectSettings, shutdown: &Shutdown) -> Result<ConnectRepo
                 ));
             }
         }
-        for bytes in samples {
+        for payload in samples {
             busy = true;
+            let bytes = payload.to_bytes();
             match decode(&bytes, &run_id).and_then(|e| {
                 e.expect(RemoteKind::Weights)?;
                 Ok(e)

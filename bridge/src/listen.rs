@@ -142,7 +142,8 @@ pub fn run(settings: ListenSettings, shutdown: &Shutdown) -> Result<ListenReport
         seen: HashMap::new(),
         active: std::collections::HashSet::new(),
     };
-    let mut latest_weights: Option<(u64, Vec<u8>)> = None;
+    // Kept as `ZBytes`: a put or a reply shares its buffer instead of copying megabytes.
+    let mut latest_weights: Option<(u64, zenoh::bytes::ZBytes)> = None;
     let host_epoch = crate::host_epoch();
     // After the stop: until every actor host that sent batches has said it is done.
     let mut draining: Option<std::time::Instant> = None;
@@ -193,7 +194,10 @@ pub fn run(settings: ListenSettings, shutdown: &Shutdown) -> Result<ListenReport
             h.sequence = version;
             h.policy_version = version;
             h.nets_hash = w.header.nets_hash;
-            (version, encode(&h, w.safetensors))
+            (
+                version,
+                zenoh::bytes::ZBytes::from(encode(&h, w.safetensors)),
+            )
         })?;
         if let Some((version, bytes)) = fresh {
             if latest_weights.as_ref().is_none_or(|(v, _)| version > *v) {

@@ -7,6 +7,7 @@ pub mod episode_plot;
 pub mod episodes;
 pub mod eval;
 pub mod experiment;
+pub mod netns;
 pub mod plot;
 pub mod preflight;
 pub mod probe;

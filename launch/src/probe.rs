@@ -35,6 +35,9 @@ pub enum ProbeRole {
         /// Transitions per message.
         #[arg(long, default_value_t = 1)]
         batch: usize,
+        /// The services as this config sizes them (default: the probe topology).
+        #[arg(long)]
+        config: Option<std::path::PathBuf>,
     },
     /// Publish one batch, print `{"ready":true}`, then stay alive until killed.
     Linger {
@@ -137,7 +140,8 @@ pub fn run(role: ProbeRole) -> Result<()> {
             sender,
             count,
             batch,
-        } => publish(&run, sender, count, batch),
+            config,
+        } => publish(&run, sender, count, batch, config.as_deref()),
         ProbeRole::Linger { run, sender } => linger(&run, sender),
         ProbeRole::Subscribe {
             run,
@@ -158,8 +162,27 @@ pub fn run(role: ProbeRole) -> Result<()> {
     }
 }
 
-fn publish(run: &str, sender: u32, count: u64, batch: usize) -> Result<()> {
-    let transport = probe_transport(run, &format!("probe-pub-{sender}"))?;
+fn publish(
+    run: &str,
+    sender: u32,
+    count: u64,
+    batch: usize,
+    config: Option<&std::path::Path>,
+) -> Result<()> {
+    let process = format!("probe-pub-{sender}");
+    let transport = match config {
+        None => probe_transport(run, &process)?,
+        Some(path) => {
+            let config = RunConfig::from_toml_file(path)?;
+            let run = RunId::new(run).with_context(|| format!("run id {run:?}"))?;
+            Transport::connect(
+                &run,
+                Topology::new(&config),
+                Duration::from_secs(60),
+                &process,
+            )?
+        }
+    };
     let mut publisher = transport.transitions_publisher(SenderId::actor(ActorId(sender)))?;
     let batch = batch.max(1);
     let mut buffer = Vec::with_capacity(batch);

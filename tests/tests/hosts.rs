@@ -9,7 +9,6 @@
 //! test says so on stderr and does nothing else.
 
 use std::path::PathBuf;
-use std::process::Command;
 use std::time::Duration;
 
 use alsac_tests::run::{read, u};
@@ -17,106 +16,18 @@ use alsac_tests::{alsac, Proc};
 use anyhow::{bail, Context, Result};
 use serde_json::Value;
 
-const LEARNER_ADDR: &str = "192.0.2.1";
-const ACTOR_ADDR: &str = "192.0.2.2";
+use alsac_launch::netns::{ip, Hosts, LEARNER_ADDR};
 
-/// Two namespaces and the veth pair between them; removed when dropped.
-struct Hosts {
-    learner: String,
-    actor: String,
-    /// The learner host's end of the veth pair.
-    learner_dev: String,
+/// `alsac ARGS` on a host of [`Hosts`].
+trait HostsExt {
+    fn alsac(&self, ns: &str, args: &[&str]) -> Result<Proc>;
 }
 
-fn ip(args: &[&str]) -> Result<()> {
-    let out = Command::new("ip")
-        .args(args)
-        .output()
-        .context("running ip")?;
-    if !out.status.success() {
-        bail!(
-            "ip {}: {}",
-            args.join(" "),
-            String::from_utf8_lossy(&out.stderr).trim()
-        );
-    }
-    Ok(())
-}
-
-impl Hosts {
-    /// The two hosts, or why they cannot be made here.
-    fn create(tag: &str) -> Result<Self, String> {
-        let n = std::process::id() % 100_000;
-        let (vl, va) = (format!("al{tag}{n}"), format!("aa{tag}{n}"));
-        let hosts = Self {
-            learner: format!("alsac-l{tag}{n}"),
-            actor: format!("alsac-a{tag}{n}"),
-            learner_dev: vl.clone(),
-        };
-        let steps: Vec<Vec<&str>> = vec![
-            vec!["netns", "add", &hosts.learner],
-            vec!["netns", "add", &hosts.actor],
-            vec![
-                "link",
-                "add",
-                &vl,
-                "netns",
-                &hosts.learner,
-                "type",
-                "veth",
-                "peer",
-                "name",
-                &va,
-                "netns",
-                &hosts.actor,
-            ],
-        ];
-        for s in &steps {
-            ip(s).map_err(|e| e.to_string())?;
-        }
-        let la = format!("{LEARNER_ADDR}/24");
-        let aa = format!("{ACTOR_ADDR}/24");
-        for (ns, dev, addr) in [(&hosts.learner, &vl, &la), (&hosts.actor, &va, &aa)] {
-            for s in [
-                vec!["-n", ns, "addr", "add", addr, "dev", dev],
-                vec!["-n", ns, "link", "set", dev, "up"],
-                vec!["-n", ns, "link", "set", "lo", "up"],
-            ] {
-                ip(&s).map_err(|e| e.to_string())?;
-            }
-        }
-        Ok(hosts)
-    }
-
-    /// `alsac ARGS` on host `ns`, with a private /dev/shm and /tmp/iceoryx2.
+impl HostsExt for Hosts {
     fn alsac(&self, ns: &str, args: &[&str]) -> Result<Proc> {
-        let mut cmd = Command::new("ip");
-        cmd.args([
-            "netns",
-            "exec",
-            ns,
-            "unshare",
-            "--mount",
-            "--propagation",
-            "private",
-        ])
-        .args([
-            "sh",
-            "-c",
-            "mkdir -p /tmp/iceoryx2 && mount -t tmpfs alsac-shm /dev/shm && mount -t tmpfs alsac-ipc /tmp/iceoryx2 && exec \"$@\"",
-            "sh",
-        ])
-        .arg(alsac()?)
-        .args(args);
+        let mut cmd = self.command(ns, alsac()?);
+        cmd.args(args);
         Proc::spawn(cmd)
-    }
-}
-
-impl Drop for Hosts {
-    fn drop(&mut self) {
-        // Deleting a namespace removes its end of the veth pair, and so the pair.
-        let _ = ip(&["netns", "del", &self.learner]);
-        let _ = ip(&["netns", "del", &self.actor]);
     }
 }
 
@@ -605,7 +516,7 @@ fn a_killed_actor_host_rejoins_with_its_ids_and_waits_for_a_resumed_learner_host
 /// A CA and a certificate for the learner host's address (openssl), in `dir`.
 fn certificates(dir: &std::path::Path) -> Result<(), String> {
     let run = |args: &[&str]| -> Result<(), String> {
-        let out = Command::new("openssl")
+        let out = std::process::Command::new("openssl")
             .args(args)
             .current_dir(dir)
             .output()
@@ -752,6 +663,48 @@ fn the_same_run_goes_over_tls() -> Result<()> {
             ledger.published
         );
     }
+    let _ = std::fs::remove_dir_all(&root);
+    Ok(())
+}
+
+#[test]
+fn bench_hosts_moves_every_transition_through_the_bridge_and_times_the_weights() -> Result<()> {
+    // The bench makes its own namespaces; these only tell whether it can here.
+    if let Err(why) = Hosts::create("p") {
+        eprintln!("SKIPPED bench_hosts...: cannot create network namespaces here: {why}");
+        return Ok(());
+    }
+    let root = scratch("bench");
+    let json = root.join("hosts.json");
+    let mut cmd = std::process::Command::new(alsac()?);
+    cmd.args([
+        "bench",
+        "hosts",
+        "--bridge-only",
+        "--transitions",
+        "20000",
+        "--repeats",
+        "1",
+        "--versions",
+        "3",
+        "--json",
+    ])
+    .arg(&json);
+    let mut bench = Proc::spawn(cmd)?;
+    let code = bench.wait(Duration::from_secs(300))?;
+    assert_eq!(code, Some(0), "alsac bench hosts failed");
+    let v: Value = serde_json::from_str(&std::fs::read_to_string(&json)?)?;
+    // The bench itself fails unless all 2 x 20,000 arrived in order; its report says so too.
+    assert_eq!(u(&v, &["detail", "bridge_transitions"]), 40_000, "{v}");
+    assert!(
+        v["bridge_transitions_per_sec"].as_f64().unwrap_or(0.0) > 0.0,
+        "{v}"
+    );
+    let latency = v["weights_latency_ms"].as_f64().unwrap_or(f64::NAN);
+    assert!(latency.is_finite() && latency >= 0.0, "{v}");
+    assert!(u(&v, &["detail", "weights_samples"]) >= 2, "{v}");
+    // The AL-SAC actor's weights, not a token message.
+    assert!(u(&v, &["detail", "weights_bytes"]) > 1_000_000, "{v}");
     let _ = std::fs::remove_dir_all(&root);
     Ok(())
 }

@@ -87,6 +87,48 @@ pub enum BenchCommand {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// The bridge between two hosts (two network namespaces on this machine; needs root):
+    /// its throughput, the weights' latency, and the whole system with its actors on the
+    /// other host against the same actors local.
+    Hosts {
+        /// The full system's config (default: the embedded paper defaults).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// The full system's algorithm (default: sac, whose learner leaves the actors room).
+        #[arg(long, value_enum, default_value = "sac")]
+        algo: crate::train::Algo,
+        /// Actors (publishers in the bridge measurement, actors in the system's).
+        #[arg(long, default_value_t = 2)]
+        actors: u32,
+        /// Transitions each publisher sends through the bridge per repeat.
+        #[arg(long, default_value_t = 1_000_000)]
+        transitions: u64,
+        /// Transitions per message.
+        #[arg(long, default_value_t = 64)]
+        batch: usize,
+        /// Weights versions timed per repeat.
+        #[arg(long, default_value_t = 20)]
+        versions: u64,
+        /// Seconds each full-system window is measured.
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        /// Repeats of each measurement (medians are reported).
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+        /// Only the bridge and the weights, not the full system.
+        #[arg(long)]
+        bridge_only: bool,
+        /// Also write the results as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// One side of `bench hosts`, inside a namespace.
+    #[command(hide = true)]
+    HostsPeer {
+        /// The role.
+        #[command(subcommand)]
+        role: crate::bench::hosts_peer::PeerRole,
+    },
     /// Transport throughput and sample round trip between two processes.
     Transport {
         /// Repeats per measurement (the median is reported).
@@ -102,6 +144,46 @@ impl BenchCommand {
     /// Runs the measurement and prints (and with `--json` writes) its results.
     pub fn run(self) -> Result<()> {
         match self {
+            Self::HostsPeer { role } => crate::bench::hosts_peer::peer(&role),
+            Self::Hosts {
+                config,
+                algo,
+                actors,
+                transitions,
+                batch,
+                versions,
+                seconds,
+                repeats,
+                bridge_only,
+                json,
+            } => {
+                let resolve = |algo| {
+                    crate::train::resolve_config(&crate::train::TrainOptions {
+                        config: config.clone(),
+                        algo: Some(algo),
+                        ..Default::default()
+                    })
+                };
+                if batch == 0 || batch > 4_096 {
+                    bail!("--batch {batch}: must lie in 1..=4096");
+                }
+                if transitions == 0 || transitions > 100_000_000 {
+                    bail!("--transitions {transitions}: must lie in 1..=100000000");
+                }
+                let opts = crate::bench::hosts::HostsOptions {
+                    config: resolve(algo)?,
+                    al_sac: resolve(crate::train::Algo::AlSac)?,
+                    actors,
+                    transitions,
+                    batch,
+                    versions: versions.clamp(1, 1_000),
+                    seconds,
+                    repeats,
+                    bridge_only,
+                };
+                let r = crate::bench::hosts::hosts(&opts)?;
+                crate::bench::hosts::report(&r, json.as_ref())
+            }
             Self::Transport { repeats, json } => {
                 let exe = std::env::current_exe().context("locating the alsac binary")?;
                 let result = crate::bench::transport(&exe, repeats.max(1))?;

@@ -4,6 +4,8 @@
 //! process publishes, a child `alsac transport-probe` receives (or serves sample requests).
 
 pub mod cli;
+pub mod hosts;
+pub mod hosts_peer;
 pub mod learner;
 pub mod ppo;
 pub mod system;

@@ -14,8 +14,12 @@ use serde::Serialize;
 use crate::bench::LearnerBench;
 use crate::train::spawn_child;
 
+/// Warm-up before each measured window: past the actors' random phase and the learner's
+/// first updates.
+pub(crate) const WARMUP: Duration = Duration::from_secs(5);
+
 /// One phase of `alsac bench system`.
-#[derive(Debug, Clone, Serialize, Default)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize, Default)]
 pub struct Phase {
     /// Env steps per second, all actors.
     pub env_steps_per_sec: f64,
@@ -100,12 +104,13 @@ impl Drop for Kids {
     }
 }
 
-fn phase(
+pub(crate) fn phase(
     config_path: &Path,
     config: &RunConfig,
     dir: &Path,
     with_learner: bool,
     seconds: f64,
+    warmup: Duration,
 ) -> Result<Phase> {
     let run = crate::unique_run_id(if with_learner {
         "bench-full"
@@ -176,6 +181,28 @@ fn phase(
             )?,
         ));
     }
+    // Actors of other hosts (`bench hosts`) come in through the learner host's bridge.
+    if let Some(endpoint) = &config.remote.listen {
+        let mut cmd = base("listen");
+        cmd.insert(1, os("child-bridge"));
+        cmd.extend([
+            os("--endpoint"),
+            os(endpoint),
+            os("--hosts-file"),
+            phase_dir.join("remote-hosts.json").into_os_string(),
+        ]);
+        kids.0.push((
+            "bridge".into(),
+            spawn_child(
+                "bridge",
+                "alsac-bridge",
+                &cmd,
+                1,
+                &phase_dir.join("bridge.log"),
+                with_learner,
+            )?,
+        ));
+    }
     for a in 0..config.run.actors {
         let mut cmd = base("child-actor");
         cmd.extend([os("--actor"), os(&a.to_string())]);
@@ -191,11 +218,10 @@ fn phase(
             )?,
         ));
     }
-    // Warm up: past the actors' random phase and the learner's first updates.
     let warm = Instant::now();
     let mut last_replay = None;
     let mut last_learner = None;
-    while warm.elapsed() < Duration::from_secs(5) {
+    while warm.elapsed() < warmup {
         std::thread::sleep(Duration::from_millis(100));
         if let Some((_, s)) = replay_stats.latest()? {
             last_replay = Some(s);
@@ -308,7 +334,7 @@ pub fn system(config: &RunConfig, seconds: f64, repeats: usize) -> Result<System
     let collection = if config.learner.algorithm == AlgorithmKind::Ppo {
         Phase::default()
     } else {
-        phase(&unlimited_path, &unlimited, &dir, false, seconds)?
+        phase(&unlimited_path, &unlimited, &dir, false, seconds, WARMUP)?
     };
 
     // The standalone learner as its own process with the same threads, then the full system,
@@ -354,7 +380,7 @@ pub fn system(config: &RunConfig, seconds: f64, repeats: usize) -> Result<System
     if config.learner.algorithm == AlgorithmKind::Ppo {
         let mut fulls = Vec::new();
         for _ in 0..repeats.max(1) {
-            let mut full = phase(&config_path, &config, &dir, true, seconds)?;
+            let mut full = phase(&config_path, &config, &dir, true, seconds, WARMUP)?;
             full.efficiency = f64::NAN;
             fulls.push(full);
         }
@@ -376,7 +402,7 @@ pub fn system(config: &RunConfig, seconds: f64, repeats: usize) -> Result<System
     let mut runs = Vec::new();
     for _ in 0..repeats.max(1) {
         let alone = standalone()?;
-        let mut full = phase(&config_path, &config, &dir, true, seconds)?;
+        let mut full = phase(&config_path, &config, &dir, true, seconds, WARMUP)?;
         full.efficiency = full.updates_per_sec / alone.updates_per_sec.max(1e-9);
         runs.push((alone, full));
     }
