@@ -49,6 +49,9 @@ pub enum SideArgs {
         /// Written when the learner host ends the run.
         #[arg(long)]
         stopped_marker: PathBuf,
+        /// The ledger of transitions taken and acknowledged (kept across restarts).
+        #[arg(long)]
+        ledger: Option<PathBuf>,
     },
     /// For tests: a stranger that sends bad input to a learner host and listens for weights.
     #[command(hide = true)]
@@ -115,6 +118,7 @@ pub fn run(args: &BridgeArgs) -> Result<BridgeReport, ProcessError<BridgeError>>
             remote_run,
             endpoint,
             stopped_marker,
+            ledger,
         } => {
             let (config, local_run, shutdown) = process.start()?;
             let remote_run = RunId::new(remote_run).map_err(|e| {
@@ -129,6 +133,7 @@ pub fn run(args: &BridgeArgs) -> Result<BridgeReport, ProcessError<BridgeError>>
                     config,
                     endpoint: endpoint.clone(),
                     stopped_marker: stopped_marker.clone(),
+                    ledger: ledger.clone(),
                 },
                 &shutdown,
             )

@@ -1,10 +1,12 @@
 //! An actor host's bridge: its actors' batches out, the learner's weights in.
 //!
 //! Locally it stands where the replay server and the learner would: it subscribes to the
-//! host's `transitions` and `episodes` services and publishes into its `weights` service. Each
-//! batch goes to the learner host as one zenoh query on `up/<host>` ([`crate::keys`]) and
-//! stays in the window until the learner host acknowledges it as stored (or as a duplicate).
-//! At most `remote.window_batches` are in the window: with no credit left the bridge takes
+//! host's `transitions` and `episodes` services and publishes into its `weights` service. The
+//! local batches waiting in a row from one actor go to the learner host together, as one
+//! envelope of at most [`COALESCE_TRANSITIONS`] in one zenoh query on `up/<host>`
+//! ([`crate::keys`]) (it never waits to fill one), and that envelope stays in the window until
+//! the learner host acknowledges it as stored (or as a duplicate).
+//! At most `remote.window_batches` envelopes are in the window: with no credit left the bridge takes
 //! nothing more from the local queues, they fill, and the local actors block on their sends,
 //! exactly as they block behind a local replay's rate limiter. A batch without an answer
 //! within `remote.ack_timeout_ms` (the link is down, the learner host is away) is sent again,
@@ -38,6 +40,9 @@ use crate::keys::Keys;
 use crate::session::{open, Side};
 use crate::BridgeError;
 
+/// At most this many transitions go in one envelope ([`coalesce`]); 512 are 147 KB.
+pub const COALESCE_TRANSITIONS: usize = 512;
+
 /// How long a stopping bridge keeps sending what its actors left queued.
 pub const FLUSH_SECS: u64 = 10;
 
@@ -54,6 +59,8 @@ pub struct ConnectSettings {
     pub endpoint: String,
     /// Written when the learner host says its run has ended.
     pub stopped_marker: PathBuf,
+    /// The ledger of what was taken and acknowledged ([`crate::ledger`]), if kept.
+    pub ledger: Option<PathBuf>,
 }
 
 /// What an actor host's bridge did.
@@ -93,6 +100,8 @@ pub struct ConnectReport {
 struct InFlight {
     payload: ZBytes,
     kind: RemoteKind,
+    /// Transitions in it (0 for episode summaries).
+    transitions: u64,
     replies: Option<FifoChannelHandler<Reply>>,
     sent: Instant,
     retry_at: Option<Instant>,
@@ -135,11 +144,19 @@ pub fn run(settings: ConnectSettings, shutdown: &Shutdown) -> Result<ConnectRepo
         endpoint: settings.endpoint.clone(),
         ..ConnectReport::default()
     };
+    let mut ledger = settings
+        .ledger
+        .as_deref()
+        .map(crate::ledger::BridgeLedger::open)
+        .transpose()?;
     let mut in_flight: VecDeque<InFlight> = VecDeque::new();
     let mut seq = 0u64;
     let mut newest_weights = 0u64;
     let mut weights_query: Option<(FifoChannelHandler<Reply>, Instant)> = None;
     let mut flush_deadline: Option<Instant> = None;
+    // A local batch taken but not yet sent: it belonged to another actor or policy than the
+    // envelope being filled, and starts the next one.
+    let mut carry: Option<Pending> = None;
 
     loop {
         if shutdown.is_triggered() && flush_deadline.is_none() {
@@ -231,12 +248,18 @@ pub fn run(settings: ConnectSettings, shutdown: &Shutdown) -> Result<ConnectRepo
             };
             match answer {
                 Some(Ack::Stored) => {
+                    if let Some(l) = ledger.as_mut() {
+                        l.stored(f.transitions)?;
+                    }
                     report.acknowledged += 1;
                     in_flight.remove(i);
                     busy = true;
                     continue;
                 }
                 Some(Ack::Duplicate) => {
+                    if let Some(l) = ledger.as_mut() {
+                        l.duplicate(f.transitions)?;
+                    }
                     report.duplicates += 1;
                     in_flight.remove(i);
                     busy = true;
@@ -247,6 +270,9 @@ pub fn run(settings: ConnectSettings, shutdown: &Shutdown) -> Result<ConnectRepo
                     f.retry_at = Some(now + Duration::from_millis(100).min(ack_timeout));
                 }
                 Some(Ack::Rejected(reason)) => {
+                    if let Some(l) = ledger.as_mut() {
+                        l.rejected(f.transitions)?;
+                    }
                     report.rejected += 1;
                     report.last_rejection = Some(format!("{:?}: {reason}", f.kind));
                     in_flight.remove(i);
@@ -284,25 +310,26 @@ pub fn run(settings: ConnectSettings, shutdown: &Shutdown) -> Result<ConnectRepo
                     n,
                 )
             } else {
-                let mut batch = None;
-                transitions_in.drain(1, |h, items| {
-                    batch = Some((
-                        h.policy_version.0,
-                        items.first().map_or(0, |t| t.actor.0),
-                        bytemuck_bytes(items),
-                        items.len(),
-                    ))
-                })?;
-                let Some((policy, actor, bytes, n)) = batch else {
+                let Some(b) = coalesce(&mut transitions_in, &mut carry)? else {
                     break;
                 };
-                (RemoteKind::Transitions, actor, policy, bytes, n)
+                (RemoteKind::Transitions, b.actor, b.policy, b.bytes, b.n)
             };
             let mut h = EnvelopeHeader::new(kind, &run_id, host, sender, &payload);
             h.sequence = seq;
             h.policy_version = policy;
             seq += 1;
             let payload = ZBytes::from(encode(&h, &payload));
+            let transitions = match kind {
+                RemoteKind::Episodes => 0,
+                _ => n as u64,
+            };
+            // In the ledger before it goes: a kill after the send finds it in the window.
+            if let Some(l) = ledger.as_mut() {
+                if transitions > 0 {
+                    l.taken(transitions)?;
+                }
+            }
             let replies = ask(&session, &up_key, Some(payload.clone()), ack_timeout)?;
             report.batches_sent += 1;
             match kind {
@@ -312,6 +339,7 @@ pub fn run(settings: ConnectSettings, shutdown: &Shutdown) -> Result<ConnectRepo
             in_flight.push_back(InFlight {
                 payload,
                 kind,
+                transitions,
                 replies: Some(replies),
                 sent: Instant::now(),
                 retry_at: None,
@@ -319,7 +347,7 @@ pub fn run(settings: ConnectSettings, shutdown: &Shutdown) -> Result<ConnectRepo
             busy = true;
         }
         if let Some(deadline) = flush_deadline {
-            let local_empty = !busy && in_flight.is_empty();
+            let local_empty = !busy && in_flight.is_empty() && carry.is_none();
             if local_empty || Instant::now() >= deadline {
                 break;
             }
@@ -366,6 +394,65 @@ fn ask(
     })
 }
 
-fn bytemuck_bytes(items: &[alsac_common::wire::Transition]) -> Vec<u8> {
-    bytemuck::cast_slice(items).to_vec()
+/// Transitions of one actor and policy version, taken from the local service, to go as one
+/// envelope.
+struct Pending {
+    policy: u64,
+    actor: u32,
+    bytes: Vec<u8>,
+    n: usize,
+}
+
+/// Fills one envelope: the carried batch, then the local batches waiting behind it while they
+/// come from the same actor with the same policy version, up to [`COALESCE_TRANSITIONS`]. It
+/// never waits for more: a lone batch goes alone. One zenoh query and one acknowledgement
+/// then carry several of the actors' batches (64 transitions each by default), which is what
+/// a host-to-host rate of half a million transitions per second needs (`alsac bench hosts`).
+fn coalesce(
+    local: &mut alsac_common::transport::TransitionsSubscriber,
+    carry: &mut Option<Pending>,
+) -> Result<Option<Pending>, BridgeError> {
+    let mut batch = carry.take();
+    while batch.as_ref().is_none_or(|b| b.n < COALESCE_TRANSITIONS) {
+        let mut more = false;
+        local.drain(1, |h, items| {
+            more = true;
+            let (policy, actor) = (h.policy_version.0, items.first().map_or(0, |t| t.actor.0));
+            match &mut batch {
+                Some(b)
+                    if b.policy == policy
+                        && b.actor == actor
+                        && b.n + items.len() <= COALESCE_TRANSITIONS =>
+                {
+                    b.bytes.extend_from_slice(bytemuck::cast_slice(items));
+                    b.n += items.len();
+                }
+                Some(_) => {
+                    *carry = Some(Pending {
+                        policy,
+                        actor,
+                        bytes: bytemuck::cast_slice(items).to_vec(),
+                        n: items.len(),
+                    })
+                }
+                None => {
+                    let mut bytes = Vec::with_capacity(
+                        COALESCE_TRANSITIONS
+                            * std::mem::size_of::<alsac_common::wire::Transition>(),
+                    );
+                    bytes.extend_from_slice(bytemuck::cast_slice(items));
+                    batch = Some(Pending {
+                        policy,
+                        actor,
+                        bytes,
+                        n: items.len(),
+                    });
+                }
+            }
+        })?;
+        if !more || carry.is_some() {
+            break;
+        }
+    }
+    Ok(batch)
 }

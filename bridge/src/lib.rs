@@ -9,6 +9,7 @@
 //! - `listen`: the learner host's bridge (remote batches in, weights and the stop out).
 //! - `connect`: an actor host's bridge (local batches out under a credit window, weights in),
 //!   and `join`, the question an actor host asks before its actors start.
+//! - `ledger`: an actor host bridge's counts in a file that outlives a SIGKILL.
 //! - `probe`: a stranger that sends bad input and listens for weights (the tests' tool).
 //! - `cli`: the process's one entry point (`alsac-bridge`, `alsac child-bridge`).
 //!
@@ -20,6 +21,7 @@ pub mod connect;
 pub mod envelope;
 pub mod join;
 pub mod keys;
+pub mod ledger;
 pub mod listen;
 pub mod probe;
 pub mod seen;
@@ -57,6 +59,9 @@ pub enum BridgeError {
         /// Why.
         reason: String,
     },
+    /// The bridge's ledger could not be kept.
+    #[error(transparent)]
+    Ledger(#[from] ledger::LedgerError),
     /// A file could not be read or written.
     #[error("{path}: {source}")]
     Io {

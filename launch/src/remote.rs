@@ -66,6 +66,55 @@ pub struct ActorsOutcome {
     pub restarts: Vec<(String, u32)>,
     /// The bridge's final report line.
     pub bridge: Option<serde_json::Value>,
+    /// Every transition this host's actors published, over all its sessions, and where it
+    /// went (from the actors' and the bridge's ledgers).
+    pub transitions: TransitionAccount,
+}
+
+/// Where an actor host's transitions went, over every session of its run folder.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct TransitionAccount {
+    /// Published by the actors into this host's services.
+    pub published: u64,
+    /// Of batches an actor was sending when it was killed: published or not.
+    pub uncertain: u64,
+    /// Acknowledged by the learner host as stored.
+    pub stored: u64,
+    /// Acknowledged as stored before (resends).
+    pub duplicates: u64,
+    /// Refused by the learner host.
+    pub rejected: u64,
+    /// Left in a killed bridge's window.
+    pub unacknowledged: u64,
+    /// Still in the bridge's window (0 after a clean end).
+    pub in_window: u64,
+    /// Transitions lost at kills, at least: published, not acknowledged, not refused, not in
+    /// the window (they died in the host's queues or in a killed bridge's window).
+    pub lost_at_least: u64,
+    /// And at most: the same with the uncertain ones counted as published.
+    pub lost_at_most: u64,
+}
+
+/// Adds up the actors' ledgers and the bridge's of run folder `dir` (absent ones count 0).
+pub fn account(dir: &RunDir, actor_ids: &[u32]) -> TransitionAccount {
+    let mut a = TransitionAccount::default();
+    for id in actor_ids {
+        if let Ok(l) = alsac_actor::ledger::read(&dir.ledger().join(format!("actor-{id}.bin"))) {
+            a.published += l.published;
+            a.uncertain += l.uncertain;
+        }
+    }
+    if let Ok(b) = alsac_bridge::ledger::read(&dir.ledger().join("bridge.bin")) {
+        a.stored = b.stored;
+        a.duplicates = b.duplicates;
+        a.rejected = b.rejected;
+        a.unacknowledged = b.unacknowledged;
+        a.in_window = b.in_window;
+    }
+    let answered = a.stored + a.duplicates + a.rejected + a.in_window;
+    a.lost_at_least = a.published.saturating_sub(answered);
+    a.lost_at_most = (a.published + a.uncertain).saturating_sub(answered);
+    a
 }
 
 fn host_name() -> String {
@@ -144,6 +193,18 @@ pub fn actors(opts: &ActorsOptions) -> Result<ActorsOutcome> {
     let urdf = resolve_asset(&config.env.urdf).context("env.urdf")?;
     let stopped = dir.root.join("stopped");
     let _ = fs::remove_file(&stopped);
+    // What an earlier session of this folder lost at a kill is said before this one starts.
+    let before = account(&dir, &ids);
+    if before.lost_at_most > 0 || before.in_window > 0 {
+        eprintln!(
+            "alsac: earlier sessions of {} lost {}..={} transitions at a kill ({} left in the \
+             bridge's window, the rest in this host's queues); the learner host never got them",
+            dir.root.display(),
+            before.lost_at_least,
+            before.lost_at_most + before.in_window,
+            before.unacknowledged + before.in_window,
+        );
+    }
 
     let stop = install_stop_flag()?;
     let transport = Transport::connect(
@@ -174,6 +235,8 @@ pub fn actors(opts: &ActorsOptions) -> Result<ActorsOutcome> {
         restarts: 0,
         budget: RestartBudget::of(&config.run),
         restart_at: None,
+        // No learner on an actor host: its actors use every core.
+        pin: false,
     };
     let mut bridge_cmd = vec![
         exe.as_os_str().to_owned(),
@@ -188,6 +251,8 @@ pub fn actors(opts: &ActorsOptions) -> Result<ActorsOutcome> {
         os(&opts.connect),
         os("--stopped-marker"),
         stopped.clone().into_os_string(),
+        os("--ledger"),
+        dir.ledger().join("bridge.bin").into_os_string(),
     ]);
     let mut children = vec![supervised(
         "bridge".into(),
@@ -292,7 +357,9 @@ pub fn actors(opts: &ActorsOptions) -> Result<ActorsOutcome> {
     stop_group(&mut actor_children, grace);
     stop_group(&mut bridge, grace);
     let children: Vec<Supervised> = bridge.into_iter().chain(actor_children).collect();
+    let transitions = account(&dir, &ids);
     let outcome = ActorsOutcome {
+        transitions,
         run_dir: dir.root.clone(),
         remote_run: hello.run_id.clone(),
         actor_ids: ids,

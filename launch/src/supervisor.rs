@@ -92,6 +92,9 @@ pub(crate) struct Supervised {
     pub(crate) budget: RestartBudget,
     /// When a child that died is due to start again (its back-off).
     pub(crate) restart_at: Option<Instant>,
+    /// Whether the learner gets cores of its own (see [`spawn_child`]); false where no
+    /// learner runs (an actor host).
+    pub(crate) pin: bool,
 }
 
 impl Supervised {
@@ -102,7 +105,7 @@ impl Supervised {
             &self.command,
             self.threads,
             &self.log,
-            true,
+            self.pin,
         )?);
         Ok(())
     }

@@ -133,6 +133,16 @@ fn remote_actors_feed_the_learner_and_every_published_transition_arrives() -> Re
         total += stored;
     }
     assert_eq!(total, u(sent, &["transitions_sent"]), "{sent}");
+    // The host's own account (its actors' ledgers and its bridge's) agrees: nothing lost.
+    let account = &host["transitions"];
+    assert_eq!(u(account, &["published"]), total, "{account}");
+    assert_eq!(
+        u(account, &["stored"]) + u(account, &["duplicates"]),
+        total,
+        "{account}"
+    );
+    assert_eq!(u(account, &["lost_at_most"]), 0, "{account}");
+    assert_eq!(u(account, &["in_window"]), 0, "{account}");
     let _ = std::fs::remove_dir_all(&root);
     Ok(())
 }
@@ -366,10 +376,12 @@ fn the_link_down_for_10_s_blocks_the_remote_actors_and_loses_nothing() -> Result
     );
     // The remote actors block once the bridge's window and the local queue are full: over
     // the 10 s they publish at most what those hold (how soon they fill depends on the load).
-    let smoke_batch = 16; // smoke.toml: actor.publish_batch_transitions
-                          // Each actor's connection to the bridge has its own queue of transitions_buffer (64)
-                          // batches, the bridge's window holds 16 more, and each actor one in its hand.
-    let buffers = (2 * 64 + 16 + 2) * smoke_batch;
+    // Each actor's connection to the bridge has its own queue of transitions_buffer (64)
+    // batches (smoke.toml: actor.publish_batch_transitions = 16), each actor holds one in its
+    // hand, and the bridge's window holds 16 envelopes of at most 512 transitions
+    // (`alsac_bridge::connect::COALESCE_TRANSITIONS`).
+    let smoke_batch = 16;
+    let buffers = (2 * 64 + 2) * smoke_batch + 16 * 512;
     let grew = published(&actor_dir) - published_before;
     assert!(
         grew <= buffers,
@@ -506,9 +518,28 @@ fn a_killed_actor_host_rejoins_with_its_ids_and_waits_for_a_resumed_learner_host
     assert_eq!(u(sent, &["unacknowledged_at_exit"]), 0, "{sent}");
     assert_eq!(u(sent, &["rejected"]), 0, "{sent}");
     // The resumed learner host stored remote transitions of both actors.
+    let mut last_session = 0;
     for a in ["0", "1"] {
-        assert!(u(&run["bridge"], &["transitions_stored", a]) > 0, "{run}");
+        let n = u(&run["bridge"], &["transitions_stored", a]);
+        assert!(n > 0, "{run}");
+        last_session += n;
     }
+    // The host's account spans both of its sessions (its bridge's ledger outlived the
+    // SIGKILL): at least what the resumed learner host stored was acknowledged, everything
+    // published is acknowledged or counted as lost, and nothing is left in the window.
+    let account = &host["transitions"];
+    assert!(u(account, &["stored"]) >= last_session, "{account} {run}");
+    assert_eq!(u(account, &["in_window"]), 0, "{account}");
+    assert!(
+        u(account, &["lost_at_least"]) <= u(account, &["lost_at_most"]),
+        "{account}"
+    );
+    // The bridge's ledger never counts more acknowledged than the actors' ledgers published.
+    assert!(
+        u(account, &["stored"]) + u(account, &["duplicates"])
+            <= u(account, &["published"]) + u(account, &["uncertain"]),
+        "{account}"
+    );
     let _ = std::fs::remove_dir_all(&root);
     Ok(())
 }

@@ -51,9 +51,11 @@ pub struct HostsBench {
     pub bridge_transitions: u64,
     /// Transitions per message.
     pub bridge_batch: usize,
-    /// The full system with its actors local: median env steps/s.
+    /// The full system with its actors local: median env steps/s that reached the learner
+    /// host's replay (its stored transitions per second; episode ends are too few in a window
+    /// for a count of their steps, and remote actors run ahead by their queues).
     pub local_env_steps_per_sec: f64,
-    /// The same actors on the actor host: median env steps/s.
+    /// The same actors on the actor host: median env steps/s stored, likewise.
     pub remote_env_steps_per_sec: f64,
     /// Every repeat's (local, remote).
     pub system_repeats: Vec<(f64, f64)>,
@@ -313,20 +315,26 @@ pub fn hosts(opts: &HostsOptions) -> Result<HostsBench> {
             eprintln!(
                 "bench hosts: system repeat {}: local {:.0} env steps/s, remote {:.0}",
                 r + 1,
-                local.env_steps_per_sec,
-                remote.env_steps_per_sec
+                local.stored_transitions_per_sec,
+                remote.stored_transitions_per_sec
             );
-            system_repeats.push((local.env_steps_per_sec, remote.env_steps_per_sec));
+            system_repeats.push((
+                local.stored_transitions_per_sec,
+                remote.stored_transitions_per_sec,
+            ));
             updates.push((local.updates_per_sec, remote.updates_per_sec));
             let d = dir.join(format!("collection-{r}"));
             let (local, remote) = system_pair(&hosts, &exe, opts, &d, true)?;
             eprintln!(
                 "bench hosts: collection repeat {}: local {:.0} env steps/s, remote {:.0}",
                 r + 1,
-                local.env_steps_per_sec,
-                remote.env_steps_per_sec
+                local.stored_transitions_per_sec,
+                remote.stored_transitions_per_sec
             );
-            collection_repeats.push((local.env_steps_per_sec, remote.env_steps_per_sec));
+            collection_repeats.push((
+                local.stored_transitions_per_sec,
+                remote.stored_transitions_per_sec,
+            ));
         }
     }
     let mut cl: Vec<f64> = collection_repeats.iter().map(|p| p.0).collect();

@@ -241,6 +241,7 @@ fn supervise(
         restarts: 0,
         budget: RestartBudget::of(&config.run),
         restart_at: None,
+        pin: true,
     }));
     let mut learner_cmd = common("child-learner");
     learner_cmd.extend([
@@ -259,6 +260,7 @@ fn supervise(
         restarts: 0,
         budget: RestartBudget::of(&config.run),
         restart_at: None,
+        pin: true,
     });
     // Actors of other hosts come in through the bridge, which stops with the local actors
     // (their last batches go in before the replay server's final snapshot).
@@ -285,6 +287,7 @@ fn supervise(
             restarts: 0,
             budget: RestartBudget::of(&config.run),
             restart_at: None,
+            pin: true,
         });
     }
     for a in 0..config.run.actors {
@@ -307,6 +310,7 @@ fn supervise(
             restarts: 0,
             budget: RestartBudget::of(&config.run),
             restart_at: None,
+            pin: true,
         });
     }
     for c in &mut children {
