@@ -1,6 +1,6 @@
 //! `[remote]`: actors on other hosts (crate `bridge`). The learner host's bridge accepts
-//! `actors` remote actors; an actor host's bridge sends at most `window_batches` batches it has
-//! no acknowledgement for (its credits), so a slow learner blocks remote actors instead of
+//! `actors` remote actors; an actor host's bridge sends at most `window_batches` envelopes
+//! (each up to 512 transitions of one actor) it has no acknowledgement for (its credits), so a slow learner blocks remote actors instead of
 //! filling a network buffer. Authentication (zenoh's user/password) and TLS are optional and
 //! named by file, so that no secret is written into a run's `config.toml`.
 
@@ -21,7 +21,8 @@ pub struct RemoteConfig {
     /// run.actors + remote.actors`); the iceoryx2 services get a publisher slot for each.
     /// Default 0 (no bridge). `alsac train --listen` sets it from `--remote-actors`.
     pub actors: u32,
-    /// Batches an actor host may have sent without an acknowledgement. Default 16.
+    /// Envelopes (each the local batches of one actor waiting in a row, at most 512
+    /// transitions) an actor host may have sent without an acknowledgement. Default 16.
     pub window_batches: u32,
     /// An unacknowledged batch is sent again after this long (the learner host drops the
     /// duplicate by its sequence number). Default 2,000 ms.
