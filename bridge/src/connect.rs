@@ -158,6 +158,7 @@ pub fn run(settings: ConnectSettings, shutdown: &Shutdown) -> Result<ConnectRepo
     // envelope being filled, and starts the next one.
     let mut carry: Option<Pending> = None;
 
+    let mut idle = crate::Idle::default();
     loop {
         if shutdown.is_triggered() && flush_deadline.is_none() {
             flush_deadline = Some(Instant::now() + Duration::from_secs(FLUSH_SECS));
@@ -352,9 +353,13 @@ pub fn run(settings: ConnectSettings, shutdown: &Shutdown) -> Result<ConnectRepo
                 break;
             }
         }
-        if !busy {
-            std::thread::sleep(Duration::from_micros(200));
-        }
+        // Acknowledgements come within a round trip: wait for them at most 300 us.
+        let cap = if in_flight.is_empty() {
+            crate::Idle::MAX_US
+        } else {
+            300
+        };
+        idle.pass_at_most(busy, cap);
     }
     report.unacknowledged_at_exit = in_flight.len() as u64;
     if in_flight.is_empty() {

@@ -80,3 +80,35 @@ pub fn host_epoch() -> u64 {
         .map_or(0, |d| d.as_nanos() as u64);
     nanos ^ (u64::from(std::process::id()) << 40)
 }
+
+/// The idle wait of a bridge's polling loop: 100 us after the first idle pass, 100 us more
+/// after each further one, at most [`Idle::MAX_US`]. A bridge that polls at a fixed 200 us
+/// wakes 5,000 times a second with nothing to do and takes that CPU from the actors on the
+/// same cores; this one wakes about 500 times a second when idle, and a batch or a weights
+/// version waits at most 2 ms for it.
+#[derive(Debug, Default)]
+pub(crate) struct Idle {
+    passes: u64,
+}
+
+impl Idle {
+    /// The longest wait, microseconds.
+    pub(crate) const MAX_US: u64 = 2_000;
+
+    /// Ends one pass of the loop: a busy one resets the wait, an idle one sleeps.
+    pub(crate) fn pass(&mut self, busy: bool) {
+        self.pass_at_most(busy, Self::MAX_US);
+    }
+
+    /// The same with the wait capped at `cap_us` (an actor host with batches in its window
+    /// waits for their acknowledgements at a shorter interval).
+    pub(crate) fn pass_at_most(&mut self, busy: bool, cap_us: u64) {
+        if busy {
+            self.passes = 0;
+            return;
+        }
+        self.passes = (self.passes + 1).min(Self::MAX_US / 100);
+        let us = (100 * self.passes).min(cap_us.max(100));
+        std::thread::sleep(std::time::Duration::from_micros(us));
+    }
+}

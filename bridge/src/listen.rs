@@ -147,6 +147,7 @@ pub fn run(settings: ListenSettings, shutdown: &Shutdown) -> Result<ListenReport
     let host_epoch = crate::host_epoch();
     // After the stop: until every actor host that sent batches has said it is done.
     let mut draining: Option<std::time::Instant> = None;
+    let mut idle = crate::Idle::default();
     loop {
         if shutdown.is_triggered() && draining.is_none() {
             let finished = settings
@@ -231,9 +232,7 @@ pub fn run(settings: ListenSettings, shutdown: &Shutdown) -> Result<ListenReport
                 .wait()
                 .map_err(zerr("acknowledging a batch"))?;
         }
-        if !busy {
-            std::thread::sleep(Duration::from_micros(500));
-        }
+        idle.pass(busy);
     }
     let _ = session.close().wait();
     Ok(report)
