@@ -40,7 +40,7 @@ use crate::keys::Keys;
 use crate::session::{open, Side};
 use crate::BridgeError;
 
-/// At most this many transitions go in one envelope ([`coalesce`]); 512 are 147 KB.
+/// At most this many transitions go in one envelope (see `coalesce`); 512 are 147 KB.
 pub const COALESCE_TRANSITIONS: usize = 512;
 
 /// How long a stopping bridge keeps sending what its actors left queued.
