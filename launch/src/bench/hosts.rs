@@ -25,13 +25,13 @@ use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use alsac_common::config::{RemoteConfig, RunConfig};
 use anyhow::{anyhow, bail, Context, Result};
 use serde::Serialize;
 
-use super::hosts_peer::{stop, ActorBridgeReport, LearnerBridgeReport};
+use super::hosts_peer::{os, stop, ActorBridgeReport, LearnerBridgeReport};
 use crate::netns::{Hosts, LEARNER_ADDR};
 
 /// The port the learner host's bridge listens on.
@@ -105,13 +105,6 @@ pub struct HostsOptions {
     pub bridge_only: bool,
 }
 
-/// This machine's wall clock in ns since the Unix epoch (both hosts share it).
-pub(crate) fn unix_ns() -> u128 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0, |d| d.as_nanos())
-}
-
 /// A child on one host whose stdout lines are read on a thread.
 struct Peer {
     what: String,
@@ -182,10 +175,6 @@ fn tail(path: &Path) -> String {
     let text = std::fs::read_to_string(path).unwrap_or_default();
     let lines: Vec<&str> = text.lines().collect();
     lines[lines.len().saturating_sub(20)..].join("\n")
-}
-
-pub(crate) fn os(s: &str) -> std::ffi::OsString {
-    s.into()
 }
 
 fn quantile(values: &mut [f64], q: f64) -> f64 {

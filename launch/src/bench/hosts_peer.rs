@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use alsac_common::config::{RemoteConfig, RunConfig};
 use alsac_common::transport::topology::Topology;
@@ -15,7 +15,17 @@ use alsac_common::RunId;
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 
-use super::hosts::{os, unix_ns};
+/// This machine's wall clock in ns since the Unix epoch (both hosts share it).
+pub(crate) fn unix_ns() -> u128 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos())
+}
+
+/// An argument.
+pub(crate) fn os(s: &str) -> std::ffi::OsString {
+    s.into()
+}
 
 /// One of the peer roles, run inside a namespace.
 #[derive(Debug, Clone, clap::Subcommand)]
