@@ -289,6 +289,7 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
                 s.terminals[t] = f32::from(u8::from(terminal));
                 s.truncated[t] = f32::from(u8::from(truncated));
                 s.next_values[t] = 0.0;
+                s.costs[t] = f32::from(u8::from(o.collided));
                 if truncated {
                     // The final state's window: this env's window with the final state pushed.
                     let row = final_of.len();

@@ -25,7 +25,7 @@ use crate::process::{LearnerError, LearnerReport, LearnerSettings};
 use crate::rollout_queue::{Offer, QueueCounters, Rollout, RolloutQueue};
 
 /// Columns of PPO's `learner.csv`.
-pub const PPO_METRICS_HEADER: &str = "updates,wall_secs,policy_loss,value_loss,entropy,approx_kl,clip_fraction,explained_variance,epochs,kl_stopped,updates_per_sec,env_steps,segments_used,segments_stale,segments_rejected,lag_kl";
+pub const PPO_METRICS_HEADER: &str = "updates,wall_secs,policy_loss,value_loss,entropy,approx_kl,clip_fraction,explained_variance,epochs,kl_stopped,updates_per_sec,env_steps,segments_used,segments_stale,segments_rejected,lag_kl,cost_rate,multiplier";
 
 /// PPO's learner, restored from the newest checkpoint when there is one, that checkpoint, and
 /// a warning for each newer damaged checkpoint that was skipped.
@@ -258,7 +258,7 @@ impl PpoMetrics {
     ) -> Result<(), LearnerError> {
         writeln!(
             self.file,
-            "{updates},{wall:.3},{},{},{},{},{},{},{},{},{ups:.3},{env_steps},{},{},{},{}",
+            "{updates},{wall:.3},{},{},{},{},{},{},{},{},{ups:.3},{env_steps},{},{},{},{},{},{}",
             s.policy_loss,
             s.value_loss,
             s.entropy,
@@ -270,7 +270,9 @@ impl PpoMetrics {
             q.used,
             q.stale,
             q.rejected,
-            s.lag_kl
+            s.lag_kl,
+            s.cost_rate,
+            s.multiplier
         )
         .and_then(|_| self.file.flush())
         .map_err(|source| LearnerError::Metrics {

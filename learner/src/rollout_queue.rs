@@ -71,6 +71,8 @@ pub struct Rollout {
     pub truncated: Vec<f32>,
     /// `[N][T]`.
     pub next_values: Vec<f32>,
+    /// `[N][T]`: 1 where the step collided.
+    pub costs: Vec<f32>,
     /// `[N]`.
     pub bootstrap: Vec<f32>,
     /// `[N]`: each segment's policy version.
@@ -93,6 +95,7 @@ impl Rollout {
             terminals: &self.terminals,
             truncated: &self.truncated,
             next_values: &self.next_values,
+            costs: &self.costs,
             bootstrap: &self.bootstrap,
         }
     }
@@ -109,6 +112,7 @@ impl Rollout {
             &mut self.terminals,
             &mut self.truncated,
             &mut self.next_values,
+            &mut self.costs,
             &mut self.bootstrap,
         ] {
             c.clear();
@@ -236,6 +240,7 @@ impl RolloutQueue {
                 out.terminals.extend_from_slice(s.terminals);
                 out.truncated.extend_from_slice(s.truncated);
                 out.next_values.extend_from_slice(s.next_values);
+                out.costs.extend_from_slice(s.costs);
                 out.bootstrap.push(h.bootstrap);
                 out.versions.push(h.version);
                 out.segments += 1;

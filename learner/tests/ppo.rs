@@ -1,7 +1,8 @@
 //! PPO: the advantage, the losses and the densities against values computed by hand, the KL
-//! stop, exact continuation from a saved state, and learning the small task of the SAC tests.
+//! stop, exact continuation from a saved state, learning the small task of the SAC tests, and
+//! PPO-Lagrangian holding a cost constraint on it.
 
-use alsac_common::config::{EncoderKind, NetsConfig};
+use alsac_common::config::{EncoderKind, LagrangianConfig, NetsConfig};
 use alsac_common::nets::candle::{Device, Tensor};
 use alsac_common::nets::onpolicy::{diag_gaussian_entropy, diag_gaussian_log_prob};
 use alsac_common::rng::Rng;
@@ -160,6 +161,11 @@ fn windows(histories: &[Vec<[f32; OBS_DIM]>], k: usize) -> (Tensor, Tensor) {
     )
 }
 
+/// No step costs anything.
+fn free(_: &[f32; OBS_DIM]) -> f32 {
+    0.0
+}
+
 /// Collects one rollout of `steps` steps from each env with the current policy.
 fn collect(
     ppo: &mut Ppo,
@@ -167,6 +173,18 @@ fn collect(
     histories: &mut [Vec<[f32; OBS_DIM]>],
     steps: usize,
     k: usize,
+) -> Rollout {
+    collect_costed(ppo, envs, histories, steps, k, free)
+}
+
+/// `collect`, with each step's cost `cost(state after it)`.
+fn collect_costed(
+    ppo: &mut Ppo,
+    envs: &mut [PointToGoal],
+    histories: &mut [Vec<[f32; OBS_DIM]>],
+    steps: usize,
+    k: usize,
+    cost: fn(&[f32; OBS_DIM]) -> f32,
 ) -> Rollout {
     let n = envs.len();
     let mut per_env: Vec<Rollout> = vec![Rollout::default(); n];
@@ -188,6 +206,7 @@ fn collect(
             r.values.push(acted.values[i]);
             let (next, reward, done) = envs[i].step([a[0], a[1], a[2]]);
             histories[i].push(next);
+            r.costs.push(cost(&next));
             r.rewards.push(reward);
             r.terminals.push(0.0);
             r.truncated.push(if done { 1.0 } else { 0.0 });
@@ -222,6 +241,7 @@ fn collect(
         out.terminals.extend(r.terminals);
         out.truncated.extend(r.truncated);
         out.next_values.extend(r.next_values);
+        out.costs.extend(r.costs);
     }
     out
 }
@@ -423,12 +443,113 @@ fn all_values(ppo: &Ppo) -> Vec<(String, Vec<u32>)> {
     out
 }
 
+/// The constrained task's cost: the point is above z = 0, where half the goals lie.
+fn upper_half(obs: &[f32; OBS_DIM]) -> f32 {
+    f32::from(u8::from(obs[2] > 0.0))
+}
+
+/// The deterministic policy's mean return and share of steps above z = 0, over the evaluation
+/// episodes of `evaluate`.
+fn return_and_cost_rate(ppo: &Ppo) -> (f32, f32) {
+    let mut upper = 0u32;
+    let mut steps = 0u32;
+    let ret = evaluate(
+        |h| {
+            let last = h[h.len() - 1];
+            if h.len() > 1 {
+                upper += u32::from(last[2] > 0.0);
+                steps += 1;
+            }
+            let (s, m) = windows(&[h.to_vec()], 1);
+            let a: Vec<f32> = ppo
+                .act(&s, &m)
+                .expect("act")
+                .flatten_all()
+                .and_then(|t| t.to_vec1())
+                .expect("a");
+            [a[0], a[1], a[2]]
+        },
+        20,
+    );
+    (ret, upper as f32 / steps.max(1) as f32)
+}
+
+/// PPO-Lagrangian on point-to-goal with the upper half forbidden (a cost on every step above
+/// z = 0, at most 5% of the steps allowed): starting from a multiplier of 0, PPO alone heads
+/// for every goal and spends more than half its steps above z = 0 (measured: 63%); the
+/// Lagrangian must raise the multiplier until the policy keeps below, and still track in x and
+/// y (a return well above the random policy's). Half the episodes start above z = 0, about 5
+/// steps of 25 from the boundary at full speed, so about 10% of the steps are above it whatever
+/// the policy (measured: 16% after 40 iterations). A multiplier that never moved, or moved the wrong way, or a cost
+/// that was not charged, leaves the policy in the upper half.
+#[test]
+fn ppo_lagrangian_keeps_the_policy_out_of_the_costly_half() {
+    let train = |lagrangian: Option<LagrangianConfig>| {
+        let cfg = PpoConfig {
+            lagrangian,
+            ..config()
+        };
+        let mut ppo = Ppo::new(&cfg, &nets(EncoderKind::Mlp, 1), 5).expect("ppo");
+        let mut envs: Vec<PointToGoal> = (0..8).map(|i| PointToGoal::new(300 + i)).collect();
+        let mut histories: Vec<Vec<[f32; OBS_DIM]>> =
+            envs.iter_mut().map(|e| vec![e.reset()]).collect();
+        let mut last = None;
+        for _ in 0..40 {
+            let r = collect_costed(&mut ppo, &mut envs, &mut histories, 64, 1, upper_half);
+            last = Some(ppo.update(&r.batch()).expect("update"));
+        }
+        let (ret, rate) = return_and_cost_rate(&ppo);
+        (ret, rate, last.expect("40 iterations"))
+    };
+    let (free_return, free_rate, free_stats) = train(None);
+    let (ret, rate, stats) = train(Some(LagrangianConfig {
+        cost_limit: 0.05,
+        multiplier_init: 0.0,
+        ki: 0.5,
+        kp: 1.0,
+    }));
+    let mut random = Rng::new(4);
+    let random_return = evaluate(
+        |_| [0, 1, 2].map(|_| random.next_f64() as f32 * 2.0 - 1.0),
+        20,
+    );
+    eprintln!(
+        "unconstrained: return {free_return}, above z=0 {free_rate}; \
+         Lagrangian: return {ret}, above z=0 {rate}, multiplier {}; random {random_return}",
+        stats.multiplier
+    );
+    assert_eq!(
+        free_stats.multiplier, 0.0,
+        "no multiplier without the table"
+    );
+    assert!(
+        free_rate > 0.3,
+        "the unconstrained policy should follow goals into the upper half: {free_rate}"
+    );
+    assert!(
+        rate < 0.5 * free_rate && rate < 0.2,
+        "the Lagrangian's policy above z = 0 on {rate} of the steps (unconstrained {free_rate})"
+    );
+    assert!(stats.multiplier > 0.1, "the multiplier rose: {stats:?}");
+    assert!(
+        ret > 0.5 * random_return,
+        "it still tracks: return {ret} vs random {random_return}"
+    );
+}
+
 #[test]
 fn a_restored_state_continues_bit_for_bit() {
     let k = 1;
-    // With the observation normaliser on, so that its statistics are part of what must match.
+    // With the observation normaliser and the Lagrangian on, so that their statistics and the
+    // multiplier are part of what must match.
     let config = || PpoConfig {
         normalize_observations: true,
+        lagrangian: Some(LagrangianConfig {
+            cost_limit: 0.1,
+            multiplier_init: 0.5,
+            ki: 0.3,
+            kp: 1.0,
+        }),
         ..config()
     };
     let mut ppo = Ppo::new(&config(), &nets(EncoderKind::Mlp, 1), 11).expect("ppo");
@@ -436,10 +557,10 @@ fn a_restored_state_continues_bit_for_bit() {
     let mut histories: Vec<Vec<[f32; OBS_DIM]>> =
         envs.iter_mut().map(|e| vec![e.reset()]).collect();
     for _ in 0..2 {
-        let r = collect(&mut ppo, &mut envs, &mut histories, 32, k);
+        let r = collect_costed(&mut ppo, &mut envs, &mut histories, 32, k, upper_half);
         ppo.update(&r.batch()).expect("update");
     }
-    let r = collect(&mut ppo, &mut envs, &mut histories, 32, k);
+    let r = collect_costed(&mut ppo, &mut envs, &mut histories, 32, k, upper_half);
     // Through a checkpoint on disk, as the learner process saves and reads it: its fixed set
     // of groups must carry everything (the observation statistics once did not).
     let dir = std::env::temp_dir().join(format!("alsac-ppo-ckpt-{}", std::process::id()));
@@ -467,6 +588,10 @@ fn a_restored_state_continues_bit_for_bit() {
     let b = resumed.update(&r.batch()).expect("resumed");
     assert_eq!(a, b, "the same iteration's statistics");
     assert!(a.minibatch_steps > 0);
+    assert!(
+        a.multiplier > 0.0 && a.multiplier != 0.5,
+        "the multiplier moved: {a:?}"
+    );
     assert_eq!(
         all_values(&ppo),
         all_values(&resumed),

@@ -22,6 +22,7 @@ fn segment(version: u64, env: u32, reward: f32) -> (RolloutHeader, Vec<f32>) {
     s.mask.fill(1.0);
     s.truncated[T - 1] = 1.0;
     s.next_values[T - 1] = 0.5;
+    s.costs[1] = 1.0;
     let header = RolloutHeader {
         header: Header::new(
             MessageKind::RolloutSegment,
@@ -56,6 +57,7 @@ fn an_iteration_is_handed_over_once_in_arrival_order() {
     assert_eq!((out.segments, out.steps, out.history_len), (2, T, K));
     assert_eq!(out.rewards, vec![0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0]);
     assert_eq!(out.bootstrap, vec![0.0, 10.0]);
+    assert_eq!(out.costs, vec![0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0]);
     assert_eq!(out.versions, vec![5, 5]);
     out.batch().check().expect("a whole batch");
     assert_eq!(q.len(), 1);
@@ -127,7 +129,18 @@ fn malformed_segments_are_refused_and_counted() {
         q.offer(&h, &f, 0),
         Offer::Rejected(WireError::NonFinite { .. })
     ));
-    assert_eq!(q.counters.rejected, 5);
-    assert_eq!(q.counters.received, 5);
+    let (h, mut f) = segment(0, 0, 1.0);
+    RolloutSegmentMut::split(layout, &mut f)
+        .expect("split")
+        .costs[2] = 2.0;
+    assert!(
+        matches!(
+            q.offer(&h, &f, 0),
+            Offer::Rejected(WireError::NonFinite { .. })
+        ),
+        "a cost other than 0 or 1"
+    );
+    assert_eq!(q.counters.rejected, 6);
+    assert_eq!(q.counters.received, 6);
     assert!(q.is_empty());
 }

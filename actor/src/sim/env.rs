@@ -45,6 +45,8 @@ pub struct StepOutcome {
     pub distance_to_target_m: f32,
     /// Shortest arm-to-obstacle-surface distance after the step, m (0 when penetrating).
     pub distance_to_obstacles_m: f32,
+    /// That distance is under `env.collision_distance_m`: the step counts against safety.
+    pub collided: bool,
     /// The simulation diverged during this step (the state was not finite) and was abandoned.
     pub diverged: bool,
 }
@@ -356,6 +358,7 @@ impl PandaEnv {
             truncated: !terminal && self.step >= self.cfg.episode_steps,
             distance_to_target_m: d_t,
             distance_to_obstacles_m: d_o,
+            collided,
             diverged: false,
         })
     }
@@ -392,6 +395,7 @@ impl PandaEnv {
             truncated: true,
             distance_to_target_m: self.prev_distance,
             distance_to_obstacles_m: 0.0,
+            collided: false,
             diverged: true,
         }
     }

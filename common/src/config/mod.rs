@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 mod ppo;
 mod remote;
 mod task;
-pub use ppo::PpoConfig;
+pub use ppo::{LagrangianConfig, PpoConfig};
 pub use remote::RemoteConfig;
 pub use task::{BaseAction, ObservationKind, RewardVariant, RewardWeights, Task, TaskConfig};
 

@@ -56,6 +56,41 @@ pub struct PpoConfig {
     /// are dropped (and counted). Default 1: the actors collect the next segment while the
     /// learner runs its epochs on the last.
     pub max_policy_lag: u64,
+    /// `[ppo.lagrangian]`: a constraint on the share of colliding steps, held by a multiplier
+    /// the learner adapts (absent: none, the env's reward alone). Default absent.
+    pub lagrangian: Option<LagrangianConfig>,
+}
+
+/// `[ppo.lagrangian]`: constrained PPO (PPO-Lagrangian, Ray et al. 2019, with the PID update of
+/// Stooke et al. 2020). Each iteration trains on `reward - multiplier x cost`, where cost is 1 on
+/// a step that ends with an arm link within `env.collision_distance_m` of an obstacle; the
+/// multiplier follows the rollout's cost rate `c` against `cost_limit` `d`:
+/// `I <- max(0, I + ki (c - d))`, `multiplier = max(0, I + kp (c - d))`, with `I` starting at
+/// `multiplier_init`. The env's own collision term (`env.reward_collision`) still applies; set
+/// it to 0 to let the multiplier be the whole collision cost.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LagrangianConfig {
+    /// The share of colliding steps allowed, in (0, 1). Default 0.2 (issue 14's 80% safety).
+    pub cost_limit: f64,
+    /// The multiplier before the first iteration, in reward units per colliding step. Default 1.
+    pub multiplier_init: f64,
+    /// The integral gain: the multiplier's change per iteration per unit of cost-rate error.
+    /// Default 0.05 (an error of 0.1 moves it 0.005 an iteration, 1 in 200 iterations).
+    pub ki: f64,
+    /// The proportional gain on the iteration's error. Default 1.
+    pub kp: f64,
+}
+
+impl Default for LagrangianConfig {
+    fn default() -> Self {
+        Self {
+            cost_limit: 0.2,
+            multiplier_init: 1.0,
+            ki: 0.05,
+            kp: 1.0,
+        }
+    }
 }
 
 impl Default for PpoConfig {
@@ -78,6 +113,7 @@ impl Default for PpoConfig {
             segment_steps: 256,
             segments_per_iteration: 0,
             max_policy_lag: 1,
+            lagrangian: None,
         }
     }
 }
@@ -170,6 +206,18 @@ impl PpoConfig {
                     self.segments_per_iteration
                 ),
             ));
+        }
+        if let Some(l) = &self.lagrangian {
+            in_open_unit("lagrangian.cost_limit", l.cost_limit, false)?;
+            for (field, v) in [
+                ("lagrangian.multiplier_init", l.multiplier_init),
+                ("lagrangian.ki", l.ki),
+                ("lagrangian.kp", l.kp),
+            ] {
+                if !(v.is_finite() && (0.0..=1e6).contains(&v)) {
+                    return Err(invalid(field, format!("must lie in [0, 1e6], got {v}")));
+                }
+            }
         }
         if self.max_policy_lag > 1_000 {
             return Err(invalid(

@@ -5,7 +5,9 @@
 //! Columns in order: `states[T][K][30]` (the window each action was chosen from),
 //! `mask[T][K]`, `actions[T][3]` (sampled, before the env clips them), then one float per step
 //! each: `log_probs`, `values`, `rewards`, `terminals` (0/1), `truncated` (0/1), `next_values`
-//! (V of the state after a truncated step, 0 elsewhere).
+//! (V of the state after a truncated step, 0 elsewhere), `costs` (1 where the step ended with
+//! an arm link within the collision distance of an obstacle, else 0: what PPO's Lagrangian
+//! constrains, `learner::ppo::Lagrange`).
 
 use super::{ActorId, EnvId, Header, MessageKind, WireError, WireHeader, ACTION_DIM, OBS_DIM};
 use iceoryx2::prelude::ZeroCopySend;
@@ -50,9 +52,9 @@ pub struct SegmentLayout {
 }
 
 impl SegmentLayout {
-    /// Floats per step: the window, its mask, the action and six scalars.
+    /// Floats per step: the window, its mask, the action and seven scalars.
     pub fn floats_per_step(&self) -> usize {
-        self.history_len * (OBS_DIM + 1) + ACTION_DIM + 6
+        self.history_len * (OBS_DIM + 1) + ACTION_DIM + 7
     }
 
     /// Floats of the whole payload.
@@ -61,11 +63,11 @@ impl SegmentLayout {
     }
 
     /// Where each column ends: states, mask, actions, log_probs, values, rewards, terminals,
-    /// truncated, next_values.
-    fn ends(&self) -> [usize; 9] {
+    /// truncated, next_values, costs.
+    fn ends(&self) -> [usize; 10] {
         let (t, k) = (self.steps, self.history_len);
-        let lens = [t * k * OBS_DIM, t * k, t * ACTION_DIM, t, t, t, t, t, t];
-        let mut ends = [0usize; 9];
+        let lens = [t * k * OBS_DIM, t * k, t * ACTION_DIM, t, t, t, t, t, t, t];
+        let mut ends = [0usize; 10];
         let mut at = 0;
         for (e, l) in ends.iter_mut().zip(lens) {
             at += l;
@@ -98,6 +100,8 @@ pub struct RolloutSegment<'a> {
     pub truncated: &'a [f32],
     /// `[T]`.
     pub next_values: &'a [f32],
+    /// `[T]`: 1 where the step collided, else 0.
+    pub costs: &'a [f32],
 }
 
 /// A segment's columns, writable (the actor fills them in place).
@@ -121,6 +125,8 @@ pub struct RolloutSegmentMut<'a> {
     pub truncated: &'a mut [f32],
     /// `[T]`.
     pub next_values: &'a mut [f32],
+    /// `[T]`: 1 where the step collided, else 0.
+    pub costs: &'a mut [f32],
 }
 
 fn malformed(found: usize, expected: usize) -> WireError {
@@ -162,7 +168,8 @@ impl<'a> RolloutSegment<'a> {
         let binary = |v: &f32| *v == 0.0 || *v == 1.0;
         if !(seg.mask.iter().all(binary)
             && seg.terminals.iter().all(binary)
-            && seg.truncated.iter().all(binary))
+            && seg.truncated.iter().all(binary)
+            && seg.costs.iter().all(binary))
         {
             return Err(WireError::NonFinite {
                 message: "RolloutSegment (a mask or flag other than 0 or 1)",
@@ -177,7 +184,7 @@ impl<'a> RolloutSegment<'a> {
         if floats.len() != layout.float_len() {
             return Err(malformed(floats.len(), layout.float_len()));
         }
-        let [e0, e1, e2, e3, e4, e5, e6, e7, _] = layout.ends();
+        let [e0, e1, e2, e3, e4, e5, e6, e7, e8, _] = layout.ends();
         Ok(Self {
             layout,
             states: &floats[..e0],
@@ -188,7 +195,8 @@ impl<'a> RolloutSegment<'a> {
             rewards: &floats[e4..e5],
             terminals: &floats[e5..e6],
             truncated: &floats[e6..e7],
-            next_values: &floats[e7..],
+            next_values: &floats[e7..e8],
+            costs: &floats[e8..],
         })
     }
 }
@@ -199,7 +207,7 @@ impl<'a> RolloutSegmentMut<'a> {
         if floats.len() != layout.float_len() {
             return Err(malformed(floats.len(), layout.float_len()));
         }
-        let [e0, e1, e2, e3, e4, e5, e6, e7, _] = layout.ends();
+        let [e0, e1, e2, e3, e4, e5, e6, e7, e8, _] = layout.ends();
         let (states, rest) = floats.split_at_mut(e0);
         let (mask, rest) = rest.split_at_mut(e1 - e0);
         let (actions, rest) = rest.split_at_mut(e2 - e1);
@@ -207,7 +215,8 @@ impl<'a> RolloutSegmentMut<'a> {
         let (values, rest) = rest.split_at_mut(e4 - e3);
         let (rewards, rest) = rest.split_at_mut(e5 - e4);
         let (terminals, rest) = rest.split_at_mut(e6 - e5);
-        let (truncated, next_values) = rest.split_at_mut(e7 - e6);
+        let (truncated, rest) = rest.split_at_mut(e7 - e6);
+        let (next_values, costs) = rest.split_at_mut(e8 - e7);
         Ok(Self {
             states,
             mask,
@@ -218,6 +227,7 @@ impl<'a> RolloutSegmentMut<'a> {
             terminals,
             truncated,
             next_values,
+            costs,
         })
     }
 }

@@ -41,6 +41,10 @@ fn synthetic_rollout(ppo: &mut Ppo, n: usize, t: usize, k: usize) -> Result<Roll
             .map(|_| rng.next_f64() as f32 * 2.0 - 1.0)
             .collect(),
         terminals: vec![0.0; rows],
+        // A collision on about one step in four, as a tracking policy has.
+        costs: (0..rows)
+            .map(|_| f32::from(u8::from(rng.next_f64() < 0.25)))
+            .collect(),
         next_values: acted.values.clone(),
         bootstrap: (0..n).map(|_| 0.0).collect(),
         versions: vec![0; n],

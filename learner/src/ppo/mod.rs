@@ -29,8 +29,13 @@
 //! 0.5, gradient norm 0.5, entropy weight 0, log-std 0 at the start) plus a KL stop at 0.015
 //! and the value clip off by default (its field says why).
 //!
+//! With `[ppo.lagrangian]` it is PPO-Lagrangian: each iteration first updates a multiplier on
+//! the collision cost from the rollout's share of colliding steps, then trains on `reward -
+//! multiplier x cost` (`lagrange`).
+//!
 //! The arithmetic free of the networks (GAE, the losses, the gradient clip) is in `math`, the
-//! observation normaliser's running statistics in `obs_stats`; both are re-exported here.
+//! observation normaliser's running statistics in `obs_stats`, the multiplier in `lagrange`;
+//! all are re-exported here.
 
 use std::collections::{BTreeMap, HashMap};
 
@@ -46,9 +51,12 @@ use alsac_common::nets::onpolicy::{
 use alsac_common::rng::Rng;
 use alsac_common::wire::{ACTION_DIM, OBS_DIM};
 
+mod lagrange;
 mod math;
 mod obs_stats;
 
+pub use lagrange::Lagrange;
+use lagrange::LAGRANGE_PREFIX;
 pub use math::{clip_grad_norm, decoupled_surrogate_loss, explained_variance, gae, value_loss};
 pub use obs_stats::ObsStats;
 use obs_stats::OBS_STATS_PREFIX;
@@ -90,6 +98,8 @@ pub struct RolloutBatch<'a> {
     pub truncated: &'a [f32],
     /// `[N][T]`: V of the state after the step, read where `truncated` is 1.
     pub next_values: &'a [f32],
+    /// `[N][T]`: 1 where the step collided (what `[ppo.lagrangian]` constrains), else 0.
+    pub costs: &'a [f32],
     /// `[N]`: V of the state after each segment's last step (read unless that step ended the
     /// episode).
     pub bootstrap: &'a [f32],
@@ -106,7 +116,7 @@ impl RolloutBatch<'_> {
                 want: 1,
             });
         }
-        let columns: [(&'static str, usize, usize); 10] = [
+        let columns: [(&'static str, usize, usize); 11] = [
             ("states", self.states.len(), n * t * k * OBS_DIM),
             ("mask", self.mask.len(), n * t * k),
             ("actions", self.actions.len(), n * t * ACTION_DIM),
@@ -116,6 +126,7 @@ impl RolloutBatch<'_> {
             ("terminals", self.terminals.len(), n * t),
             ("truncated", self.truncated.len(), n * t),
             ("next_values", self.next_values.len(), n * t),
+            ("costs", self.costs.len(), n * t),
             ("bootstrap", self.bootstrap.len(), n),
         ];
         for (what, len, want) in columns {
@@ -152,6 +163,11 @@ pub struct PpoStats {
     pub kl_stopped: bool,
     /// `1 - Var(R - V) / Var(R)` of the collecting values.
     pub explained_variance: f32,
+    /// The rollout's share of colliding steps.
+    pub cost_rate: f32,
+    /// The collision cost's multiplier the iteration trained with (0 without
+    /// `[ppo.lagrangian]`).
+    pub multiplier: f32,
 }
 
 /// An action drawn for each window, with what the rollout must keep.
@@ -181,7 +197,9 @@ pub struct Ppo {
     order: Vec<u32>,
     noise: Vec<f32>,
     weights: Vec<f32>,
+    shaped: Vec<f32>,
     obs_stats: ObsStats,
+    lagrange: Option<Lagrange>,
 }
 
 impl Ppo {
@@ -229,7 +247,9 @@ impl Ppo {
             order: Vec::new(),
             noise: Vec::new(),
             weights: Vec::new(),
+            shaped: Vec::new(),
             obs_stats: ObsStats::default(),
+            lagrange: cfg.lagrangian.as_ref().map(Lagrange::new),
         })
     }
 
@@ -288,10 +308,20 @@ impl Ppo {
         let total = n * t;
         self.advantages.resize(total, 0.0);
         self.returns.resize(total, 0.0);
+        let cost_rate = batch.costs.iter().map(|&c| f64::from(c)).sum::<f64>() / total as f64;
+        let mut multiplier = 0.0;
+        let rewards = match &mut self.lagrange {
+            Some(l) => {
+                multiplier = l.observe(cost_rate);
+                l.shape(batch.rewards, batch.costs, &mut self.shaped);
+                &self.shaped[..]
+            }
+            None => batch.rewards,
+        };
         for s in 0..n {
             let r = s * t..(s + 1) * t;
             gae(
-                &batch.rewards[r.clone()],
+                &rewards[r.clone()],
                 &batch.values[r.clone()],
                 &batch.terminals[r.clone()],
                 &batch.truncated[r.clone()],
@@ -305,6 +335,8 @@ impl Ppo {
         }
         let mut stats = PpoStats {
             explained_variance: explained_variance(&self.returns, batch.values),
+            cost_rate: cost_rate as f32,
+            multiplier: multiplier as f32,
             ..PpoStats::default()
         };
         let dev = &self.device.clone();
@@ -482,6 +514,11 @@ impl Ppo {
         for (name, t) in self.obs_stats.tensors(&self.device)? {
             opt.insert(format!("{OBS_STATS_PREFIX}{name}"), t);
         }
+        if let Some(l) = &self.lagrange {
+            for (name, t) in l.tensors(&self.device)? {
+                opt.insert(format!("{LAGRANGE_PREFIX}{name}"), t);
+            }
+        }
         groups.insert("optimizer".to_string(), opt);
         Ok(AlgorithmState {
             algorithm: self.name().into(),
@@ -502,11 +539,27 @@ impl Ppo {
         }
         let policy = group(state, "actor")?;
         check_vars("actor", policy, &[("", &self.vars)])?;
-        let (stats, adam): (HashMap<String, Tensor>, HashMap<String, Tensor>) =
+        let (stats, rest): (HashMap<String, Tensor>, HashMap<String, Tensor>) =
             group(state, "optimizer")?
                 .iter()
                 .map(|(k, t)| (k.clone(), t.clone()))
                 .partition(|(k, _)| k.starts_with(OBS_STATS_PREFIX));
+        let (lagrange, adam): (HashMap<String, Tensor>, HashMap<String, Tensor>) = rest
+            .into_iter()
+            .partition(|(k, _)| k.starts_with(LAGRANGE_PREFIX));
+        // Without a multiplier in the checkpoint (a run from before `[ppo.lagrangian]` was
+        // added to its config) the constraint starts from `multiplier_init`.
+        let lagrange = match &self.cfg.lagrangian {
+            None => None,
+            Some(cfg) if lagrange.is_empty() => Some(Lagrange::new(cfg)),
+            Some(cfg) => {
+                let t = lagrange
+                    .into_iter()
+                    .map(|(k, t)| (k[LAGRANGE_PREFIX.len()..].to_string(), t))
+                    .collect();
+                Some(Lagrange::from_tensors(cfg, &t)?)
+            }
+        };
         // A checkpoint from before the normaliser has no statistics: it never normalised.
         let obs_stats = if stats.is_empty() {
             ObsStats::default()
@@ -521,6 +574,7 @@ impl Ppo {
         load_adams(&mut [("", &mut self.opt)], &opt)?;
         load_vars(policy, &[("", &self.vars)])?;
         self.obs_stats = obs_stats;
+        self.lagrange = lagrange;
         self.iterations = state.updates;
         self.rng = Rng::from_state(state.rng);
         Ok(())
