@@ -246,20 +246,20 @@ fn collect_costed(
     out
 }
 
+/// The deterministic action for an episode's history `h`, over windows of `k` states.
+fn deterministic_action(ppo: &Ppo, h: &[[f32; OBS_DIM]], k: usize) -> [f32; 3] {
+    let (s, m) = windows(&[h.to_vec()], k);
+    let a: Vec<f32> = ppo
+        .act(&s, &m)
+        .expect("act")
+        .flatten_all()
+        .and_then(|t| t.to_vec1())
+        .expect("a");
+    [a[0], a[1], a[2]]
+}
+
 fn deterministic_return(ppo: &Ppo, k: usize) -> f32 {
-    evaluate(
-        |h| {
-            let (s, m) = windows(&[h.to_vec()], k);
-            let a: Vec<f32> = ppo
-                .act(&s, &m)
-                .expect("act")
-                .flatten_all()
-                .and_then(|t| t.to_vec1())
-                .expect("a");
-            [a[0], a[1], a[2]]
-        },
-        20,
-    )
+    evaluate(|h| deterministic_action(ppo, h, k), 20)
 }
 
 fn config() -> PpoConfig {
@@ -460,14 +460,7 @@ fn return_and_cost_rate(ppo: &Ppo) -> (f32, f32) {
                 upper += u32::from(last[2] > 0.0);
                 steps += 1;
             }
-            let (s, m) = windows(&[h.to_vec()], 1);
-            let a: Vec<f32> = ppo
-                .act(&s, &m)
-                .expect("act")
-                .flatten_all()
-                .and_then(|t| t.to_vec1())
-                .expect("a");
-            [a[0], a[1], a[2]]
+            deterministic_action(ppo, h, 1)
         },
         20,
     );
