@@ -44,7 +44,10 @@ fn load(run: &Path) -> Result<Loaded> {
     let (newest, _) = alsac_learner::checkpoint::newest(&run.join("checkpoints"))?;
     let ckpt = newest.with_context(|| format!("{}: no complete checkpoint", run.display()))?;
     if config.nets.encoder != alsac_common::config::EncoderKind::Mlp {
-        bail!("{}: an MLP policy is needed (it reads the newest state only)", run.display());
+        bail!(
+            "{}: an MLP policy is needed (it reads the newest state only)",
+            run.display()
+        );
     }
     let varmap = VarMap::new();
     let policy = ActingPolicy::new(config.learner.algorithm, 0.0, &config.nets, &varmap)?;
@@ -86,7 +89,11 @@ fn clearance(obs: &[f32; OBS_DIM], radii: &[f32], horizon: f32) -> f32 {
         } else {
             0.0
         };
-        let d = (0..3).map(|k| (p[k] + v[k] * t).powi(2)).sum::<f32>().sqrt() - r;
+        let d = (0..3)
+            .map(|k| (p[k] + v[k] * t).powi(2))
+            .sum::<f32>()
+            .sqrt()
+            - r;
         best = best.min(d);
     }
     best
@@ -94,7 +101,8 @@ fn clearance(obs: &[f32; OBS_DIM], radii: &[f32], horizon: f32) -> f32 {
 
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().collect();
-    let usage = "usage: switch_policies TRACK_RUN SAFE_RUN [THRESHOLDS] [HORIZON] [EPISODES] [SEED]";
+    let usage =
+        "usage: switch_policies TRACK_RUN SAFE_RUN [THRESHOLDS] [HORIZON] [EPISODES] [SEED]";
     let track = load(&PathBuf::from(args.get(1).context(usage)?))?;
     let safe = load(&PathBuf::from(args.get(2).context(usage)?))?;
     let thresholds: Vec<f32> = args
@@ -116,7 +124,7 @@ fn main() -> Result<()> {
     }
     let urdf = alsac_launch::tools::resolve_asset(&env_cfg.urdf)?;
     let model = RobotModel::from_file(&urdf)?;
-    let radii = env_cfg.obstacle_radii_m.clone();
+    let radii = env_cfg.obstacle_radii_m;
     println!("threshold_m,horizon_s,success,safety,safe_share");
     for th in thresholds {
         let mut env = PandaEnv::new(env_cfg, &model, 0, ActorId(0), EnvId(0))?;
