@@ -13,17 +13,17 @@
 //! ever handed to the transport is in `published + uncertain`, and `uncertain` is at most one
 //! batch per kill.
 
-use std::fs::{File, OpenOptions};
 use std::io;
-use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
 
-const STARTS: u64 = 0;
-const HELD_BACK: u64 = 8;
-const PUBLISHED: u64 = 16;
-const IN_FLIGHT: u64 = 24;
-const UNCERTAIN: u64 = 32;
-const LEN: usize = 40;
+use alsac_common::counter_file::{self, CounterFile};
+
+const STARTS: usize = 0;
+const HELD_BACK: usize = 1;
+const PUBLISHED: usize = 2;
+const IN_FLIGHT: usize = 3;
+const UNCERTAIN: usize = 4;
+const WORDS: usize = 5;
 
 /// The counters of one actor over all its starts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
@@ -51,16 +51,18 @@ pub struct LedgerError {
 /// An open ledger.
 #[derive(Debug)]
 pub struct Ledger {
-    file: File,
-    path: PathBuf,
+    file: CounterFile<WORDS>,
     counts: LedgerCounts,
 }
 
-fn word(bytes: &[u8], at: u64) -> u64 {
-    let at = at as usize;
-    let mut w = [0u8; 8];
-    w.copy_from_slice(&bytes[at..at + 8]);
-    u64::from_le_bytes(w)
+/// The counts of a ledger's words (a batch in flight counts as uncertain).
+fn counts_of(w: &[u64; WORDS]) -> LedgerCounts {
+    LedgerCounts {
+        starts: w[STARTS],
+        published: w[PUBLISHED],
+        held_back: w[HELD_BACK],
+        uncertain: w[UNCERTAIN] + w[IN_FLIGHT],
+    }
 }
 
 impl Ledger {
@@ -71,48 +73,23 @@ impl Ledger {
             path: path.to_path_buf(),
             source,
         };
-        if let Some(dir) = path.parent() {
-            std::fs::create_dir_all(dir).map_err(err)?;
-        }
-        let file = OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create(true)
-            .truncate(false)
-            .open(path)
-            .map_err(err)?;
-        // A batch the previous process left in flight is read as uncertain.
-        let mut counts = read_file(&file).map_err(err)?;
+        let (file, words) = CounterFile::open(path).map_err(err)?;
+        let mut counts = counts_of(&words);
         counts.starts += 1;
-        let mut bytes = [0u8; LEN];
-        for (at, v) in [
-            (STARTS, counts.starts),
-            (PUBLISHED, counts.published),
-            (HELD_BACK, counts.held_back),
-            (IN_FLIGHT, 0),
-            (UNCERTAIN, counts.uncertain),
-        ] {
-            bytes[at as usize..at as usize + 8].copy_from_slice(&v.to_le_bytes());
-        }
-        file.write_all_at(&bytes, 0).map_err(err)?;
-        Ok(Self {
-            file,
-            path: path.to_path_buf(),
-            counts,
-        })
+        let mut words = [0u64; WORDS];
+        words[STARTS] = counts.starts;
+        words[HELD_BACK] = counts.held_back;
+        words[PUBLISHED] = counts.published;
+        words[UNCERTAIN] = counts.uncertain;
+        file.write(0, &words).map_err(err)?;
+        Ok(Self { file, counts })
     }
 
-    fn write(&self, at: u64, words: &[u64]) -> Result<(), LedgerError> {
-        let mut bytes = [0u8; LEN];
-        for (i, w) in words.iter().enumerate() {
-            bytes[8 * i..8 * i + 8].copy_from_slice(&w.to_le_bytes());
-        }
-        self.file
-            .write_all_at(&bytes[..8 * words.len()], at)
-            .map_err(|source| LedgerError {
-                path: self.path.clone(),
-                source,
-            })
+    fn write(&self, from: usize, words: &[u64]) -> Result<(), LedgerError> {
+        self.file.write(from, words).map_err(|source| LedgerError {
+            path: self.file.path().to_path_buf(),
+            source,
+        })
     }
 
     /// Enters a batch of `n` transitions as in flight, before it is sent.
@@ -142,33 +119,14 @@ impl Ledger {
     }
 }
 
-fn read_all(file: &File) -> io::Result<[u8; LEN]> {
-    let mut bytes = [0u8; LEN];
-    let len = file.metadata()?.len() as usize;
-    if len > 0 {
-        file.read_exact_at(&mut bytes[..len.min(LEN)], 0)?;
-    }
-    Ok(bytes)
-}
-
-fn read_file(file: &File) -> io::Result<LedgerCounts> {
-    let b = read_all(file)?;
-    Ok(LedgerCounts {
-        starts: word(&b, STARTS),
-        published: word(&b, PUBLISHED),
-        held_back: word(&b, HELD_BACK),
-        uncertain: word(&b, UNCERTAIN) + word(&b, IN_FLIGHT),
-    })
-}
-
 /// Reads a ledger without opening it for a start (a batch in flight counts as uncertain).
 pub fn read(path: &Path) -> Result<LedgerCounts, LedgerError> {
-    let err = |source| LedgerError {
-        path: path.to_path_buf(),
-        source,
-    };
-    let file = File::open(path).map_err(err)?;
-    read_file(&file).map_err(err)
+    counter_file::read(path)
+        .map(|w| counts_of(&w))
+        .map_err(|source| LedgerError {
+            path: path.to_path_buf(),
+            source,
+        })
 }
 
 #[cfg(test)]

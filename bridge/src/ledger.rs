@@ -13,10 +13,10 @@
 //! `taken` still holds to `unacknowledged` (the window died with the process; the learner host
 //! may have stored some of it and its acknowledgement was lost).
 
-use std::fs::{File, OpenOptions};
 use std::io;
-use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
+
+use alsac_common::counter_file::{self, CounterFile};
 
 const STARTS: usize = 0;
 const TAKEN: usize = 1;
@@ -57,24 +57,8 @@ pub struct LedgerError {
 /// An open ledger.
 #[derive(Debug)]
 pub struct BridgeLedger {
-    file: File,
-    path: PathBuf,
+    file: CounterFile<WORDS>,
     words: [u64; WORDS],
-}
-
-fn read_words(file: &File) -> io::Result<[u64; WORDS]> {
-    let mut bytes = [0u8; 8 * WORDS];
-    let len = (file.metadata()?.len() as usize).min(bytes.len());
-    if len > 0 {
-        file.read_exact_at(&mut bytes[..len], 0)?;
-    }
-    let mut words = [0u64; WORDS];
-    for (i, w) in words.iter_mut().enumerate() {
-        let mut b = [0u8; 8];
-        b.copy_from_slice(&bytes[8 * i..8 * i + 8]);
-        *w = u64::from_le_bytes(b);
-    }
-    Ok(words)
 }
 
 fn counts_of(w: &[u64; WORDS]) -> BridgeCounts {
@@ -96,38 +80,20 @@ impl BridgeLedger {
             path: path.to_path_buf(),
             source,
         };
-        if let Some(dir) = path.parent() {
-            std::fs::create_dir_all(dir).map_err(err)?;
-        }
-        let file = OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create(true)
-            .truncate(false)
-            .open(path)
-            .map_err(err)?;
-        let mut words = read_words(&file).map_err(err)?;
+        let (file, mut words) = CounterFile::open(path).map_err(err)?;
         words[STARTS] += 1;
         words[UNACKNOWLEDGED] += words[TAKEN];
         words[TAKEN] = 0;
-        let ledger = Self {
-            file,
-            path: path.to_path_buf(),
-            words,
-        };
+        let ledger = Self { file, words };
         ledger.write(0, WORDS)?;
         Ok(ledger)
     }
 
     fn write(&self, from: usize, to: usize) -> Result<(), LedgerError> {
-        let mut bytes = [0u8; 8 * WORDS];
-        for (i, w) in self.words[from..to].iter().enumerate() {
-            bytes[8 * i..8 * i + 8].copy_from_slice(&w.to_le_bytes());
-        }
         self.file
-            .write_all_at(&bytes[..8 * (to - from)], 8 * from as u64)
+            .write(from, &self.words[from..to])
             .map_err(|source| LedgerError {
-                path: self.path.clone(),
+                path: self.file.path().to_path_buf(),
                 source,
             })
     }
@@ -168,12 +134,12 @@ impl BridgeLedger {
 
 /// Reads a ledger without opening it for a start (what is in the window counts as such).
 pub fn read(path: &Path) -> Result<BridgeCounts, LedgerError> {
-    let err = |source| LedgerError {
-        path: path.to_path_buf(),
-        source,
-    };
-    let file = File::open(path).map_err(err)?;
-    Ok(counts_of(&read_words(&file).map_err(err)?))
+    counter_file::read(path)
+        .map(|w| counts_of(&w))
+        .map_err(|source| LedgerError {
+            path: path.to_path_buf(),
+            source,
+        })
 }
 
 #[cfg(test)]

@@ -3,6 +3,7 @@
 #![warn(missing_docs)]
 
 pub mod config;
+pub mod counter_file;
 #[cfg(feature = "nets")]
 pub mod nets;
 pub mod process_args;
