@@ -24,7 +24,7 @@ use serde::Serialize;
 
 use crate::run_dir::{lock, new_run_id, RunDir};
 use crate::supervisor::{
-    install_stop_flag, last_json_line, stop_group, write_pids, RestartBudget, Supervised,
+    install_stop_flag, last_json_line, stop_group, tend, write_pids, RestartBudget, Supervised,
 };
 use crate::tools::resolve_asset;
 
@@ -294,41 +294,14 @@ pub fn actors(opts: &ActorsOptions) -> Result<ActorsOutcome> {
     let mut failure: Option<String> = None;
     while !stop.load(Ordering::Relaxed) && !stopped.exists() && failure.is_none() {
         std::thread::sleep(Duration::from_millis(50));
-        let mut respawned = false;
-        for c in &mut children {
-            if let Some(at) = c.restart_at {
-                if Instant::now() >= at {
-                    c.restart_at = None;
-                    c.spawn()?;
-                    respawned = true;
-                }
-                continue;
-            }
-            let status = match c.child.as_mut().map(|ch| ch.try_wait()) {
-                Some(Ok(Some(s))) => s,
-                Some(Ok(None)) | None => continue,
-                Some(Err(e)) => {
-                    failure = Some(format!("{}: {e}", c.name));
-                    break;
-                }
-            };
-            c.child = None;
-            if c.name == "bridge" && stopped.exists() {
-                break;
-            }
-            let msg = format!("{} exited ({status}); see {}", c.name, c.log.display());
-            let Some(backoff) = c.budget.next(Instant::now()) else {
-                failure = Some(format!("{msg}; restart budget spent"));
-                break;
-            };
-            c.restarts += 1;
-            c.restart_at = Some(Instant::now() + backoff);
-            progress.note(&format!(
-                "alsac: {msg}; restarting in {:.1} s",
-                backoff.as_secs_f64()
-            ));
-        }
-        if respawned {
+        let tended = tend(
+            &mut children,
+            &progress,
+            |c| c.name == "bridge" && stopped.exists(),
+            |_| {},
+        )?;
+        failure = tended.failure;
+        if tended.respawned {
             write_pids(&dir, &children);
         }
         episodes_in.drain(usize::MAX, |_, s: &EpisodeSummary| {

@@ -1,6 +1,7 @@
 //! The children of a run as the launcher supervises them: starting one (its `argv[0]`, log,
-//! thread limit, core and death signal), signalling it, its final report line, and the `pids`
-//! file tools and tests read.
+//! thread limit, core and death signal), restarting the ones that exit within their budget
+//! ([`tend`], one pass of `train`'s and `actors`' loops), signalling and stopping them, a
+//! child's final report line, and the `pids` file tools and tests read.
 
 use std::collections::VecDeque;
 use std::fs;
@@ -239,6 +240,78 @@ pub(crate) fn install_stop_flag() -> Result<Arc<AtomicBool>> {
         signal_hook::flag::register(s, flag.clone()).context("installing signal handlers")?;
     }
     Ok(flag)
+}
+
+/// What one pass of [`tend`] did.
+pub(crate) struct Tended {
+    /// A child was started again, so the `pids` file is out of date.
+    pub(crate) respawned: bool,
+    /// Why the run cannot go on: a child whose status could not be read, or one whose
+    /// restart budget is spent.
+    pub(crate) failure: Option<String>,
+}
+
+/// One pass of a launcher's supervision loop: starts again each child whose back-off has
+/// passed, and schedules a restart (within its budget, noted on `progress`) of each that
+/// exited. `expected(c)` says that child's exit is the end of the run and not a failure (an
+/// actor host's bridge after the learner host's stop): the pass ends there. `event` hears each
+/// exit and restart, for the launcher's log.
+pub(crate) fn tend(
+    children: &mut [Supervised],
+    progress: &crate::progress::ProgressOutput,
+    expected: impl Fn(&Supervised) -> bool,
+    mut event: impl FnMut(&str),
+) -> Result<Tended> {
+    let mut respawned = false;
+    for c in children.iter_mut() {
+        if let Some(at) = c.restart_at {
+            if Instant::now() >= at {
+                c.restart_at = None;
+                c.spawn()?;
+                event(&format!(
+                    "restarted {} (pid {:?}, restart {})",
+                    c.name,
+                    c.pid(),
+                    c.restarts
+                ));
+                respawned = true;
+            }
+            continue;
+        }
+        let status = match c.child.as_mut().map(|ch| ch.try_wait()) {
+            Some(Ok(Some(s))) => s,
+            Some(Ok(None)) | None => continue,
+            Some(Err(e)) => {
+                let failure = Some(format!("{}: {e}", c.name));
+                return Ok(Tended { respawned, failure });
+            }
+        };
+        c.child = None;
+        if expected(c) {
+            break;
+        }
+        let msg = format!("{} exited ({status}); see {}", c.name, c.log.display());
+        event(&msg);
+        let Some(backoff) = c.budget.next(Instant::now()) else {
+            let failure = Some(format!(
+                "{msg}; restart budget of {} in {} s spent (run.max_restarts, \
+                 run.restart_window_secs)",
+                c.budget.max(),
+                c.budget.window().as_secs()
+            ));
+            return Ok(Tended { respawned, failure });
+        };
+        c.restarts += 1;
+        c.restart_at = Some(Instant::now() + backoff);
+        progress.note(&format!(
+            "alsac: {msg}; restarting in {:.1} s",
+            backoff.as_secs_f64()
+        ));
+    }
+    Ok(Tended {
+        respawned,
+        failure: None,
+    })
 }
 
 /// Stops a group of children: SIGTERM to all, then waits up to `grace` for each, and SIGKILLs

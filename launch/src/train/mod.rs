@@ -30,7 +30,9 @@ pub use crate::preflight::{check_resources, preflight, ACTOR_BYTES, MAX_ACTORS_P
 use crate::run_dir::new_run_id;
 pub use crate::run_dir::{lock, RunDir, RunLock};
 pub use crate::supervisor::ACTOR_NICE;
-use crate::supervisor::{install_stop_flag, stop_group, write_pids, RestartBudget, Supervised};
+use crate::supervisor::{
+    install_stop_flag, stop_group, tend, write_pids, RestartBudget, Supervised,
+};
 pub(crate) use crate::supervisor::{last_json_line, spawn_child};
 
 use options::algo_name;
@@ -361,50 +363,9 @@ fn supervise(
     while episodes_done < target && !stop.load(Ordering::Relaxed) && failure.is_none() {
         std::thread::sleep(Duration::from_millis(50));
         // Children.
-        let mut respawned = false;
-        for c in &mut children {
-            if let Some(at) = c.restart_at {
-                if Instant::now() >= at {
-                    c.restart_at = None;
-                    c.spawn()?;
-                    event(&format!(
-                        "restarted {} (pid {:?}, restart {})",
-                        c.name,
-                        c.pid(),
-                        c.restarts
-                    ));
-                    respawned = true;
-                }
-                continue;
-            }
-            let status = match c.child.as_mut().map(|ch| ch.try_wait()) {
-                Some(Ok(Some(s))) => s,
-                Some(Ok(None)) | None => continue,
-                Some(Err(e)) => {
-                    failure = Some(format!("{}: {e}", c.name));
-                    break;
-                }
-            };
-            c.child = None;
-            let msg = format!("{} exited ({status}); see {}", c.name, c.log.display());
-            event(&msg);
-            let Some(backoff) = c.budget.next(Instant::now()) else {
-                failure = Some(format!(
-                    "{msg}; restart budget of {} in {} s spent (run.max_restarts, \
-                     run.restart_window_secs)",
-                    c.budget.max(),
-                    c.budget.window().as_secs()
-                ));
-                break;
-            };
-            c.restarts += 1;
-            c.restart_at = Some(Instant::now() + backoff);
-            progress.note(&format!(
-                "alsac: {msg}; restarting in {:.1} s",
-                backoff.as_secs_f64()
-            ));
-        }
-        if respawned {
+        let tended = tend(&mut children, &progress, |_| false, &mut event)?;
+        failure = tended.failure;
+        if tended.respawned {
             write_pids(dir, &children);
         }
         // Metrics.
