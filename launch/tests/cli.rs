@@ -258,7 +258,20 @@ fn the_shipped_ppo_policy_tracks_the_target_on_fresh_scenes() {
     shipped_policy_tracks("ppo-env1");
 }
 
-fn shipped_policy_tracks(name: &str) {
+/// The shipped PPO-Lagrangian policy tracks and keeps clear: on the same 6 scenes it must be
+/// safer than the tracking PPO policy (67.5%) and steering at the target (44.7%) are, and
+/// still track (measured: 79.7% / 77.8%).
+#[test]
+fn the_shipped_ppo_lagrangian_policy_tracks_and_keeps_clear() {
+    let report = shipped_policy_tracks("ppo-lagrangian-env1");
+    let safety = report["safety"].as_f64().expect("safety");
+    assert!(
+        safety > 0.72,
+        "the shipped policy ppo-lagrangian-env1 no longer keeps clear: {report}"
+    );
+}
+
+fn shipped_policy_tracks(name: &str) -> serde_json::Value {
     let dir = std::env::temp_dir().join(format!("alsac-shipped-{name}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("temp dir");
     let json = dir.join("eval.json");
@@ -290,6 +303,7 @@ fn shipped_policy_tracks(name: &str) {
         "the shipped policy {name} no longer tracks: {report}"
     );
     let _ = std::fs::remove_dir_all(&dir);
+    report
 }
 
 /// A baseline is a whole policy: evaluated with a config whose policies are residuals on the
