@@ -3,7 +3,11 @@
 //! other package's binary and a child can never be a stale build of another version. They
 //! take the same arguments as `alsac-replay`, `alsac-learner` and `alsac-actor` (each
 //! process's `cli::…Args`) and call the same `cli::run`; here they only name the process by
-//! its role and print its report as JSON.
+//! its role and print its report as JSON. The learner host's bridge command line is built
+//! here once for the two launchers that start it.
+
+use std::ffi::OsString;
+use std::path::Path;
 
 use alsac_actor::cli::ActorArgs;
 use alsac_bridge::cli::BridgeArgs;
@@ -52,4 +56,22 @@ pub fn bridge(args: &BridgeArgs) -> Result<()> {
     let report = alsac_bridge::cli::run(args)?;
     println!("{}", serde_json::to_string(&report)?);
     Ok(())
+}
+
+/// The command line of a learner host's bridge: `base` is `[alsac, "listen", the process
+/// arguments...]` as the caller builds every child's, and becomes `alsac child-bridge listen
+/// ... --endpoint E --hosts-file F` (`train` and `bench system` start it alike).
+pub(crate) fn listen_bridge_command(
+    mut base: Vec<OsString>,
+    endpoint: &str,
+    hosts_file: &Path,
+) -> Vec<OsString> {
+    base.insert(1, OsString::from("child-bridge"));
+    base.extend([
+        OsString::from("--endpoint"),
+        OsString::from(endpoint),
+        OsString::from("--hosts-file"),
+        hosts_file.as_os_str().to_owned(),
+    ]);
+    base
 }

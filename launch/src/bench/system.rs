@@ -183,14 +183,11 @@ pub(crate) fn phase(
     }
     // Actors of other hosts (`bench hosts`) come in through the learner host's bridge.
     if let Some(endpoint) = &config.remote.listen {
-        let mut cmd = base("listen");
-        cmd.insert(1, os("child-bridge"));
-        cmd.extend([
-            os("--endpoint"),
-            os(endpoint),
-            os("--hosts-file"),
-            phase_dir.join("remote-hosts.json").into_os_string(),
-        ]);
+        let cmd = crate::children::listen_bridge_command(
+            base("listen"),
+            endpoint,
+            &phase_dir.join("remote-hosts.json"),
+        );
         kids.0.push((
             "bridge".into(),
             spawn_child(

@@ -269,16 +269,12 @@ fn supervise(
     let finished = dir.root.join("finished");
     let _ = fs::remove_file(&finished);
     if let Some(endpoint) = &config.remote.listen {
-        let mut cmd = common("listen");
-        cmd.insert(1, os("child-bridge"));
-        cmd.extend([
-            os("--endpoint"),
-            os(endpoint),
-            os("--hosts-file"),
-            dir.root.join("remote-hosts.json").into_os_string(),
-            os("--finished-marker"),
-            finished.clone().into_os_string(),
-        ]);
+        let mut cmd = crate::children::listen_bridge_command(
+            common("listen"),
+            endpoint,
+            &dir.root.join("remote-hosts.json"),
+        );
+        cmd.extend([os("--finished-marker"), finished.clone().into_os_string()]);
         children.push(Supervised {
             name: "bridge".into(),
             arg0: "alsac-bridge".into(),
