@@ -1,6 +1,6 @@
 //! The children of a run as the launcher supervises them: starting one (its `argv[0]`, log,
 //! thread limit, core and death signal), restarting the ones that exit within their budget
-//! ([`tend`], one pass of `train`'s and `actors`' loops), signalling and stopping them, a
+//! ([`tend`], one pass of `train`'s and `actors`' loops), stopping them (SIGTERM, then SIGKILL past a grace), a
 //! child's final report line, and the `pids` file tools and tests read.
 
 use std::collections::VecDeque;
@@ -109,15 +109,6 @@ impl Supervised {
             self.pin,
         )?);
         Ok(())
-    }
-
-    pub(crate) fn signal(&self, sig: i32) {
-        if let Some(c) = &self.child {
-            // SAFETY: kill(2) on our own child's pid.
-            unsafe {
-                libc::kill(c.id() as i32, sig);
-            }
-        }
     }
 
     pub(crate) fn pid(&self) -> Option<u32> {
@@ -317,22 +308,32 @@ pub(crate) fn tend(
 /// Stops a group of children: SIGTERM to all, then waits up to `grace` for each, and SIGKILLs
 /// (and reaps) whoever is still running at the deadline.
 pub(crate) fn stop_group(group: &mut [Supervised], grace: Duration) {
-    for c in group.iter() {
-        c.signal(libc::SIGTERM);
+    stop_children(group.iter_mut().filter_map(|c| c.child.as_mut()), grace);
+}
+
+/// [`stop_group`] for bare children (`bench system`'s phases).
+pub(crate) fn stop_children<'a>(
+    children: impl IntoIterator<Item = &'a mut Child>,
+    grace: Duration,
+) {
+    let mut children: Vec<&mut Child> = children.into_iter().collect();
+    for c in &children {
+        // SAFETY: kill(2) on our own child's pid.
+        unsafe {
+            libc::kill(c.id() as i32, libc::SIGTERM);
+        }
     }
     let deadline = Instant::now() + grace;
-    for c in group.iter_mut() {
-        if let Some(child) = c.child.as_mut() {
-            loop {
-                match child.try_wait() {
-                    Ok(Some(_)) | Err(_) => break,
-                    Ok(None) if Instant::now() >= deadline => {
-                        let _ = child.kill();
-                        let _ = child.wait();
-                        break;
-                    }
-                    Ok(None) => std::thread::sleep(Duration::from_millis(20)),
+    for child in children.iter_mut() {
+        loop {
+            match child.try_wait() {
+                Ok(Some(_)) | Err(_) => break,
+                Ok(None) if Instant::now() >= deadline => {
+                    let _ = child.kill();
+                    let _ = child.wait();
+                    break;
                 }
+                Ok(None) => std::thread::sleep(Duration::from_millis(20)),
             }
         }
     }

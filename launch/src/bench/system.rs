@@ -87,20 +87,10 @@ struct Kids(Vec<(String, Child)>);
 
 impl Drop for Kids {
     fn drop(&mut self) {
-        for (_, c) in &mut self.0 {
-            // SAFETY: kill(2) on our own child.
-            unsafe {
-                libc::kill(c.id() as i32, libc::SIGTERM);
-            }
-        }
-        let deadline = Instant::now() + Duration::from_secs(30);
-        for (_, c) in &mut self.0 {
-            while matches!(c.try_wait(), Ok(None)) && Instant::now() < deadline {
-                std::thread::sleep(Duration::from_millis(20));
-            }
-            let _ = c.kill();
-            let _ = c.wait();
-        }
+        crate::supervisor::stop_children(
+            self.0.iter_mut().map(|(_, c)| c),
+            Duration::from_secs(30),
+        );
     }
 }
 
