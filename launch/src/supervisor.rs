@@ -1,7 +1,7 @@
 //! The children of a run as the launcher supervises them: starting one (its `argv[0]`, log,
 //! thread limit, core and death signal), restarting the ones that exit within their budget
-//! ([`tend`], one pass of `train`'s and `actors`' loops), stopping them (SIGTERM, then SIGKILL past a grace), a
-//! child's final report line, and the `pids` file tools and tests read.
+//! ([`tend`], one pass of `train`'s and `actors`' loops), stopping them (SIGTERM, then SIGKILL
+//! past a grace), a child's final report line, and the `pids` file tools and tests read.
 
 use std::collections::VecDeque;
 use std::fs;
