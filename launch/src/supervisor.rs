@@ -1,6 +1,6 @@
 //! The children of a run as the launcher supervises them: starting one (its `argv[0]`, log,
 //! thread limit, core and death signal), restarting the ones that exit within their budget
-//! ([`tend`], one pass of `train`'s and `actors`' loops), stopping them (SIGTERM, then SIGKILL
+//! (`tend`, one pass of `train`'s and `actors`' loops), stopping them (SIGTERM, then SIGKILL
 //! past a grace), a child's final report line, and the `pids` file tools and tests read.
 
 use std::collections::VecDeque;
@@ -233,7 +233,7 @@ pub(crate) fn install_stop_flag() -> Result<Arc<AtomicBool>> {
     Ok(flag)
 }
 
-/// What one pass of [`tend`] did.
+/// What one pass of `tend` did.
 pub(crate) struct Tended {
     /// A child was started again, so the `pids` file is out of date.
     pub(crate) respawned: bool,
@@ -311,7 +311,7 @@ pub(crate) fn stop_group(group: &mut [Supervised], grace: Duration) {
     stop_children(group.iter_mut().filter_map(|c| c.child.as_mut()), grace);
 }
 
-/// [`stop_group`] for bare children (`bench system`'s phases).
+/// `stop_group` for bare children (`bench system`'s phases).
 pub(crate) fn stop_children<'a>(
     children: impl IntoIterator<Item = &'a mut Child>,
     grace: Duration,
