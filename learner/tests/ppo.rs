@@ -388,6 +388,7 @@ fn ppo_lagrangian_keeps_the_policy_out_of_the_costly_half() {
         multiplier_init: 0.0,
         ki: 0.5,
         kp: 1.0,
+        kp_below: None,
     }));
     let mut random = Rng::new(4);
     let random_return = evaluate(
@@ -430,6 +431,7 @@ fn a_restored_state_continues_bit_for_bit() {
             multiplier_init: 0.5,
             ki: 0.3,
             kp: 1.0,
+            kp_below: None,
         }),
         ..config()
     };

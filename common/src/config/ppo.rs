@@ -65,9 +65,10 @@ pub struct PpoConfig {
 /// Stooke et al. 2020). Each iteration trains on `reward - multiplier x cost`, where cost is 1 on
 /// a step that ends with an arm link within `env.collision_distance_m` of an obstacle; the
 /// multiplier follows the rollout's cost rate `c` against `cost_limit` `d`:
-/// `I <- max(0, I + ki (c - d))`, `multiplier = max(0, I + kp (c - d))`, with `I` starting at
-/// `multiplier_init`. The env's own collision term (`env.reward_collision`) still applies; set
-/// it to 0 to let the multiplier be the whole collision cost.
+/// `I <- max(0, I + ki (c - d))`, `multiplier = max(0, I + kp (c - d))` (with `kp_below` for
+/// `kp` where `c < d`, if given), with `I` starting at `multiplier_init`. The env's own
+/// collision term (`env.reward_collision`) still applies; set it to 0 to let the multiplier be
+/// the whole collision cost.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LagrangianConfig {
@@ -80,6 +81,12 @@ pub struct LagrangianConfig {
     pub ki: f64,
     /// The proportional gain on the iteration's error. Default 1.
     pub kp: f64,
+    /// The proportional gain while the cost rate is under the limit; absent, `kp` (the PID
+    /// update's symmetric term). 0 makes the term one-sided: it answers a cost rate over the
+    /// limit at once, and never lowers the multiplier below its integral while the policy is
+    /// safer than asked (at 5 on both sides it did, and a run crossed into tracking sooner,
+    /// research/LOG.md). Default absent.
+    pub kp_below: Option<f64>,
 }
 
 impl Default for LagrangianConfig {
@@ -89,6 +96,7 @@ impl Default for LagrangianConfig {
             multiplier_init: 1.0,
             ki: 0.05,
             kp: 1.0,
+            kp_below: None,
         }
     }
 }
@@ -213,6 +221,7 @@ impl PpoConfig {
                 ("lagrangian.multiplier_init", l.multiplier_init),
                 ("lagrangian.ki", l.ki),
                 ("lagrangian.kp", l.kp),
+                ("lagrangian.kp_below", l.kp_below.unwrap_or(0.0)),
             ] {
                 if !(v.is_finite() && (0.0..=1e6).contains(&v)) {
                     return Err(invalid(field, format!("must lie in [0, 1e6], got {v}")));
@@ -226,5 +235,36 @@ impl PpoConfig {
             ));
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::path::Path;
+
+    use crate::config::RunConfig;
+
+    fn parse(ppo: &str) -> Result<RunConfig, String> {
+        let text = format!("[learner]\nalgorithm = \"ppo\"\n\n{ppo}");
+        RunConfig::from_toml_str(&text, Path::new("c.toml")).map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn the_lagrangian_section_parses_and_bad_gains_name_their_field() {
+        let c = parse("[ppo.lagrangian]\ncost_limit = 0.15\nkp = 5.0\nkp_below = 0.0\n")
+            .expect("valid");
+        let l = c.ppo.lagrangian.expect("the section");
+        assert_eq!((l.cost_limit, l.kp, l.kp_below), (0.15, 5.0, Some(0.0)));
+        // Absent, the proportional term is symmetric.
+        let c = parse("[ppo.lagrangian]\n").expect("valid");
+        assert_eq!(c.ppo.lagrangian.expect("the section").kp_below, None);
+        for (bad, field) in [
+            ("kp_below = -1.0", "ppo.lagrangian.kp_below"),
+            ("kp = nan", "ppo.lagrangian.kp"),
+            ("cost_limit = 1.0", "ppo.lagrangian.cost_limit"),
+        ] {
+            let e = parse(&format!("[ppo.lagrangian]\n{bad}\n")).expect_err(bad);
+            assert!(e.contains(field) && e.contains("c.toml"), "{bad}: {e}");
+        }
     }
 }

@@ -3,7 +3,8 @@
 //! rate, with the PID update of Stooke, Achiam and Abbeel 2020 ("Responsive safety in
 //! reinforcement learning by PID Lagrangian methods") without its derivative term: the
 //! integral is the classic Lagrangian's gradient ascent on the multiplier, the proportional
-//! term damps its overshoot. Each iteration trains on `reward - multiplier x cost`.
+//! term damps its overshoot (optionally one-sided: `kp_below`, its gain under the limit).
+//! Each iteration trains on `reward - multiplier x cost`.
 //!
 //! Its state (the integral and the multiplier) is training state like Adam's moments and is
 //! kept in a checkpoint's `optimizer` group under `lagrange.`, so that a resumed run goes on
@@ -47,7 +48,11 @@ impl Lagrange {
     pub fn observe(&mut self, cost_rate: f64) -> f64 {
         let error = cost_rate - self.cfg.cost_limit;
         self.integral = (self.integral + self.cfg.ki * error).max(0.0);
-        self.multiplier = (self.integral + self.cfg.kp * error).max(0.0);
+        let kp = match self.cfg.kp_below {
+            Some(below) if error < 0.0 => below,
+            _ => self.cfg.kp,
+        };
+        self.multiplier = (self.integral + kp * error).max(0.0);
         self.multiplier
     }
 
@@ -113,6 +118,7 @@ mod tests {
             multiplier_init: 1.0,
             ki: 0.1,
             kp: 2.0,
+            kp_below: None,
         }
     }
 
@@ -133,6 +139,22 @@ mod tests {
         assert_eq!(l.multiplier(), 0.0);
         // The integral did not wind below 0: one iteration over the limit lifts it at once.
         assert!(l.observe(0.25) > 0.0);
+    }
+
+    #[test]
+    fn a_one_sided_proportional_term_never_lowers_the_multiplier_below_its_integral() {
+        let one_sided = LagrangianConfig {
+            kp_below: Some(0.0),
+            ..cfg()
+        };
+        let (mut l, mut sym) = (Lagrange::new(&one_sided), Lagrange::new(&cfg()));
+        // 0.1 under the limit: both integrals fall by 0.01; only the symmetric term takes
+        // kp x 0.1 = 0.2 more off.
+        assert!((l.observe(0.1) - 0.99).abs() < 1e-12);
+        assert!((sym.observe(0.1) - 0.79).abs() < 1e-12);
+        // 0.1 over: both add kp x 0.1 = 0.2 at once, over the same integral.
+        assert!((l.observe(0.3) - 1.2).abs() < 1e-12, "{}", l.multiplier());
+        assert!((sym.observe(0.3) - 1.2).abs() < 1e-12);
     }
 
     #[test]
