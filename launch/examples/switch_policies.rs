@@ -20,7 +20,7 @@ use alsac_common::nets::candle::{Device, Tensor};
 use alsac_common::nets::candle_nn::VarMap;
 use alsac_common::nets::{import_safetensors, ActingPolicy};
 use alsac_common::wire::{ActorId, EnvId, OBS_DIM};
-use alsac_launch::eval::episode_seed;
+use alsac_launch::eval::{episode_seed, load_trained, PolicySource};
 use anyhow::{bail, Context, Result};
 
 /// One run's deterministic policy (the newest checkpoint) and its config.
@@ -40,9 +40,9 @@ fn window(k: usize, obs: &[f32; OBS_DIM]) -> (Vec<f32>, Vec<f32>) {
 }
 
 fn load(run: &Path) -> Result<Loaded> {
-    let config = RunConfig::from_toml_file(&run.join("config.toml"))?;
-    let (newest, _) = alsac_learner::checkpoint::newest(&run.join("checkpoints"))?;
-    let ckpt = newest.with_context(|| format!("{}: no complete checkpoint", run.display()))?;
+    let trained = load_trained(&PolicySource::Run(run.to_path_buf()))?
+        .with_context(|| format!("{}: not a trained run", run.display()))?;
+    let config = trained.config;
     if config.nets.encoder != alsac_common::config::EncoderKind::Mlp {
         bail!(
             "{}: an MLP policy is needed (it reads the newest state only)",
@@ -51,8 +51,8 @@ fn load(run: &Path) -> Result<Loaded> {
     }
     let varmap = VarMap::new();
     let policy = ActingPolicy::new(config.learner.algorithm, 0.0, &config.nets, &varmap)?;
-    let weights = std::fs::read(ckpt.path.join("actor.safetensors"))?;
-    import_safetensors(&varmap, &weights).with_context(|| format!("{}", ckpt.path.display()))?;
+    import_safetensors(&varmap, &trained.weights)
+        .with_context(|| format!("{}", trained.origin.display()))?;
     Ok(Loaded { policy, config })
 }
 

@@ -122,12 +122,17 @@ fn mean_std(v: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
 }
 
 /// A trained actor, loaded once and instantiated per thread.
-struct Trained {
-    config: RunConfig,
-    weights: Vec<u8>,
-    origin: PathBuf,
-    updates: Option<u64>,
-    plots: Option<PathBuf>,
+pub struct Trained {
+    /// The run's config (the policy's nets and the env it was trained on).
+    pub config: RunConfig,
+    /// The actor's safetensors.
+    pub weights: Vec<u8>,
+    /// The checkpoint or policy folder read.
+    pub origin: PathBuf,
+    /// The learner's updates at that checkpoint.
+    pub updates: Option<u64>,
+    /// The run's `plots/` folder, where there is one.
+    pub plots: Option<PathBuf>,
 }
 
 /// The manifest of a shipped policy folder.
@@ -151,7 +156,8 @@ pub struct PolicyManifest {
 /// The manifest file of a policy folder.
 pub const POLICY_MANIFEST: &str = "policy.toml";
 
-fn load_trained(source: &PolicySource) -> Result<Option<Trained>> {
+/// Reads a trained policy: the config and actor weights of `source` (`None` for a baseline).
+pub fn load_trained(source: &PolicySource) -> Result<Option<Trained>> {
     let (ckpt, config_path, plots) = match source {
         PolicySource::Baseline(_) => return Ok(None),
         PolicySource::PolicyDir(d) => {

@@ -1,21 +1,40 @@
 //! The children of a run as the launcher supervises them: starting one (its `argv[0]`, log,
 //! thread limit, core and death signal), restarting the ones that exit within their budget
 //! (`tend`, one pass of `train`'s and `actors`' loops), stopping them (SIGTERM, then SIGKILL
-//! past a grace), a child's final report line, and the `pids` file tools and tests read.
+//! past a grace), a child's final report line, a child's stdout read line by line on a thread
+//! (for the benches and the end-to-end tests), and the `pids` file tools and tests read.
 
 use std::collections::VecDeque;
 use std::fs;
-use std::io::BufRead;
+use std::io::{BufRead, BufReader};
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::AtomicBool;
+use std::sync::mpsc::{self, Receiver};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 
 use crate::run_dir::RunDir;
+
+/// Takes `child`'s piped stdout and reads it line by line on a thread, so that a caller can
+/// wait for a line with a timeout; the thread ends at end of file or when the receiver is
+/// dropped. `None` when stdout was not piped (or was taken already).
+pub fn stdout_lines(child: &mut Child) -> Option<Receiver<String>> {
+    let stdout = child.stdout.take()?;
+    let (tx, lines) = mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines() {
+            let Ok(line) = line else { break };
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    Some(lines)
+}
 
 /// One child's recent restarts: the back-off before the next, or none when the budget of the
 /// window is spent (`run.max_restarts` within `run.restart_window_secs`). The back-off doubles

@@ -3,10 +3,9 @@
 
 pub mod run;
 
-use std::io::{BufRead, BufReader};
 use std::path::PathBuf;
-use std::process::{Child, ChildStdout, Command, Stdio};
-use std::sync::mpsc::{self, Receiver};
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc::Receiver;
 use std::sync::OnceLock;
 use std::time::Duration;
 
@@ -85,16 +84,7 @@ impl Proc {
             .stderr(Stdio::inherit())
             .spawn()
             .context("spawning a child")?;
-        let stdout: ChildStdout = child.stdout.take().context("child stdout")?;
-        let (tx, lines) = mpsc::channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines() {
-                let Ok(line) = line else { break };
-                if tx.send(line).is_err() {
-                    break;
-                }
-            }
-        });
+        let lines = alsac_launch::supervisor::stdout_lines(&mut child).context("child stdout")?;
         Ok(Self { child, lines })
     }
 

@@ -6,6 +6,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use super::check::Fields;
 use super::ConfigError;
 
 /// `[ppo]`.
@@ -138,76 +139,31 @@ impl PpoConfig {
 
     /// Range checks, each error naming `ppo.<field>`.
     pub fn validate(&self, origin: &Path) -> Result<(), ConfigError> {
-        let invalid = |field: &str, reason: String| ConfigError::Invalid {
-            path: origin.to_path_buf(),
-            field: format!("ppo.{field}"),
-            reason,
-        };
-        let in_open_unit = |field: &str, v: f64, upper_inclusive: bool| {
-            let ok = v.is_finite() && v > 0.0 && (v < 1.0 || (upper_inclusive && v == 1.0));
-            if ok {
-                Ok(())
-            } else {
-                Err(invalid(
-                    field,
-                    format!(
-                        "must lie in (0, 1{}, got {v}",
-                        if upper_inclusive { "]" } else { ")" }
-                    ),
-                ))
-            }
-        };
-        let positive = |field: &str, v: f64| {
-            if v.is_finite() && v > 0.0 {
-                Ok(())
-            } else {
-                Err(invalid(
-                    field,
-                    format!("must be a positive number, got {v}"),
-                ))
-            }
-        };
-        let non_negative = |field: &str, v: f64| {
-            if v.is_finite() && v >= 0.0 {
-                Ok(())
-            } else {
-                Err(invalid(
-                    field,
-                    format!("must be a finite number >= 0, got {v}"),
-                ))
-            }
-        };
-        positive("learning_rate", self.learning_rate)?;
-        in_open_unit("gamma", self.gamma, true)?;
-        in_open_unit("gae_lambda", self.gae_lambda, true)?;
-        in_open_unit("clip_range", self.clip_range, false)?;
+        let f = Fields::new(origin, "ppo.");
+        f.positive("learning_rate", self.learning_rate)?;
+        f.unit("gamma", self.gamma, true)?;
+        f.unit("gae_lambda", self.gae_lambda, true)?;
+        f.unit("clip_range", self.clip_range, false)?;
         if let Some(c) = self.clip_range_vf {
-            positive("clip_range_vf", c)?;
+            f.positive("clip_range_vf", c)?;
         }
-        non_negative("ent_coef", self.ent_coef)?;
-        non_negative("vf_coef", self.vf_coef)?;
-        positive("max_grad_norm", self.max_grad_norm)?;
+        f.non_negative("ent_coef", self.ent_coef)?;
+        f.non_negative("vf_coef", self.vf_coef)?;
+        f.positive("max_grad_norm", self.max_grad_norm)?;
         if let Some(k) = self.target_kl {
-            positive("target_kl", k)?;
+            f.positive("target_kl", k)?;
         }
         if !self.log_std_init.is_finite() {
-            return Err(invalid(
+            return Err(f.invalid(
                 "log_std_init",
                 format!("must be finite, got {}", self.log_std_init),
             ));
         }
-        let count = |field: &str, v: u32, max: u32| {
-            if (1..=max).contains(&v) {
-                Ok(())
-            } else {
-                Err(invalid(field, format!("must lie in 1..={max}, got {v}")))
-            }
-        };
-        count("epochs", self.epochs, 1_000)?;
-        count("minibatch_size", self.minibatch_size, 1 << 20)?;
-        count("segment_steps", self.segment_steps, 100_000)?;
+        f.within("epochs", self.epochs, 1..=1_000)?;
+        f.within("minibatch_size", self.minibatch_size, 1..=1 << 20)?;
+        f.within("segment_steps", self.segment_steps, 1..=100_000)?;
         if self.segments_per_iteration > 4_096 {
-            return Err(invalid(
+            return Err(f.invalid(
                 "segments_per_iteration",
                 format!(
                     "must lie in 0..=4096 (0: one per env), got {}",
@@ -216,7 +172,7 @@ impl PpoConfig {
             ));
         }
         if let Some(l) = &self.lagrangian {
-            in_open_unit("lagrangian.cost_limit", l.cost_limit, false)?;
+            f.unit("lagrangian.cost_limit", l.cost_limit, false)?;
             for (field, v) in [
                 ("lagrangian.multiplier_init", l.multiplier_init),
                 ("lagrangian.ki", l.ki),
@@ -224,16 +180,11 @@ impl PpoConfig {
                 ("lagrangian.kp_below", l.kp_below.unwrap_or(0.0)),
             ] {
                 if !(v.is_finite() && (0.0..=1e6).contains(&v)) {
-                    return Err(invalid(field, format!("must lie in [0, 1e6], got {v}")));
+                    return Err(f.invalid(field, format!("must lie in [0, 1e6], got {v}")));
                 }
             }
         }
-        if self.max_policy_lag > 1_000 {
-            return Err(invalid(
-                "max_policy_lag",
-                format!("must lie in 0..=1000, got {}", self.max_policy_lag),
-            ));
-        }
+        f.within("max_policy_lag", self.max_policy_lag, 0..=1000)?;
         Ok(())
     }
 }

@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use super::check::Fields;
 use super::ConfigError;
 
 /// `[remote]`.
@@ -62,68 +63,49 @@ impl Default for RemoteConfig {
 impl RemoteConfig {
     /// Range checks, each error naming `remote.<field>`.
     pub fn validate(&self, origin: &Path) -> Result<(), ConfigError> {
-        let invalid = |field: &str, reason: String| ConfigError::Invalid {
-            path: origin.to_path_buf(),
-            field: format!("remote.{field}"),
-            reason,
-        };
+        let f = Fields::new(origin, "remote.");
         if let Some(l) = &self.listen {
             let ok = l
                 .split_once('/')
                 .is_some_and(|(p, a)| (p == "tcp" || p == "tls") && a.rsplit_once(':').is_some());
             if !ok {
-                return Err(invalid(
+                return Err(f.invalid(
                     "listen",
                     format!("expected tcp/ADDR:PORT or tls/ADDR:PORT, got {l:?}"),
                 ));
             }
             if self.actors == 0 {
-                return Err(invalid(
+                return Err(f.invalid(
                     "actors",
-                    "a learner host that listens needs remote.actors >= 1".into(),
+                    "a learner host that listens needs remote.actors >= 1",
                 ));
             }
         }
-        if self.actors > 1_024 {
-            return Err(invalid(
-                "actors",
-                format!("must lie in 0..=1024, got {}", self.actors),
-            ));
-        }
-        if !(1..=4_096).contains(&self.window_batches) {
-            return Err(invalid(
-                "window_batches",
-                format!("must lie in 1..=4096, got {}", self.window_batches),
-            ));
-        }
-        if !(10..=600_000).contains(&self.ack_timeout_ms) {
-            return Err(invalid(
-                "ack_timeout_ms",
-                format!("must lie in 10..=600000, got {}", self.ack_timeout_ms),
-            ));
-        }
+        f.within("actors", self.actors, 0..=1024)?;
+        f.within("window_batches", self.window_batches, 1..=4096)?;
+        f.within("ack_timeout_ms", self.ack_timeout_ms, 10..=600000)?;
         if self.user.is_some() != self.password_file.is_some() {
-            return Err(invalid(
+            return Err(f.invalid(
                 if self.user.is_some() {
                     "password_file"
                 } else {
                     "user"
                 },
-                "user and password_file go together".into(),
+                "user and password_file go together",
             ));
         }
         if let Some(u) = &self.user {
             if u.is_empty() || u.contains(':') || u.chars().any(char::is_whitespace) {
-                return Err(invalid(
+                return Err(f.invalid(
                     "user",
                     format!("must be non-empty, without ':' or spaces, got {u:?}"),
                 ));
             }
         }
         if self.tls_certificate.is_some() != self.tls_private_key.is_some() {
-            return Err(invalid(
+            return Err(f.invalid(
                 "tls_private_key",
-                "tls_certificate and tls_private_key go together".into(),
+                "tls_certificate and tls_private_key go together",
             ));
         }
         Ok(())

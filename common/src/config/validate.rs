@@ -4,6 +4,7 @@
 
 use std::path::Path;
 
+use super::check::Fields;
 use super::{ConfigError, RunConfig};
 
 impl RunConfig {
@@ -11,47 +12,26 @@ impl RunConfig {
     // The negated comparisons are deliberate: `!(x >= 0.0)` also refuses NaN.
     #[allow(clippy::neg_cmp_op_on_partial_ord)]
     pub fn validate(&self, origin: &Path) -> Result<(), ConfigError> {
-        let invalid = |field: &str, reason: String| ConfigError::Invalid {
-            path: origin.to_path_buf(),
-            field: field.to_string(),
-            reason,
-        };
-        let positive = |field: &str, v: f64| {
-            if v.is_finite() && v > 0.0 {
-                Ok(())
-            } else {
-                Err(invalid(
-                    field,
-                    format!("must be a positive number, got {v}"),
-                ))
-            }
-        };
-        let at_least = |field: &str, v: u64, min: u64| {
-            if v >= min {
-                Ok(())
-            } else {
-                Err(invalid(field, format!("must be at least {min}, got {v}")))
-            }
-        };
+        let f = Fields::new(origin, "");
 
         let r = &self.run;
         if !r.name.is_empty() {
-            crate::RunId::new(&r.name).map_err(|e| invalid("run.name", e.to_string()))?;
+            crate::RunId::new(&r.name).map_err(|e| f.invalid("run.name", e.to_string()))?;
         }
         // A learner host that takes actors of other hosts may run none itself.
         if self.remote.listen.is_none() {
-            at_least("run.actors", r.actors as u64, 1)?;
+            f.at_least("run.actors", r.actors as u64, 1)?;
         }
-        at_least("run.episodes", r.episodes, 1)?;
-        at_least("run.restart_window_secs", r.restart_window_secs, 1)?;
+        f.at_least("run.episodes", r.episodes, 1)?;
+        f.at_least("run.restart_window_secs", r.restart_window_secs, 1)?;
         if r.max_restarts > 10_000 {
-            return Err(invalid(
+            return Err(f.invalid(
                 "run.max_restarts",
                 format!("must be at most 10000, got {}", r.max_restarts),
             ));
         }
         if r.restart_backoff_ms > 600_000 {
-            return Err(invalid(
+            return Err(f.invalid(
                 "run.restart_backoff_ms",
                 format!(
                     "must be at most 600000 (10 min), got {}",
@@ -61,70 +41,55 @@ impl RunConfig {
         }
 
         let e = &self.env;
-        positive("env.goal_threshold_m", e.delta_m() as f64)?;
+        f.positive("env.goal_threshold_m", e.delta_m() as f64)?;
         if e.goal_threshold_m < 0.0 {
-            return Err(invalid(
+            return Err(f.invalid(
                 "env.goal_threshold_m",
-                "must not be negative (0 = the task's)".into(),
+                "must not be negative (0 = the task's)",
             ));
         }
-        at_least("env.episode_steps", e.episode_steps as u64, 1)?;
-        positive("env.physics_dt_secs", e.physics_dt_secs as f64)?;
-        at_least("env.substeps", e.substeps as u64, 1)?;
-        positive("env.action_scale_m", e.action_scale_m as f64)?;
-        positive("env.target_radius_m", e.target_radius_m as f64)?;
+        f.at_least("env.episode_steps", e.episode_steps as u64, 1)?;
+        f.positive("env.physics_dt_secs", e.physics_dt_secs as f64)?;
+        f.at_least("env.substeps", e.substeps as u64, 1)?;
+        f.positive("env.action_scale_m", e.action_scale_m as f64)?;
+        f.positive("env.target_radius_m", e.target_radius_m as f64)?;
         if !(e.target_speed_m_per_s >= 0.0) {
-            return Err(invalid(
-                "env.target_speed_m_per_s",
-                "must not be negative".into(),
-            ));
+            return Err(f.invalid("env.target_speed_m_per_s", "must not be negative"));
         }
         if !(e.obstacle_speed_m_per_s >= 0.0) {
-            return Err(invalid(
-                "env.obstacle_speed_m_per_s",
-                "must not be negative".into(),
-            ));
+            return Err(f.invalid("env.obstacle_speed_m_per_s", "must not be negative"));
         }
         for (i, radius) in e.obstacle_radii_m.iter().enumerate() {
-            positive(&format!("env.obstacle_radii_m[{i}]"), *radius as f64)?;
+            f.positive(&format!("env.obstacle_radii_m[{i}]"), *radius as f64)?;
         }
         for axis in 0..3 {
             if !(e.workspace_min_m[axis] < e.workspace_max_m[axis]) {
-                return Err(invalid(
+                return Err(f.invalid(
                     "env.workspace_max_m",
                     format!("must exceed workspace_min_m on axis {axis}"),
                 ));
             }
             let margin = e.obstacle_radii_m.iter().cloned().fold(0.0, f32::max);
             if !(e.obstacle_box_max_m[axis] - e.obstacle_box_min_m[axis] > 2.0 * margin) {
-                return Err(invalid(
+                return Err(f.invalid(
                     "env.obstacle_box_max_m",
                     format!("the box must be wider than the largest obstacle on axis {axis}"),
                 ));
             }
         }
         if !(e.target_x_range_m[0] <= e.target_x_range_m[1]) {
-            return Err(invalid(
-                "env.target_x_range_m",
-                "must be [low, high]".into(),
-            ));
+            return Err(f.invalid("env.target_x_range_m", "must be [low, high]"));
         }
         if !(e.target_z_range_m[0] <= e.target_z_range_m[1]) {
-            return Err(invalid(
-                "env.target_z_range_m",
-                "must be [low, high]".into(),
-            ));
+            return Err(f.invalid("env.target_z_range_m", "must be [low, high]"));
         }
-        positive("env.target_y_limit_m", e.target_y_limit_m as f64)?;
+        f.positive("env.target_y_limit_m", e.target_y_limit_m as f64)?;
         if !(e.collision_distance_m >= 0.0) {
-            return Err(invalid(
-                "env.collision_distance_m",
-                "must not be negative".into(),
-            ));
+            return Err(f.invalid("env.collision_distance_m", "must not be negative"));
         }
-        positive("env.ik_damping", e.ik_damping as f64)?;
+        f.positive("env.ik_damping", e.ik_damping as f64)?;
         if !(0.0..=100.0).contains(&e.base_repulsion_gain) {
-            return Err(invalid(
+            return Err(f.invalid(
                 "env.base_repulsion_gain",
                 format!("{} is not in [0, 100]", e.base_repulsion_gain),
             ));
@@ -143,56 +108,47 @@ impl RunConfig {
             ("env.reward_obstacle_exponent", e.reward_obstacle_exponent),
         ] {
             if let Some(v) = v.filter(|v| !v.is_finite()) {
-                return Err(invalid(field, format!("must be a finite number, got {v}")));
+                return Err(f.invalid(field, format!("must be a finite number, got {v}")));
             }
         }
         let [ramp_a, ramp_b] = e.reward_ramp_updates;
         if ramp_a > ramp_b {
-            return Err(invalid(
+            return Err(f.invalid(
                 "env.reward_ramp_updates",
                 format!("must be [start, end] with start <= end, got [{ramp_a}, {ramp_b}]"),
             ));
         }
         if e.reward_obstacle_exponent.is_some_and(|p| p < 0.0) {
-            return Err(invalid(
-                "env.reward_obstacle_exponent",
-                "must not be negative".into(),
-            ));
+            return Err(f.invalid("env.reward_obstacle_exponent", "must not be negative"));
         }
         if e.urdf.as_os_str().is_empty() {
-            return Err(invalid("env.urdf", "must name a URDF file".into()));
+            return Err(f.invalid("env.urdf", "must name a URDF file"));
         }
 
         let a = &self.actor;
-        at_least("actor.envs_per_actor", a.envs_per_actor as u64, 1)?;
-        at_least(
+        f.at_least("actor.envs_per_actor", a.envs_per_actor as u64, 1)?;
+        f.at_least(
             "actor.publish_batch_transitions",
             a.publish_batch_transitions as u64,
             1,
         )?;
 
         let rp = &self.replay;
-        at_least("replay.capacity", rp.capacity, 1)?;
+        f.at_least("replay.capacity", rp.capacity, 1)?;
         if rp.min_size > rp.capacity {
-            return Err(invalid(
+            return Err(f.invalid(
                 "replay.min_size",
                 format!("{} exceeds replay.capacity {}", rp.min_size, rp.capacity),
             ));
         }
         if !(rp.priority_exponent >= 0.0) {
-            return Err(invalid(
-                "replay.priority_exponent",
-                "must not be negative".into(),
-            ));
+            return Err(f.invalid("replay.priority_exponent", "must not be negative"));
         }
         if !(0.0..=1.0).contains(&rp.importance_beta_start) {
-            return Err(invalid(
-                "replay.importance_beta_start",
-                "must lie in [0, 1]".into(),
-            ));
+            return Err(f.invalid("replay.importance_beta_start", "must lie in [0, 1]"));
         }
         if !(rp.samples_per_insert >= 0.0 && rp.samples_per_insert.is_finite()) {
-            return Err(invalid(
+            return Err(f.invalid(
                 "replay.samples_per_insert",
                 format!("must be 0 (off) or positive, got {}", rp.samples_per_insert),
             ));
@@ -200,7 +156,7 @@ impl RunConfig {
         if rp.samples_per_insert > 0.0 {
             let needed = rp.samples_per_insert.max(self.learner.batch_size as f64);
             if !(rp.samples_per_insert_error_buffer >= needed) {
-                return Err(invalid(
+                return Err(f.invalid(
                     "replay.samples_per_insert_error_buffer",
                     format!(
                         "must be at least max(samples_per_insert, learner.batch_size) = {needed}, \
@@ -214,31 +170,28 @@ impl RunConfig {
         self.ppo.validate(origin)?;
         self.remote.validate(origin)?;
         let l = &self.learner;
-        positive("learner.actor_lr", l.actor_lr)?;
-        positive("learner.critic_lr", l.critic_lr)?;
-        positive("learner.alpha_lr", l.alpha_lr)?;
-        positive("learner.initial_alpha", l.initial_alpha)?;
+        f.positive("learner.actor_lr", l.actor_lr)?;
+        f.positive("learner.critic_lr", l.critic_lr)?;
+        f.positive("learner.alpha_lr", l.alpha_lr)?;
+        f.positive("learner.initial_alpha", l.initial_alpha)?;
         if !(l.gamma > 0.0 && l.gamma <= 1.0) {
-            return Err(invalid(
+            return Err(f.invalid(
                 "learner.gamma",
                 format!("must lie in (0, 1], got {}", l.gamma),
             ));
         }
         if !(l.tau > 0.0 && l.tau <= 1.0) {
-            return Err(invalid(
-                "learner.tau",
-                format!("must lie in (0, 1], got {}", l.tau),
-            ));
+            return Err(f.invalid("learner.tau", format!("must lie in (0, 1], got {}", l.tau)));
         }
         if !(l.reward_scale > 0.0 && l.reward_scale.is_finite()) {
-            return Err(invalid(
+            return Err(f.invalid(
                 "learner.reward_scale",
                 format!("must be a positive number, got {}", l.reward_scale),
             ));
         }
-        at_least("learner.batch_size", l.batch_size as u64, 1)?;
+        f.at_least("learner.batch_size", l.batch_size as u64, 1)?;
         if l.batch_size > self.transport.max_batch {
-            return Err(invalid(
+            return Err(f.invalid(
                 "learner.batch_size",
                 format!(
                     "{} exceeds transport.max_batch {}",
@@ -247,53 +200,44 @@ impl RunConfig {
             ));
         }
         if l.batch_size as u64 > rp.capacity {
-            return Err(invalid(
-                "learner.batch_size",
-                "exceeds replay.capacity".into(),
-            ));
+            return Err(f.invalid("learner.batch_size", "exceeds replay.capacity"));
         }
-        at_least("learner.td3_policy_delay", l.td3_policy_delay as u64, 1)?;
-        at_least("learner.publish_every_updates", l.publish_every_updates, 1)?;
-        at_least(
+        f.at_least("learner.td3_policy_delay", l.td3_policy_delay as u64, 1)?;
+        f.at_least("learner.publish_every_updates", l.publish_every_updates, 1)?;
+        f.at_least(
             "learner.checkpoint_every_updates",
             l.checkpoint_every_updates,
             1,
         )?;
-        at_least("learner.keep_checkpoints", l.keep_checkpoints as u64, 1)?;
-        at_least("learner.threads", l.threads as u64, 1)?;
+        f.at_least("learner.keep_checkpoints", l.keep_checkpoints as u64, 1)?;
+        f.at_least("learner.threads", l.threads as u64, 1)?;
 
         let n = &self.nets;
-        at_least("nets.history_len", n.history_len as u64, 1)?;
-        at_least("nets.embed_dim", n.embed_dim as u64, 1)?;
-        at_least("nets.lstm_hidden", n.lstm_hidden as u64, 1)?;
+        f.at_least("nets.history_len", n.history_len as u64, 1)?;
+        f.at_least("nets.embed_dim", n.embed_dim as u64, 1)?;
+        f.at_least("nets.lstm_hidden", n.lstm_hidden as u64, 1)?;
         if n.hidden.is_empty() || n.hidden.contains(&0) {
-            return Err(invalid(
-                "nets.hidden",
-                "must list at least one non-zero layer width".into(),
-            ));
+            return Err(f.invalid("nets.hidden", "must list at least one non-zero layer width"));
         }
         if !(n.log_std_min < n.log_std_max) {
-            return Err(invalid(
-                "nets.log_std_max",
-                "must exceed nets.log_std_min".into(),
-            ));
+            return Err(f.invalid("nets.log_std_max", "must exceed nets.log_std_min"));
         }
 
         let t = &self.transport;
-        at_least(
+        f.at_least(
             "transport.transitions_buffer",
             t.transitions_buffer as u64,
             1,
         )?;
-        at_least("transport.episodes_buffer", t.episodes_buffer as u64, 1)?;
-        at_least("transport.max_batch", t.max_batch as u64, 1)?;
-        at_least(
+        f.at_least("transport.episodes_buffer", t.episodes_buffer as u64, 1)?;
+        f.at_least("transport.max_batch", t.max_batch as u64, 1)?;
+        f.at_least(
             "transport.weights_initial_bytes",
             t.weights_initial_bytes,
             1,
         )?;
-        at_least("transport.send_timeout_secs", t.send_timeout_secs, 1)?;
-        at_least(
+        f.at_least("transport.send_timeout_secs", t.send_timeout_secs, 1)?;
+        f.at_least(
             "transport.cleanup_interval_secs",
             t.cleanup_interval_secs,
             1,

@@ -21,7 +21,6 @@
 //! ([`super::hosts_peer`]).
 
 use std::collections::BTreeMap;
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
@@ -33,6 +32,7 @@ use serde::Serialize;
 
 use super::hosts_peer::{os, stop, ActorBridgeReport, LearnerBridgeReport};
 use crate::netns::{Hosts, LEARNER_ADDR};
+use crate::supervisor::stdout_lines;
 
 /// The port the learner host's bridge listens on.
 const PORT: u16 = 7447;
@@ -121,16 +121,7 @@ impl Peer {
             .stderr(err)
             .spawn()
             .with_context(|| format!("starting {what}"))?;
-        let stdout = child.stdout.take().context("a peer's stdout")?;
-        let (tx, lines) = mpsc::channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines() {
-                let Ok(line) = line else { break };
-                if tx.send(line).is_err() {
-                    break;
-                }
-            }
-        });
+        let lines = stdout_lines(&mut child).context("a peer's stdout")?;
         Ok(Self {
             what: what.into(),
             child,
