@@ -91,6 +91,10 @@ fn out_of_range_values_name_the_field_and_reason() {
             "[env]\nbase_action = \"apf\"\nbase_repulsion_gain = -1.0\n",
             "env.base_repulsion_gain",
         ),
+        (
+            "[learner]\nalgorithm = \"ppo\"\n\n[remote]\nlisten = \"tcp/127.0.0.1:7447\"\nactors = 2\n",
+            "remote.listen",
+        ),
     ] {
         let err = parse(text).expect_err(text);
         assert!(matches!(err, ConfigError::Invalid { .. }), "{text}: {err}");
