@@ -135,6 +135,16 @@ impl Supervised {
     }
 }
 
+/// Whether a run's learner gets cores of its own ([`spawn_child`]'s `pin`). SAC's and TD3's
+/// learner is the bottleneck and never waits, so it keeps its cores. PPO's learner waits for
+/// its actors' segments for part of every iteration and its actors for its weights: pinned,
+/// the learner's core idled while the actors queued on the other one (the full system on 2
+/// cores collected 4,497 env steps/s with 1.4 of the 2 cores busy). Unpinned, the actors at
+/// nice 19 still yield to the learner whenever it runs, and take both cores when it waits.
+pub(crate) fn pins_learner(config: &alsac_common::config::RunConfig) -> bool {
+    config.learner.algorithm != alsac_common::config::AlgorithmKind::Ppo
+}
+
 /// Starts `command` (argv[0] shown as `arg0`) with its output appended to `log`, compute
 /// threads limited to `threads`, and SIGTERM delivered to it when the launcher dies. With
 /// `pin` (a run with a learner), the learner and the rest get separate cores.
@@ -361,6 +371,46 @@ pub(crate) fn stop_children<'a>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The cores a child started as `arg0` may run on, as its `/proc/self/status` says.
+    fn allowed_cores(arg0: &str, pin: bool, dir: &Path) -> String {
+        let log = dir.join(format!("{arg0}-{pin}.log"));
+        let cmd: Vec<std::ffi::OsString> = vec![
+            "/bin/sh".into(),
+            "-c".into(),
+            "grep Cpus_allowed_list /proc/self/status".into(),
+        ];
+        let mut child = spawn_child("probe", arg0, &cmd, 1, &log, pin).expect("spawning sh");
+        assert!(child.wait().expect("waiting for sh").success());
+        let text = fs::read_to_string(&log).expect("the probe's log");
+        text.split(':').nth(1).expect("a Cpus_allowed_list line").trim().to_string()
+    }
+
+    #[test]
+    fn a_ppo_learner_shares_the_cores_and_an_off_policy_one_gets_its_own() {
+        let mut config = alsac_common::config::RunConfig::default();
+        assert!(pins_learner(&config), "SAC's learner keeps a core of its own");
+        config.learner.algorithm = alsac_common::config::AlgorithmKind::Ppo;
+        assert!(!pins_learner(&config), "PPO's learner waits on its actors");
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        if cores < 2 {
+            eprintln!("skipped: pinning needs 2 cores, this machine has {cores}");
+            return;
+        }
+        let dir = std::env::temp_dir().join(format!("alsac-pin-{}", std::process::id()));
+        fs::create_dir_all(&dir).expect("a temp dir");
+        let everything = allowed_cores("alsac-learner", false, &dir);
+        if !everything.starts_with("0-") {
+            eprintln!("skipped: this process may run on cores {everything}, not 0 and more");
+            let _ = fs::remove_dir_all(&dir);
+            return;
+        }
+        assert_eq!(allowed_cores("alsac-actor", false, &dir), everything);
+        assert_eq!(allowed_cores("alsac-learner", true, &dir), "0");
+        let rest = allowed_cores("alsac-actor", true, &dir);
+        assert!(rest != everything && !rest.starts_with('0'), "actors on {rest}");
+        let _ = fs::remove_dir_all(&dir);
+    }
 
     #[test]
     fn the_restart_budget_counts_only_the_recent_window_and_backs_off() {

@@ -138,6 +138,7 @@ pub(crate) fn phase(
     ]);
     // PPO runs no replay server: its actors' segments go to the learner.
     let on_policy = config.learner.algorithm == AlgorithmKind::Ppo;
+    let pin = with_learner && crate::supervisor::pins_learner(config);
     if !on_policy {
         kids.0.push((
             "replay".into(),
@@ -147,7 +148,7 @@ pub(crate) fn phase(
                 &cmd,
                 1,
                 &phase_dir.join("replay.log"),
-                with_learner,
+                pin,
             )?,
         ));
     }
@@ -167,7 +168,7 @@ pub(crate) fn phase(
                 &cmd,
                 config.learner.threads.max(1),
                 &phase_dir.join("learner.log"),
-                true,
+                pin,
             )?,
         ));
     }
@@ -186,7 +187,7 @@ pub(crate) fn phase(
                 &cmd,
                 1,
                 &phase_dir.join("bridge.log"),
-                with_learner,
+                pin,
             )?,
         ));
     }
@@ -201,7 +202,7 @@ pub(crate) fn phase(
                 &cmd,
                 1,
                 &phase_dir.join(format!("actor-{a}.log")),
-                with_learner,
+                pin,
             )?,
         ));
     }

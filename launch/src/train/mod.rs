@@ -233,6 +233,7 @@ fn supervise(
     replay_cmd.extend([os("--snapshot-dir"), dir.replay().into_os_string()]);
     // PPO is on-policy: its segments go from the actors to the learner, no replay server.
     let on_policy = config.learner.algorithm == AlgorithmKind::Ppo;
+    let pin = crate::supervisor::pins_learner(config);
     children.extend((!on_policy).then(|| Supervised {
         name: "replay".into(),
         arg0: "alsac-replay".into(),
@@ -243,7 +244,7 @@ fn supervise(
         restarts: 0,
         budget: RestartBudget::of(&config.run),
         restart_at: None,
-        pin: true,
+        pin,
     }));
     let mut learner_cmd = common("child-learner");
     learner_cmd.extend([
@@ -262,7 +263,7 @@ fn supervise(
         restarts: 0,
         budget: RestartBudget::of(&config.run),
         restart_at: None,
-        pin: true,
+        pin,
     });
     // Actors of other hosts come in through the bridge, which stops with the local actors
     // (their last batches go in before the replay server's final snapshot).
@@ -285,7 +286,7 @@ fn supervise(
             restarts: 0,
             budget: RestartBudget::of(&config.run),
             restart_at: None,
-            pin: true,
+            pin,
         });
     }
     for a in 0..config.run.actors {
@@ -308,7 +309,7 @@ fn supervise(
             restarts: 0,
             budget: RestartBudget::of(&config.run),
             restart_at: None,
-            pin: true,
+            pin,
         });
     }
     for c in &mut children {
