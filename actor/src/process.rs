@@ -357,6 +357,7 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
                 step: positions[i].1,
                 terminal: u8::from(o.terminal),
                 truncated: u8::from(o.truncated),
+                cost: u8::from(o.collided),
                 policy_version: version,
                 ..Transition::default()
             };

@@ -315,7 +315,7 @@ impl Envelope<'_> {
             if !finite {
                 return Err(bad(format!("transition {i} holds a NaN or infinity")));
             }
-            if t.terminal > 1 || t.truncated > 1 {
+            if t.terminal > 1 || t.truncated > 1 || t.cost > 1 {
                 return Err(bad(format!("transition {i} has a flag other than 0 or 1")));
             }
         }

@@ -95,6 +95,15 @@ fn out_of_range_values_name_the_field_and_reason() {
             "[learner]\nalgorithm = \"ppo\"\n\n[remote]\nlisten = \"tcp/127.0.0.1:7447\"\nactors = 2\n",
             "remote.listen",
         ),
+        (
+            "[learner.lagrangian]\ncost_limit = 0.0\n",
+            "learner.lagrangian.cost_limit",
+        ),
+        ("[learner.lagrangian]\nki = -1.0\n", "learner.lagrangian.ki"),
+        (
+            "[learner]\nalgorithm = \"ppo\"\n\n[learner.lagrangian]\n",
+            "learner.lagrangian",
+        ),
     ] {
         let err = parse(text).expect_err(text);
         assert!(matches!(err, ConfigError::Invalid { .. }), "{text}: {err}");

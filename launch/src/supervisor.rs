@@ -383,13 +383,20 @@ mod tests {
         let mut child = spawn_child("probe", arg0, &cmd, 1, &log, pin).expect("spawning sh");
         assert!(child.wait().expect("waiting for sh").success());
         let text = fs::read_to_string(&log).expect("the probe's log");
-        text.split(':').nth(1).expect("a Cpus_allowed_list line").trim().to_string()
+        text.split(':')
+            .nth(1)
+            .expect("a Cpus_allowed_list line")
+            .trim()
+            .to_string()
     }
 
     #[test]
     fn a_ppo_learner_shares_the_cores_and_an_off_policy_one_gets_its_own() {
         let mut config = alsac_common::config::RunConfig::default();
-        assert!(pins_learner(&config), "SAC's learner keeps a core of its own");
+        assert!(
+            pins_learner(&config),
+            "SAC's learner keeps a core of its own"
+        );
         config.learner.algorithm = alsac_common::config::AlgorithmKind::Ppo;
         assert!(!pins_learner(&config), "PPO's learner waits on its actors");
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
@@ -408,7 +415,10 @@ mod tests {
         assert_eq!(allowed_cores("alsac-actor", false, &dir), everything);
         assert_eq!(allowed_cores("alsac-learner", true, &dir), "0");
         let rest = allowed_cores("alsac-actor", true, &dir);
-        assert!(rest != everything && !rest.starts_with('0'), "actors on {rest}");
+        assert!(
+            rest != everything && !rest.starts_with('0'),
+            "actors on {rest}"
+        );
         let _ = fs::remove_dir_all(&dir);
     }
 

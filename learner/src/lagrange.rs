@@ -1,14 +1,17 @@
-//! PPO-Lagrangian's multiplier (`[ppo.lagrangian]`): the constraint "at most `cost_limit` of the
+//! The Lagrangian multiplier of PPO-Lagrangian (`[ppo.lagrangian]`) and SAC-Lagrangian
+//! (`[learner.lagrangian]`): the constraint "at most `cost_limit` of the
 //! steps collide" held by a multiplier on the collision cost that follows the measured cost
 //! rate, with the PID update of Stooke, Achiam and Abbeel 2020 ("Responsive safety in
 //! reinforcement learning by PID Lagrangian methods") without its derivative term: the
 //! integral is the classic Lagrangian's gradient ascent on the multiplier, the proportional
 //! term damps its overshoot (optionally one-sided: `kp_below`, its gain under the limit).
-//! Each iteration trains on `reward - multiplier x cost`.
+//! Each PPO iteration, or each SAC update, trains on `reward - multiplier x cost` (for SAC this
+//! is RCPO's penalised reward, Tessler, Mankowitz and Mannor 2019, with the cost rate measured
+//! from the actors' episodes: `process`).
 //!
 //! Its state (the integral and the multiplier) is training state like Adam's moments and is
-//! kept in a checkpoint's `optimizer` group under `lagrange.`, so that a resumed run goes on
-//! with the multiplier the killed one had.
+//! kept in a checkpoint (PPO: its `optimizer` group under `lagrange.`; SAC: a group of its
+//! own, `lagrange`), so that a resumed run goes on with the multiplier the killed one had.
 
 use std::collections::HashMap;
 
@@ -18,7 +21,7 @@ use alsac_common::nets::candle::{DType, Device, Tensor};
 use crate::algorithm::{AlgorithmError, CandleError};
 
 /// Where the multiplier's state lives in the `optimizer` group of a checkpoint.
-pub(super) const LAGRANGE_PREFIX: &str = "lagrange.";
+pub(crate) const LAGRANGE_PREFIX: &str = "lagrange.";
 
 /// The multiplier and its integral.
 #[derive(Debug, Clone, PartialEq)]
@@ -43,6 +46,11 @@ impl Lagrange {
         self.multiplier
     }
 
+    /// The share of colliding steps allowed.
+    pub fn limit(&self) -> f64 {
+        self.cfg.cost_limit
+    }
+
     /// Takes one rollout's cost rate (the share of its steps that collided) and returns the
     /// multiplier the iteration trains with.
     pub fn observe(&mut self, cost_rate: f64) -> f64 {
@@ -63,7 +71,7 @@ impl Lagrange {
         out.extend(rewards.iter().zip(costs).map(|(r, c)| r - m * c));
     }
 
-    pub(super) fn tensors(&self, dev: &Device) -> Result<HashMap<String, Tensor>, CandleError> {
+    pub(crate) fn tensors(&self, dev: &Device) -> Result<HashMap<String, Tensor>, CandleError> {
         let mut out = HashMap::new();
         out.insert(
             "integral".into(),
@@ -78,7 +86,7 @@ impl Lagrange {
 
     /// The state a checkpoint kept, for `cfg` (its gains and limit are the config's, which a
     /// resumed run may change).
-    pub(super) fn from_tensors(
+    pub(crate) fn from_tensors(
         cfg: &LagrangianConfig,
         t: &HashMap<String, Tensor>,
     ) -> Result<Self, AlgorithmError> {
@@ -108,9 +116,114 @@ impl Lagrange {
     }
 }
 
+/// Env steps of finished episodes per step of SAC's multiplier: one PPO iteration of the default
+/// config (8 segments of 256 steps), so that `ki` and `kp` mean the same per env step in both.
+pub const LAGRANGE_WINDOW_STEPS: u64 = 2_048;
+
+/// The cost rate of the actors' recent episodes, for an off-policy learner that never sees
+/// its own rollouts: colliding steps over steps of the episodes finished since the last full
+/// window of [`LAGRANGE_WINDOW_STEPS`].
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct CostWindow {
+    collided: u64,
+    steps: u64,
+}
+
+impl CostWindow {
+    /// Adds one finished episode; returns the window's cost rate once it holds at least
+    /// `LAGRANGE_WINDOW_STEPS` steps (and starts the next window).
+    pub fn add(&mut self, collision_steps: u32, length_steps: u32) -> Option<f64> {
+        self.collided += u64::from(collision_steps.min(length_steps));
+        self.steps += u64::from(length_steps);
+        if self.steps < LAGRANGE_WINDOW_STEPS {
+            return None;
+        }
+        let rate = self.collided as f64 / self.steps as f64;
+        *self = Self::default();
+        Some(rate)
+    }
+}
+
+impl Lagrange {
+    /// Adds the state to a checkpoint's `optimizer` group (under `lagrange.`), where the
+    /// algorithms' own restore never looks.
+    pub fn save_into(
+        &self,
+        state: &mut crate::algorithm::AlgorithmState,
+    ) -> Result<(), AlgorithmError> {
+        let opt = state.groups.entry("optimizer".into()).or_default();
+        for (name, t) in self.tensors(&Device::Cpu)? {
+            opt.insert(format!("{LAGRANGE_PREFIX}{name}"), t);
+        }
+        Ok(())
+    }
+
+    /// The multiplier of a resumed run: from `state`'s `optimizer` group, or new when it holds
+    /// none (no checkpoint, or one from before the run had a constraint).
+    pub fn resume(
+        cfg: &LagrangianConfig,
+        state: Option<&crate::algorithm::AlgorithmState>,
+    ) -> Result<Self, AlgorithmError> {
+        let saved: HashMap<String, Tensor> = state
+            .and_then(|s| s.groups.get("optimizer"))
+            .map(|opt| {
+                opt.iter()
+                    .filter_map(|(k, t)| {
+                        k.strip_prefix(LAGRANGE_PREFIX)
+                            .map(|n| (n.to_string(), t.clone()))
+                    })
+                    .collect()
+            })
+            .unwrap_or_default();
+        if saved.is_empty() {
+            Ok(Self::new(cfg))
+        } else {
+            Self::from_tensors(cfg, &saved)
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_cost_window_reports_once_per_2048_steps_of_episodes() {
+        let mut w = CostWindow::default();
+        for _ in 0..20 {
+            assert_eq!(w.add(25, 100), None);
+        }
+        // The 21st episode fills the window: 21 x 25 of 2,100 steps collided.
+        assert_eq!(w.add(25, 100), Some(0.25));
+        // And the next window starts empty.
+        assert_eq!(w.add(2_048, 2_048), Some(1.0));
+        // A count above the length (a malformed summary) is capped at the length.
+        assert_eq!(w.add(5_000, 2_048), Some(1.0));
+        assert_eq!(w.add(0, 2_048), Some(0.0));
+    }
+
+    #[test]
+    fn a_resumed_run_keeps_the_multiplier_and_a_new_one_starts_from_the_config() {
+        let mut l = Lagrange::new(&cfg());
+        l.observe(0.6);
+        let mut state = crate::algorithm::AlgorithmState {
+            algorithm: "sac".into(),
+            groups: Default::default(),
+            updates: 7,
+            rng: [1, 2, 3, 4],
+            log_alpha: Some(0.0),
+        };
+        assert_eq!(
+            Lagrange::resume(&cfg(), Some(&state)).expect("new"),
+            Lagrange::new(&cfg())
+        );
+        l.save_into(&mut state).expect("saved");
+        assert_eq!(Lagrange::resume(&cfg(), Some(&state)).expect("resumed"), l);
+        assert_eq!(
+            Lagrange::resume(&cfg(), None).expect("new"),
+            Lagrange::new(&cfg())
+        );
+    }
 
     fn cfg() -> LagrangianConfig {
         LagrangianConfig {

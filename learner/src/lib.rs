@@ -7,6 +7,7 @@ pub mod algorithm;
 pub mod checkpoint;
 pub mod cli;
 pub mod fused;
+pub mod lagrange;
 pub mod ppo;
 pub mod ppo_process;
 pub mod process;

@@ -1,7 +1,9 @@
 //! The learner process's loop: resume from the newest checkpoint, pull batches from the replay
 //! server, update, send new priorities, broadcast weights every `publish_every_updates`
 //! (version = update count), write metrics, checkpoint every `checkpoint_every_updates` or
-//! `checkpoint_every_secs` and when stopped.
+//! `checkpoint_every_secs` and when stopped. With `[learner.lagrangian]` it also reads the
+//! actors' episode summaries, steps the multiplier on their cost rate (`lagrange`) and
+//! charges every sampled reward `multiplier x cost` before the update.
 
 use std::collections::BTreeMap;
 use std::fs;
@@ -14,20 +16,21 @@ use alsac_common::nets::{config_hash, export_safetensors, WeightsError};
 use alsac_common::transport::topology::Topology;
 use alsac_common::transport::{Transport, TransportError};
 use alsac_common::wire::{
-    BatchLayout, LearnerStats, OwnedBatch, PolicyVersion, PriorityUpdate, SampleStatus,
-    SampledBatch, SenderId, ACTION_DIM, OBS_DIM,
+    BatchLayout, EpisodeSummary, LearnerStats, OwnedBatch, PolicyVersion, PriorityUpdate,
+    SampleStatus, SampledBatch, SenderId, ACTION_DIM, OBS_DIM,
 };
 use alsac_common::{RunId, Shutdown};
 
 use crate::algorithm::{Algorithm, AlgorithmError, TrainBatch, UpdateStats};
 use crate::build;
 use crate::checkpoint::{self, CheckpointError};
+use crate::lagrange::{CostWindow, Lagrange};
 
 /// Added to |TD error| so that no item's priority is ever 0.
 pub const PRIORITY_EPSILON: f32 = 1e-3;
 /// Columns of `learner.csv`.
 pub const METRICS_HEADER: &str =
-    "updates,wall_secs,critic_loss,actor_loss,alpha,entropy,mean_q,updates_per_sec,sampled_transitions";
+    "updates,wall_secs,critic_loss,actor_loss,alpha,entropy,mean_q,updates_per_sec,sampled_transitions,cost_rate,multiplier";
 
 /// What the learner needs to run.
 #[derive(Debug, Clone)]
@@ -161,6 +164,8 @@ impl Metrics {
         })
     }
 
+    /// One row; the last two columns (the constraint's cost rate and multiplier) are empty
+    /// without `[learner.lagrangian]`, the cost rate until its first window is full.
     fn row(
         &mut self,
         updates: u64,
@@ -168,10 +173,15 @@ impl Metrics {
         s: &UpdateStats,
         ups: f64,
         sampled: u64,
+        constraint: Option<(Option<f64>, f64)>,
     ) -> Result<(), LearnerError> {
+        let (cost, multiplier) = match constraint {
+            Some((c, m)) => (c.map(|c| c.to_string()).unwrap_or_default(), m.to_string()),
+            None => (String::new(), String::new()),
+        };
         writeln!(
             self.file,
-            "{updates},{wall:.3},{},{},{},{},{},{ups:.2},{sampled}",
+            "{updates},{wall:.3},{},{},{},{},{},{ups:.2},{sampled},{cost},{multiplier}",
             s.critic_loss, s.actor_loss, s.alpha, s.entropy, s.mean_q
         )
         .and_then(|_| self.file.flush())
@@ -183,10 +193,16 @@ impl Metrics {
 }
 
 /// Copies a sampled batch out of shared memory (168 kB at the paper's sizes) into `local`, so
-/// that the response can be released and the next request sent before the update runs; the
-/// rewards multiplied by `reward_scale`.
-fn copy_scaled(local: &mut OwnedBatch, b: &SampledBatch<'_>, reward_scale: f32) {
+/// that the response can be released and the next request sent before the update runs; each
+/// reward charged `multiplier x cost` (0 without a constraint), then multiplied by
+/// `reward_scale`.
+fn copy_scaled(local: &mut OwnedBatch, b: &SampledBatch<'_>, reward_scale: f32, multiplier: f32) {
     local.copy_from(b);
+    if multiplier != 0.0 {
+        for (r, c) in local.rewards.iter_mut().zip(&local.costs) {
+            *r -= multiplier * c;
+        }
+    }
     if reward_scale != 1.0 {
         for r in &mut local.rewards {
             *r *= reward_scale;
@@ -216,12 +232,26 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
         .as_ref()
         .map(|c| c.manifest.counters.clone())
         .unwrap_or_default();
+    let mut lagrange = learner
+        .lagrangian
+        .as_ref()
+        .map(|cfg| Lagrange::resume(cfg, resumed.as_ref().map(|c| &c.state)))
+        .transpose()?;
     let resumed_from = resumed.as_ref().map(|c| c.path.clone());
     if let Some(c) = &resumed {
         eprintln!(
             "learner: resumed from {} at update {}",
             c.path.display(),
             algorithm.updates()
+        );
+    }
+    if let Some(l) = &lagrange {
+        eprintln!(
+            "learner: collision constraint at most {} of steps, multiplier {} (stepped every {} \
+             env steps of finished episodes)",
+            l.limit(),
+            l.multiplier(),
+            crate::lagrange::LAGRANGE_WINDOW_STEPS
         );
     }
     drop(resumed);
@@ -242,6 +272,13 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
     };
     let mut stats_out = transport.learner_stats_publisher()?;
     let mut metrics = Metrics::open(&settings.metrics_path)?;
+    // The constraint's measurement: the actors' finished episodes (only read with one).
+    let mut episodes_in = match lagrange {
+        Some(_) => Some(transport.episodes_subscriber()?),
+        None => None,
+    };
+    let mut cost_window = CostWindow::default();
+    let mut last_cost_rate: Option<f64> = None;
 
     let publish = |algorithm: &dyn Algorithm,
                    weights: &mut alsac_common::transport::WeightsPublisher|
@@ -268,6 +305,7 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
     let mut prio_buf = Vec::with_capacity(b as usize);
 
     let save = |algorithm: &dyn Algorithm,
+                lagrange: Option<&Lagrange>,
                 counters: &mut BTreeMap<String, u64>,
                 sampled_here: u64|
      -> Result<PathBuf, LearnerError> {
@@ -276,7 +314,10 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
             trained_before + started.elapsed().as_secs(),
         );
         counters.insert("sampled_transitions".into(), sampled_before + sampled_here);
-        let state = algorithm.state()?;
+        let mut state = algorithm.state()?;
+        if let Some(l) = lagrange {
+            l.save_into(&mut state)?;
+        }
         Ok(checkpoint::save(
             &settings.checkpoint_dir,
             &state,
@@ -297,6 +338,16 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
         action_dim: ACTION_DIM,
     });
     while !shutdown.is_triggered() && settings.max_updates.is_none_or(|m| algorithm.updates() < m) {
+        // Drained on every pass, waits included: the actors' episodes block when a subscriber's
+        // buffer is full, and during the warm-up the replay answers nothing for a while.
+        if let (Some(l), Some(sub)) = (lagrange.as_mut(), episodes_in.as_mut()) {
+            sub.drain(usize::MAX, |_, e: &EpisodeSummary| {
+                if let Some(rate) = cost_window.add(e.collision_steps, e.length_steps) {
+                    last_cost_rate = Some(rate);
+                    l.observe(rate);
+                }
+            })?;
+        }
         let beta = config.replay.importance_beta(algorithm.updates());
         let policy = PolicyVersion(algorithm.updates());
         let (max_wait, timeout) = (Duration::from_millis(100), Duration::from_millis(500));
@@ -339,7 +390,13 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
                 found: batch.layout.history_len as u32,
             });
         }
-        copy_scaled(&mut local, &batch, config.learner.reward_scale as f32);
+        let multiplier = lagrange.as_ref().map_or(0.0, |l| l.multiplier() as f32);
+        copy_scaled(
+            &mut local,
+            &batch,
+            config.learner.reward_scale as f32,
+            multiplier,
+        );
         drop(response);
         pending = Some(client.request(b, beta, max_wait, PolicyVersion(algorithm.updates()))?);
         let train = TrainBatch::of(&local.view());
@@ -381,6 +438,7 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
                 &stats,
                 updates_per_sec,
                 sampled_total,
+                lagrange.as_ref().map(|l| (last_cost_rate, l.multiplier())),
             )?;
             // Actors that joined since the last publication get the newest weights now (the
             // service keeps one sample of history), not only at the next publication, which
@@ -405,12 +463,22 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
         let due_time =
             last_checkpoint.elapsed() >= Duration::from_secs(learner.checkpoint_every_secs.max(1));
         if due_updates || due_time {
-            save(algorithm.as_ref(), &mut counters, sampled_here)?;
+            save(
+                algorithm.as_ref(),
+                lagrange.as_ref(),
+                &mut counters,
+                sampled_here,
+            )?;
             last_checkpoint = Instant::now();
             last_checkpoint_updates = updates;
         }
     }
-    let final_checkpoint = Some(save(algorithm.as_ref(), &mut counters, sampled_here)?);
+    let final_checkpoint = Some(save(
+        algorithm.as_ref(),
+        lagrange.as_ref(),
+        &mut counters,
+        sampled_here,
+    )?);
     if algorithm.updates() != published_version {
         published_version = publish(algorithm.as_ref(), &mut weights)?;
     }
@@ -430,7 +498,7 @@ mod tests {
     use alsac_common::wire::{BatchLayout, OwnedBatch, SampledBatch};
 
     #[test]
-    fn the_reward_scale_multiplies_only_the_rewards() {
+    fn the_reward_scale_multiplies_only_the_rewards_and_the_multiplier_charges_costs() {
         let states = [0.5f32; 2 * 2 * 3];
         let mask = [1.0f32; 4];
         let actions = [0.25f32; 4];
@@ -451,15 +519,20 @@ mod tests {
             rewards: &rewards,
             terminals: &zeros,
             truncations: &zeros,
+            costs: &[0.0, 1.0],
             weights: &ones,
         };
         let mut local = OwnedBatch::zeroed(batch.layout);
-        copy_scaled(&mut local, &batch, 0.5);
+        copy_scaled(&mut local, &batch, 0.5, 0.0);
         assert_eq!(local.rewards, vec![-150.0, 7.5]);
         assert_eq!(local.states, states.to_vec());
         assert_eq!(local.actions, actions.to_vec());
         assert_eq!(local.weights, ones.to_vec());
-        copy_scaled(&mut local, &batch, 1.0);
+        copy_scaled(&mut local, &batch, 1.0, 0.0);
         assert_eq!(local.rewards, rewards.to_vec());
+        // The constraint charges the colliding item only, before the scale.
+        copy_scaled(&mut local, &batch, 0.5, 3.0);
+        assert_eq!(local.rewards, vec![-150.0, 6.0]);
+        assert_eq!(local.costs, vec![0.0, 1.0]);
     }
 }

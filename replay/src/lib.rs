@@ -170,10 +170,11 @@ impl ReplayTable {
                             [i * layout.action_dim..(i + 1) * layout.action_dim],
                     },
                 );
-                let (reward, terminal, truncated) = self.table.scalars(key);
-                out.rewards[i] = reward;
-                out.terminals[i] = f32::from(u8::from(terminal));
-                out.truncations[i] = f32::from(u8::from(truncated));
+                let one = self.table.scalars(key);
+                out.rewards[i] = one.reward;
+                out.terminals[i] = f32::from(u8::from(one.terminal));
+                out.truncations[i] = f32::from(u8::from(one.truncated));
+                out.costs[i] = f32::from(u8::from(one.cost));
             }
             start += chunk;
         }

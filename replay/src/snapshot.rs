@@ -4,7 +4,9 @@
 //!
 //! Format (native little-endian, `snapshot-<inserted, 20 digits>.bin`): magic `ALSACRPL`,
 //! format version, capacity, inserted count, sampler state, rate-limiter counters, RNG state,
-//! the episode stream tails, then the columns of the held slots, then the CRC.
+//! the episode stream tails, then the columns of the held slots, then the CRC. Version 2 added
+//! the cost column; a version-1 snapshot (written before transitions carried a cost) is read
+//! with every cost 0.
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -18,7 +20,7 @@ use crate::table::{StreamTail, Table};
 use crate::{ReplayError, ReplayTable};
 
 const MAGIC: &[u8; 8] = b"ALSACRPL";
-const FORMAT_VERSION: u32 = 1;
+const FORMAT_VERSION: u32 = 2;
 const KEEP: usize = 2;
 
 struct CrcWriter<W: Write> {
@@ -146,6 +148,7 @@ fn write_body(w: &mut impl Write, replay: &ReplayTable) -> std::io::Result<()> {
     w.write_all(bytemuck::cast_slice(&p.rewards[..len]))?;
     w.write_all(&p.terminals[..len])?;
     w.write_all(&p.truncations[..len])?;
+    w.write_all(&p.costs[..len])?;
     w.write_all(bytemuck::cast_slice(&p.prev[..len]))?;
     match &replay.priorities {
         None => w.write_all(&[0u8])?,
@@ -221,9 +224,9 @@ pub fn read(path: &Path, template: &ReplayTable) -> Result<ReplayTable, ReplayEr
         return Err(fail("not a replay snapshot (bad magic)".into()));
     }
     let version = r.u32().map_err(&fail)?;
-    if version != FORMAT_VERSION {
+    if !(1..=FORMAT_VERSION).contains(&version) {
         return Err(fail(format!(
-            "format version {version}, this build reads {FORMAT_VERSION}"
+            "format version {version}, this build reads 1..={FORMAT_VERSION}"
         )));
     }
     let capacity = r.u64().map_err(&fail)? as usize;
@@ -286,6 +289,12 @@ pub fn read(path: &Path, template: &ReplayTable) -> Result<ReplayTable, ReplayEr
     terminals.resize(capacity, 0);
     let mut truncations = r.vec::<u8>(len).map_err(&fail)?;
     truncations.resize(capacity, 0);
+    let mut costs = if version >= 2 {
+        r.vec::<u8>(len).map_err(&fail)?
+    } else {
+        Vec::new()
+    };
+    costs.resize(capacity, 0);
     let mut prev = r.vec::<u64>(len).map_err(&fail)?;
     prev.resize(capacity, crate::table::NO_KEY);
     let prioritized = r.u8().map_err(&fail)? != 0;
@@ -333,6 +342,7 @@ pub fn read(path: &Path, template: &ReplayTable) -> Result<ReplayTable, ReplayEr
         rewards,
         terminals,
         truncations,
+        costs,
         prev,
         streams,
     );

@@ -40,6 +40,7 @@ pub struct Table {
     rewards: Vec<f32>,
     terminals: Vec<u8>,
     truncations: Vec<u8>,
+    costs: Vec<u8>,
     prev: Vec<u64>,
     streams: BTreeMap<(ActorId, EnvId), StreamTail>,
 }
@@ -80,13 +81,14 @@ impl Table {
             rewards: resident(vec![0.0; capacity]),
             terminals: resident(vec![0; capacity]),
             truncations: resident(vec![0; capacity]),
+            costs: resident(vec![0; capacity]),
             prev: vec![NO_KEY; capacity],
             streams: BTreeMap::new(),
         }
     }
 
     /// Bytes held per transition slot.
-    pub const BYTES_PER_ITEM: usize = (2 * OBS_DIM + ACTION_DIM + 1) * 4 + 2 + 8;
+    pub const BYTES_PER_ITEM: usize = (2 * OBS_DIM + ACTION_DIM + 1) * 4 + 3 + 8;
 
     /// Bytes held by the columns.
     pub fn bytes(&self) -> usize {
@@ -161,6 +163,7 @@ impl Table {
         self.rewards[s] = t.reward;
         self.terminals[s] = t.terminal;
         self.truncations[s] = t.truncated;
+        self.costs[s] = t.cost;
         self.prev[s] = prev;
         self.streams.insert(
             stream,
@@ -175,14 +178,15 @@ impl Table {
         key
     }
 
-    /// Reward, terminal and truncation flags of a live key.
-    pub fn scalars(&self, key: u64) -> (f32, bool, bool) {
+    /// Reward, terminal, truncation and cost flags of a live key.
+    pub fn scalars(&self, key: u64) -> Scalars {
         let s = self.slot(key);
-        (
-            self.rewards[s],
-            self.terminals[s] != 0,
-            self.truncations[s] != 0,
-        )
+        Scalars {
+            reward: self.rewards[s],
+            terminal: self.terminals[s] != 0,
+            truncated: self.truncations[s] != 0,
+            cost: self.costs[s] != 0,
+        }
     }
 
     /// Writes the window of `key` (history `k`): `states[0..k]` are `s_{t-k+1} .. s_t`,
@@ -225,6 +229,7 @@ impl Table {
             rewards: &self.rewards,
             terminals: &self.terminals,
             truncations: &self.truncations,
+            costs: &self.costs,
             prev: &self.prev,
             streams: &self.streams,
         }
@@ -241,6 +246,7 @@ impl Table {
         rewards: Vec<f32>,
         terminals: Vec<u8>,
         truncations: Vec<u8>,
+        costs: Vec<u8>,
         prev: Vec<u64>,
         streams: BTreeMap<(ActorId, EnvId), StreamTail>,
     ) -> Self {
@@ -253,10 +259,24 @@ impl Table {
             rewards,
             terminals,
             truncations,
+            costs,
             prev,
             streams,
         }
     }
+}
+
+/// The one-float columns of an item.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Scalars {
+    /// The reward received.
+    pub reward: f32,
+    /// `next_obs` is terminal.
+    pub terminal: bool,
+    /// The episode was cut by the time limit after this step.
+    pub truncated: bool,
+    /// The step collided (the constraint's cost).
+    pub cost: bool,
 }
 
 /// Borrowed columns of a [`Table`].
@@ -269,6 +289,7 @@ pub(crate) struct TableParts<'a> {
     pub rewards: &'a [f32],
     pub terminals: &'a [u8],
     pub truncations: &'a [u8],
+    pub costs: &'a [u8],
     pub prev: &'a [u64],
     pub streams: &'a BTreeMap<(ActorId, EnvId), StreamTail>,
 }

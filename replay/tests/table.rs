@@ -17,6 +17,8 @@ fn tagged(actor: u32, env: u32, episode: u64, step: u32, last: bool) -> Transiti
         episode: EpisodeId(episode),
         step,
         truncated: u8::from(last),
+        // Every third step collides, so the cost column is checked like the others.
+        cost: u8::from(step % 3 == 1),
         reward: step as f32,
         ..Transition::default()
     };
@@ -77,6 +79,11 @@ fn sampled_windows_never_mix_episodes_or_actors() {
             assert_eq!(last[3], current[3] + 1.0);
             assert_eq!(cols.rewards[i], current[3], "reward belongs to step t");
             assert_eq!(cols.truncations[i] == 1.0, current[3] == 6.0);
+            assert_eq!(
+                cols.costs[i] == 1.0,
+                current[3] as u32 % 3 == 1,
+                "cost of step t"
+            );
             for j in 0..k - 1 {
                 let s = &states[j * OBS_DIM..j * OBS_DIM + 4];
                 if mask[j] == 1.0 {

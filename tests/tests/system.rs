@@ -119,6 +119,102 @@ fn a_short_run_writes_checkpoints_metrics_and_plots_and_its_counters_add_up() ->
     Ok(())
 }
 
+/// `(updates, cost_rate, multiplier)` of every row of a SAC learner's `learner.csv`.
+fn constraint_rows(csv: &str) -> Result<Vec<(u64, Option<f64>, f64)>> {
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().context("a header")?.split(',').collect();
+    let col = |name: &str| {
+        header
+            .iter()
+            .position(|h| *h == name)
+            .context(name.to_string())
+    };
+    let (cost, mult) = (col("cost_rate")?, col("multiplier")?);
+    lines
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            let rate = match f[cost] {
+                "" => None,
+                c => Some(c.parse::<f64>()?),
+            };
+            Ok((f[0].parse()?, rate, f[mult].parse()?))
+        })
+        .collect()
+}
+
+#[test]
+fn a_sac_lagrangian_run_steps_its_multiplier_on_the_episodes_and_resume_keeps_it() -> Result<()> {
+    let root = scratch("lagrange");
+    let config = root.join("lagrange.toml");
+    // A limit no policy of the smoke scene meets and no proportional term: the multiplier can
+    // only rise, by ki x (rate - limit) at every 2,048 env steps of finished episodes.
+    std::fs::write(
+        &config,
+        read(&smoke())
+            + "\n[learner.lagrangian]\ncost_limit = 0.001\nmultiplier_init = 1.0\nki = 2.0\nkp = 0.0\n",
+    )?;
+    let run = root.join("run");
+    let mut cmd = Command::new(alsac()?);
+    cmd.args(["train", "--config"])
+        .arg(&config)
+        .arg("--run-dir")
+        .arg(&run)
+        .args(["--episodes", "300"]);
+    let out = outcome(&mut Proc::spawn(cmd)?, Duration::from_secs(300))?;
+    assert_eq!(out["interrupted"], false, "{out}");
+    let rows = constraint_rows(&read(&run.join("metrics/learner.csv")))?;
+    assert!(!rows.is_empty());
+    // Before the first full window the multiplier is the config's; after it, it has risen by
+    // ki x (rate - limit) for each window, and every measured rate is a rate.
+    assert_eq!(rows[0].2, 1.0, "{:?}", rows[0]);
+    let measured: Vec<_> = rows.iter().filter(|r| r.1.is_some()).collect();
+    assert!(
+        !measured.is_empty(),
+        "no cost window filled in 6,000 env steps"
+    );
+    for (_, rate, m) in &measured {
+        let rate = rate.expect("measured");
+        assert!((0.0..=1.0).contains(&rate), "{rate}");
+        assert!(
+            *m >= 1.0 + 2.0 * (rate - 0.001) - 1e-9,
+            "{m} after a window at {rate}"
+        );
+    }
+    assert!(
+        rows.windows(2).all(|w| w[1].2 >= w[0].2),
+        "it only rises here"
+    );
+    let before = *rows.last().expect("rows");
+
+    // Resumed for 60 more episodes: the learner starts from the checkpoint's multiplier, not
+    // from the config's.
+    let cfg_path = run.join("config.toml");
+    let text = read(&cfg_path);
+    let more = text.replacen("episodes = 300", "episodes = 360", 1);
+    assert_ne!(more, text, "config.toml names run.episodes");
+    std::fs::write(&cfg_path, more)?;
+    let mut cmd = Command::new(alsac()?);
+    cmd.arg("resume").arg(&run);
+    let out = outcome(&mut Proc::spawn(cmd)?, Duration::from_secs(300))?;
+    assert!(u(&out, &["episodes"]) >= 360, "{out}");
+    let log = read(&run.join("logs/learner.log"));
+    assert!(
+        log.contains("learner: collision constraint at most 0.001"),
+        "{log}"
+    );
+    let rows = constraint_rows(&read(&run.join("metrics/learner.csv")))?;
+    let first_after = rows
+        .iter()
+        .find(|r| r.0 > before.0)
+        .context("rows after the resume")?;
+    assert!(
+        first_after.2 >= before.2 && first_after.2 > 1.0,
+        "resumed at {first_after:?}, stopped at {before:?}"
+    );
+    let _ = std::fs::remove_dir_all(&root);
+    Ok(())
+}
+
 #[test]
 fn a_rate_limited_run_stops_cleanly_with_its_actors_blocked() -> Result<()> {
     // The smoke config with the limiter holding the actors back hard: 100 updates of 32 per

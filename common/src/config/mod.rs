@@ -287,6 +287,12 @@ pub struct LearnerConfig {
     /// learn what fp32 learns (RESULTS.md's figures are fp32); `auto` picks bf16 where the
     /// CPU has AMX tiles (BENCHMARKS.md has the speed).
     pub precision: Precision,
+    /// `[learner.lagrangian]`: SAC-Lagrangian (or TD3): the same constraint on the share of
+    /// colliding steps as `[ppo.lagrangian]`, its multiplier stepped once per
+    /// `LAGRANGE_WINDOW_STEPS` env steps of the actors' finished episodes, and every sampled
+    /// reward charged `multiplier x cost` before the update (RCPO's penalised reward).
+    /// Absent: none. Default absent.
+    pub lagrangian: Option<LagrangianConfig>,
 }
 
 impl Default for LearnerConfig {
@@ -313,6 +319,7 @@ impl Default for LearnerConfig {
             threads: 1,
             engine: LearnerEngine::Fused,
             precision: Precision::Fp32,
+            lagrangian: None,
         }
     }
 }

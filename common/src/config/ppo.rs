@@ -90,6 +90,24 @@ pub struct LagrangianConfig {
     pub kp_below: Option<f64>,
 }
 
+impl LagrangianConfig {
+    /// Range checks, each error naming `<f's prefix><field>`.
+    pub(crate) fn validate(&self, f: &Fields<'_>) -> Result<(), ConfigError> {
+        f.unit("cost_limit", self.cost_limit, false)?;
+        for (field, v) in [
+            ("multiplier_init", self.multiplier_init),
+            ("ki", self.ki),
+            ("kp", self.kp),
+            ("kp_below", self.kp_below.unwrap_or(0.0)),
+        ] {
+            if !(v.is_finite() && (0.0..=1e6).contains(&v)) {
+                return Err(f.invalid(field, format!("must lie in [0, 1e6], got {v}")));
+            }
+        }
+        Ok(())
+    }
+}
+
 impl Default for LagrangianConfig {
     fn default() -> Self {
         Self {
@@ -172,17 +190,7 @@ impl PpoConfig {
             ));
         }
         if let Some(l) = &self.lagrangian {
-            f.unit("lagrangian.cost_limit", l.cost_limit, false)?;
-            for (field, v) in [
-                ("lagrangian.multiplier_init", l.multiplier_init),
-                ("lagrangian.ki", l.ki),
-                ("lagrangian.kp", l.kp),
-                ("lagrangian.kp_below", l.kp_below.unwrap_or(0.0)),
-            ] {
-                if !(v.is_finite() && (0.0..=1e6).contains(&v)) {
-                    return Err(f.invalid(field, format!("must lie in [0, 1e6], got {v}")));
-                }
-            }
+            l.validate(&Fields::new(origin, "ppo.lagrangian."))?;
         }
         f.within("max_policy_lag", self.max_policy_lag, 0..=1000)?;
         Ok(())

@@ -197,6 +197,15 @@ impl RunConfig {
             ));
         }
         f.at_least("learner.batch_size", l.batch_size as u64, 1)?;
+        if let Some(lag) = &l.lagrangian {
+            if l.algorithm == super::AlgorithmKind::Ppo {
+                return Err(f.invalid(
+                    "learner.lagrangian",
+                    "PPO's constraint is [ppo.lagrangian]; [learner.lagrangian] is SAC's and TD3's",
+                ));
+            }
+            lag.validate(&Fields::new(origin, "learner.lagrangian."))?;
+        }
         if l.batch_size > self.transport.max_batch {
             return Err(f.invalid(
                 "learner.batch_size",

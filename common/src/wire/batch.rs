@@ -97,7 +97,7 @@ impl WireHeader for SampleRequest {
 ///
 /// Sections in order: `keys: u64[B]`, then f32 columns `states[B][K+1][D]`,
 /// `mask[B][K+1]`, `actions[B][A]`, `rewards[B]`, `terminals[B]`, `truncations[B]`,
-/// `weights[B]`. The keys come first so every section is aligned for its element type.
+/// `costs[B]`, `weights[B]`. The keys come first so every section is aligned for its element type.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct BatchLayout {
     /// B: transitions in the batch.
@@ -116,12 +116,13 @@ impl BatchLayout {
         self.history_len + 1
     }
 
-    fn float_counts(&self) -> [usize; 7] {
+    fn float_counts(&self) -> [usize; 8] {
         let b = self.batch_size;
         [
             b * self.window() * self.obs_dim,
             b * self.window(),
             b * self.action_dim,
+            b,
             b,
             b,
             b,
@@ -171,6 +172,10 @@ pub struct BatchColumns<K, F> {
     pub terminals: F,
     /// `[B]` 1.0 where the episode was truncated after `t`.
     pub truncations: F,
+    /// `[B]` 1.0 where the step collided (the constraint's cost, [`Transition::cost`]).
+    ///
+    /// [`Transition::cost`]: crate::wire::Transition::cost
+    pub costs: F,
     /// `[B]` importance-sampling weights (all 1 for uniform sampling).
     pub weights: F,
 }
@@ -187,7 +192,7 @@ pub type OwnedBatch = BatchColumns<Vec<u64>, Vec<f32>>;
 impl OwnedBatch {
     /// Zeroed columns of `layout`'s sizes.
     pub fn zeroed(layout: BatchLayout) -> Self {
-        let [states, mask, actions, rewards, terminals, truncations, weights] =
+        let [states, mask, actions, rewards, terminals, truncations, costs, weights] =
             layout.float_counts().map(|n| vec![0.0f32; n]);
         Self {
             layout,
@@ -198,6 +203,7 @@ impl OwnedBatch {
             rewards,
             terminals,
             truncations,
+            costs,
             weights,
         }
     }
@@ -217,6 +223,7 @@ impl OwnedBatch {
         copy(&mut self.rewards, b.rewards);
         copy(&mut self.terminals, b.terminals);
         copy(&mut self.truncations, b.truncations);
+        copy(&mut self.costs, b.costs);
         copy(&mut self.weights, b.weights);
     }
 
@@ -231,6 +238,7 @@ impl OwnedBatch {
             rewards: &self.rewards,
             terminals: &self.terminals,
             truncations: &self.truncations,
+            costs: &self.costs,
             weights: &self.weights,
         }
     }
@@ -246,6 +254,7 @@ impl OwnedBatch {
             rewards: &mut self.rewards,
             terminals: &mut self.terminals,
             truncations: &mut self.truncations,
+            costs: &mut self.costs,
             weights: &mut self.weights,
         }
     }
@@ -266,10 +275,10 @@ impl BatchLayout {
     }
 
     /// Ends of the float columns in the float section: states, mask, actions, rewards,
-    /// terminals, truncations (weights run to the end).
-    fn float_ends(&self) -> [usize; 6] {
+    /// terminals, truncations, costs (weights run to the end).
+    fn float_ends(&self) -> [usize; 7] {
         let c = self.float_counts();
-        let mut ends = [0; 6];
+        let mut ends = [0; 7];
         let mut at = 0;
         for (e, n) in ends.iter_mut().zip(c) {
             at += n;
@@ -289,7 +298,7 @@ impl<'a> BatchColumns<&'a [u64], &'a [f32]> {
         let (key_bytes, rest) = bytes.split_at(layout.check(bytes.len())?);
         let keys: &[u64] = bytemuck::try_cast_slice(key_bytes).map_err(|_| MISALIGNED)?;
         let floats: &[f32] = bytemuck::try_cast_slice(rest).map_err(|_| MISALIGNED)?;
-        let [e0, e1, e2, e3, e4, e5] = layout.float_ends();
+        let [e0, e1, e2, e3, e4, e5, e6] = layout.float_ends();
         Ok(Self {
             layout,
             keys,
@@ -299,7 +308,8 @@ impl<'a> BatchColumns<&'a [u64], &'a [f32]> {
             rewards: &floats[e2..e3],
             terminals: &floats[e3..e4],
             truncations: &floats[e4..e5],
-            weights: &floats[e5..],
+            costs: &floats[e5..e6],
+            weights: &floats[e6..],
         })
     }
 }
@@ -310,13 +320,14 @@ impl<'a> BatchColumns<&'a mut [u64], &'a mut [f32]> {
         let (key_bytes, rest) = bytes.split_at_mut(layout.check(bytes.len())?);
         let keys: &mut [u64] = bytemuck::try_cast_slice_mut(key_bytes).map_err(|_| MISALIGNED)?;
         let floats: &mut [f32] = bytemuck::try_cast_slice_mut(rest).map_err(|_| MISALIGNED)?;
-        let [e0, e1, e2, e3, e4, e5] = layout.float_ends();
+        let [e0, e1, e2, e3, e4, e5, e6] = layout.float_ends();
         let (states, rest) = floats.split_at_mut(e0);
         let (mask, rest) = rest.split_at_mut(e1 - e0);
         let (actions, rest) = rest.split_at_mut(e2 - e1);
         let (rewards, rest) = rest.split_at_mut(e3 - e2);
         let (terminals, rest) = rest.split_at_mut(e4 - e3);
-        let (truncations, weights) = rest.split_at_mut(e5 - e4);
+        let (truncations, rest) = rest.split_at_mut(e5 - e4);
+        let (costs, weights) = rest.split_at_mut(e6 - e5);
         Ok(Self {
             layout,
             keys,
@@ -326,6 +337,7 @@ impl<'a> BatchColumns<&'a mut [u64], &'a mut [f32]> {
             rewards,
             terminals,
             truncations,
+            costs,
             weights,
         })
     }
@@ -366,11 +378,18 @@ mod tests {
             b.keys[2] = u64::MAX - 5;
             b.weights[2] = 0.25;
             b.actions[8] = -1.0;
+            b.truncations[0] = 1.0;
+            b.costs[1] = 1.0;
         }
         let b = SampledBatch::parse(layout, bytes).expect("layout fits");
         assert_eq!(b.keys[2], u64::MAX - 5);
         assert_eq!(b.weights[2], 0.25);
         assert_eq!(b.actions[8], -1.0);
+        assert_eq!(
+            (b.truncations, b.costs),
+            (&[1.0, 0.0, 0.0][..], &[0.0, 1.0, 0.0][..])
+        );
+        assert_eq!(b.weights[..2], [0.0, 0.0]);
         assert!(matches!(
             SampledBatch::parse(layout, &bytes[..bytes.len() - 4]),
             Err(WireError::BadLength { .. })

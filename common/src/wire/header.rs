@@ -8,7 +8,7 @@ use iceoryx2::prelude::ZeroCopySend;
 /// "ALSA" in ASCII: the first four bytes of every alsac header.
 pub const WIRE_MAGIC: u32 = 0x4153_4c41;
 /// Bumped whenever the meaning or layout of any message changes.
-pub const WIRE_VERSION: u16 = 2;
+pub const WIRE_VERSION: u16 = 3;
 
 /// Why a message was refused.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]

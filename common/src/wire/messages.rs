@@ -31,8 +31,11 @@ pub struct Transition {
     pub terminal: u8,
     /// 1 when the episode was cut by the time limit after this step (bootstrap still applies).
     pub truncated: u8,
+    /// 1 when the step collided (an arm link within the collision distance of an obstacle):
+    /// the cost of the safety constraint (`learner.lagrangian`), else 0.
+    pub cost: u8,
     /// Reserved, zero.
-    pub reserved: [u8; 2],
+    pub reserved: u8,
     /// The policy version that chose `action` (0 for warm-up random actions).
     pub policy_version: PolicyVersion,
 }
@@ -50,7 +53,8 @@ impl Default for Transition {
             step: 0,
             terminal: 0,
             truncated: 0,
-            reserved: [0; 2],
+            cost: 0,
+            reserved: 0,
             policy_version: PolicyVersion(0),
         }
     }

@@ -51,12 +51,11 @@ use alsac_common::nets::onpolicy::{
 use alsac_common::rng::Rng;
 use alsac_common::wire::{ACTION_DIM, OBS_DIM};
 
-mod lagrange;
 mod math;
 mod obs_stats;
 
-pub use lagrange::Lagrange;
-use lagrange::LAGRANGE_PREFIX;
+pub use crate::lagrange::Lagrange;
+use crate::lagrange::LAGRANGE_PREFIX;
 pub use math::{clip_grad_norm, decoupled_surrogate_loss, explained_variance, gae, value_loss};
 pub use obs_stats::ObsStats;
 use obs_stats::OBS_STATS_PREFIX;
