@@ -127,14 +127,17 @@ fn each_kind_of_bad_envelope_is_rejected_by_name() {
         Err(EnvelopeError::PayloadLength { .. })
     ));
 
-    // Checked payloads: a NaN, another actor's transition, a partial transition, a flag of 2.
+    // Checked payloads: a NaN, another actor's transition, a partial transition, a flag or a
+    // cost of 2.
     let mut nan = batch.clone();
     nan[1].obs[0] = f32::NAN;
     let mut other = batch.clone();
     other[2].actor = ActorId(6);
     let mut flag = batch.clone();
     flag[0].terminal = 2;
-    for bad in [nan, other, flag] {
+    let mut cost = batch.clone();
+    cost[1].cost = 2;
+    for bad in [nan, other, flag, cost] {
         let bytes = batch_envelope(5, &bad);
         let env = decode(&bytes, RUN).expect("framing is valid");
         assert!(matches!(

@@ -10,8 +10,9 @@
 //! from the actors' episodes: `process`).
 //!
 //! Its state (the integral and the multiplier) is training state like Adam's moments and is
-//! kept in a checkpoint (PPO: its `optimizer` group under `lagrange.`; SAC: a group of its
-//! own, `lagrange`), so that a resumed run goes on with the multiplier the killed one had.
+//! kept in a checkpoint's `optimizer` group under `lagrange.` (PPO's and SAC's alike), so that a
+//! resumed run goes on with the multiplier the killed one had. SAC's measurement window
+//! ([`CostWindow`]) is not kept: a resumed run measures a fresh window first.
 
 use std::collections::HashMap;
 

@@ -340,8 +340,13 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
     while !shutdown.is_triggered() && settings.max_updates.is_none_or(|m| algorithm.updates() < m) {
         // Drained on every pass, waits included: the actors' episodes block when a subscriber's
         // buffer is full, and during the warm-up the replay answers nothing for a while.
+        // Episodes of policy version 0 (the random warm-up, and the untrained policy until the
+        // first publication) are not the policy's and do not move the multiplier.
         if let (Some(l), Some(sub)) = (lagrange.as_mut(), episodes_in.as_mut()) {
-            sub.drain(usize::MAX, |_, e: &EpisodeSummary| {
+            sub.drain(usize::MAX, |h, e: &EpisodeSummary| {
+                if h.policy_version.0 == 0 {
+                    return;
+                }
                 if let Some(rate) = cost_window.add(e.collision_steps, e.length_steps) {
                     last_cost_rate = Some(rate);
                     l.observe(rate);

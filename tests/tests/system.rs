@@ -164,8 +164,10 @@ fn a_sac_lagrangian_run_steps_its_multiplier_on_the_episodes_and_resume_keeps_it
     assert_eq!(out["interrupted"], false, "{out}");
     let rows = constraint_rows(&read(&run.join("metrics/learner.csv")))?;
     assert!(!rows.is_empty());
-    // Before the first full window the multiplier is the config's; after it, it has risen by
-    // ki x (rate - limit) for each window, and every measured rate is a rate.
+    // Before the first full window of the trained policy's episodes (none of version 0 count)
+    // the multiplier is the config's; after it, it has risen by ki x (rate - limit) for each
+    // window (a window without a collision would lower it by 0.002 only), and every measured
+    // rate is a rate.
     assert_eq!(rows[0].2, 1.0, "{:?}", rows[0]);
     let measured: Vec<_> = rows.iter().filter(|r| r.1.is_some()).collect();
     assert!(
@@ -176,15 +178,12 @@ fn a_sac_lagrangian_run_steps_its_multiplier_on_the_episodes_and_resume_keeps_it
         let rate = rate.expect("measured");
         assert!((0.0..=1.0).contains(&rate), "{rate}");
         assert!(
-            *m >= 1.0 + 2.0 * (rate - 0.001) - 1e-9,
+            *m >= 1.0 + 2.0 * (rate - 0.001) - 0.01,
             "{m} after a window at {rate}"
         );
     }
-    assert!(
-        rows.windows(2).all(|w| w[1].2 >= w[0].2),
-        "it only rises here"
-    );
     let before = *rows.last().expect("rows");
+    assert!(before.2 > 1.0, "{before:?}");
 
     // Resumed for 60 more episodes: the learner starts from the checkpoint's multiplier, not
     // from the config's.
@@ -197,10 +196,24 @@ fn a_sac_lagrangian_run_steps_its_multiplier_on_the_episodes_and_resume_keeps_it
     cmd.arg("resume").arg(&run);
     let out = outcome(&mut Proc::spawn(cmd)?, Duration::from_secs(300))?;
     assert!(u(&out, &["episodes"]) >= 360, "{out}");
+    // The resumed learner says which multiplier it starts from: the checkpoint's.
     let log = read(&run.join("logs/learner.log"));
+    let resumed_at = log
+        .rfind("learner: resumed from")
+        .context("the resumed session's log")?;
+    let line = log[resumed_at..]
+        .lines()
+        .find(|l| l.starts_with("learner: collision constraint at most 0.001"))
+        .context("the resumed learner's constraint line")?;
+    let said: f64 = line
+        .split("multiplier ")
+        .nth(1)
+        .and_then(|t| t.split_whitespace().next())
+        .context("a multiplier")?
+        .parse()?;
     assert!(
-        log.contains("learner: collision constraint at most 0.001"),
-        "{log}"
+        said >= before.2 && said > 1.0,
+        "{line}; stopped at {before:?}"
     );
     let rows = constraint_rows(&read(&run.join("metrics/learner.csv")))?;
     let first_after = rows
