@@ -16,9 +16,13 @@ fn smoke() -> PathBuf {
 }
 
 fn train(run_dir: &Path, episodes: u64) -> Result<Proc> {
+    train_with(&smoke(), run_dir, episodes)
+}
+
+fn train_with(config: &Path, run_dir: &Path, episodes: u64) -> Result<Proc> {
     let mut cmd = Command::new(alsac()?);
     cmd.args(["train", "--config"])
-        .arg(smoke())
+        .arg(config)
         .arg("--run-dir")
         .arg(run_dir)
         .args(["--episodes", &episodes.to_string()]);
@@ -154,13 +158,10 @@ fn a_sac_lagrangian_run_steps_its_multiplier_on_the_episodes_and_resume_keeps_it
             + "\n[learner.lagrangian]\ncost_limit = 0.001\nmultiplier_init = 1.0\nki = 2.0\nkp = 0.0\n",
     )?;
     let run = root.join("run");
-    let mut cmd = Command::new(alsac()?);
-    cmd.args(["train", "--config"])
-        .arg(&config)
-        .arg("--run-dir")
-        .arg(&run)
-        .args(["--episodes", "300"]);
-    let out = outcome(&mut Proc::spawn(cmd)?, Duration::from_secs(300))?;
+    let out = outcome(
+        &mut train_with(&config, &run, 300)?,
+        Duration::from_secs(300),
+    )?;
     assert_eq!(out["interrupted"], false, "{out}");
     let rows = constraint_rows(&read(&run.join("metrics/learner.csv")))?;
     assert!(!rows.is_empty());
@@ -192,9 +193,7 @@ fn a_sac_lagrangian_run_steps_its_multiplier_on_the_episodes_and_resume_keeps_it
     let more = text.replacen("episodes = 300", "episodes = 360", 1);
     assert_ne!(more, text, "config.toml names run.episodes");
     std::fs::write(&cfg_path, more)?;
-    let mut cmd = Command::new(alsac()?);
-    cmd.arg("resume").arg(&run);
-    let out = outcome(&mut Proc::spawn(cmd)?, Duration::from_secs(300))?;
+    let out = outcome(&mut resume(&run)?, Duration::from_secs(300))?;
     assert!(u(&out, &["episodes"]) >= 360, "{out}");
     // The resumed learner says which multiplier it starts from: the checkpoint's.
     let log = read(&run.join("logs/learner.log"));
