@@ -11,8 +11,9 @@
 //!
 //! Its state (the integral and the multiplier) is training state like Adam's moments and is
 //! kept in a checkpoint's `optimizer` group under `lagrange.` (PPO's and SAC's alike), so that a
-//! resumed run goes on with the multiplier the killed one had. SAC's measurement window
-//! ([`CostWindow`]) is not kept: a resumed run measures a fresh window first.
+//! resumed run goes on with the multiplier the killed one had, and SAC's partly filled
+//! measurement window ([`CostWindow`]) with it: a resumed run steps the multiplier on the same
+//! episodes the killed one would have.
 
 use std::collections::HashMap;
 
@@ -30,6 +31,8 @@ pub struct Lagrange {
     cfg: LagrangianConfig,
     integral: f64,
     multiplier: f64,
+    /// The episodes measured since the last step (SAC's; PPO steps on whole rollouts).
+    window: CostWindow,
 }
 
 impl Lagrange {
@@ -39,6 +42,7 @@ impl Lagrange {
             cfg: cfg.clone(),
             integral: cfg.multiplier_init,
             multiplier: cfg.multiplier_init,
+            window: CostWindow::default(),
         }
     }
 
@@ -65,6 +69,15 @@ impl Lagrange {
         self.multiplier
     }
 
+    /// Adds one of the actors' finished episodes to the measurement window; when that is full
+    /// (every [`LAGRANGE_WINDOW_STEPS`] env steps), steps the multiplier on its cost rate and
+    /// returns the rate.
+    pub fn observe_episode(&mut self, collision_steps: u32, length_steps: u32) -> Option<f64> {
+        let rate = self.window.add(collision_steps, length_steps)?;
+        self.observe(rate);
+        Some(rate)
+    }
+
     /// `rewards - multiplier x costs`, into `out`.
     pub fn shape(&self, rewards: &[f32], costs: &[f32], out: &mut Vec<f32>) {
         let m = self.multiplier as f32;
@@ -82,6 +95,9 @@ impl Lagrange {
             "multiplier".into(),
             Tensor::from_slice(&[self.multiplier], 1, dev)?,
         );
+        // Counts below 2^53 are exact in f64 (a window holds a few thousand steps).
+        let window = [self.window.collided as f64, self.window.steps as f64];
+        out.insert("window".into(), Tensor::from_slice(&window, 2, dev)?);
         Ok(out)
     }
 
@@ -91,28 +107,50 @@ impl Lagrange {
         cfg: &LagrangianConfig,
         t: &HashMap<String, Tensor>,
     ) -> Result<Self, AlgorithmError> {
+        let values = |name: &str| -> Result<Option<Vec<f64>>, AlgorithmError> {
+            t.get(name)
+                .map(|t| Ok(t.flatten_all()?.to_dtype(DType::F64)?.to_vec1()?))
+                .transpose()
+        };
+        let bad = |name: &str, v: &[f64], want: &str| -> AlgorithmError {
+            CandleError::Msg(format!("{LAGRANGE_PREFIX}{name}: {v:?}, want {want}")).into()
+        };
         let get = |name: &str| -> Result<f64, AlgorithmError> {
-            let v: Vec<f64> = t
-                .get(name)
-                .ok_or_else(|| AlgorithmError::Missing {
-                    group: "optimizer".into(),
-                    tensor: format!("{LAGRANGE_PREFIX}{name}"),
-                })?
-                .flatten_all()?
-                .to_dtype(DType::F64)?
-                .to_vec1()?;
+            let v = values(name)?.ok_or_else(|| AlgorithmError::Missing {
+                group: "optimizer".into(),
+                tensor: format!("{LAGRANGE_PREFIX}{name}"),
+            })?;
             match v[..] {
                 [x] if x.is_finite() && x >= 0.0 => Ok(x),
-                _ => Err(CandleError::Msg(format!(
-                    "{LAGRANGE_PREFIX}{name}: {v:?}, want one finite value >= 0"
-                ))
-                .into()),
+                _ => Err(bad(name, &v, "one finite value >= 0")),
+            }
+        };
+        // A checkpoint from before the window was kept (or PPO's, whose window stays empty)
+        // resumes with an empty one.
+        let window = match values("window")? {
+            None => CostWindow::default(),
+            Some(v) => {
+                let count = |x: f64| (x.is_finite() && x >= 0.0 && x.fract() == 0.0).then_some(x);
+                match v[..] {
+                    [c, n] if count(c).is_some() && count(n).is_some() && c <= n => CostWindow {
+                        collided: c as u64,
+                        steps: n as u64,
+                    },
+                    _ => {
+                        return Err(bad(
+                            "window",
+                            &v,
+                            "[colliding steps, steps]: whole numbers, the first <= the second",
+                        ))
+                    }
+                }
             }
         };
         Ok(Self {
             cfg: cfg.clone(),
             integral: get("integral")?,
             multiplier: get("multiplier")?,
+            window,
         })
     }
 }
@@ -153,20 +191,28 @@ impl Lagrange {
         state: &mut crate::algorithm::AlgorithmState,
     ) -> Result<(), AlgorithmError> {
         let opt = state.groups.entry("optimizer".into()).or_default();
-        for (name, t) in self.tensors(&Device::Cpu)? {
+        Ok(self.insert_into(opt, &Device::Cpu)?)
+    }
+
+    /// Adds the state to an `optimizer` group being built (under `lagrange.`).
+    pub(crate) fn insert_into(
+        &self,
+        opt: &mut HashMap<String, Tensor>,
+        dev: &Device,
+    ) -> Result<(), CandleError> {
+        for (name, t) in self.tensors(dev)? {
             opt.insert(format!("{LAGRANGE_PREFIX}{name}"), t);
         }
         Ok(())
     }
 
-    /// The multiplier of a resumed run: from `state`'s `optimizer` group, or new when it holds
-    /// none (no checkpoint, or one from before the run had a constraint).
-    pub fn resume(
+    /// The multiplier kept under `lagrange.` in an `optimizer` group, or new (from the config)
+    /// when the group keeps none: a run from before its config had a constraint.
+    pub(crate) fn from_group(
         cfg: &LagrangianConfig,
-        state: Option<&crate::algorithm::AlgorithmState>,
+        opt: Option<&HashMap<String, Tensor>>,
     ) -> Result<Self, AlgorithmError> {
-        let saved: HashMap<String, Tensor> = state
-            .and_then(|s| s.groups.get("optimizer"))
+        let saved: HashMap<String, Tensor> = opt
             .map(|opt| {
                 opt.iter()
                     .filter_map(|(k, t)| {
@@ -181,6 +227,15 @@ impl Lagrange {
         } else {
             Self::from_tensors(cfg, &saved)
         }
+    }
+
+    /// The multiplier of a resumed run: from `state`'s `optimizer` group, or new when it holds
+    /// none (no checkpoint, or one from before the run had a constraint).
+    pub fn resume(
+        cfg: &LagrangianConfig,
+        state: Option<&crate::algorithm::AlgorithmState>,
+    ) -> Result<Self, AlgorithmError> {
+        Self::from_group(cfg, state.and_then(|s| s.groups.get("optimizer")))
     }
 }
 
@@ -207,6 +262,10 @@ mod tests {
     fn a_resumed_run_keeps_the_multiplier_and_a_new_one_starts_from_the_config() {
         let mut l = Lagrange::new(&cfg());
         l.observe(0.6);
+        // And a window partly measured: 3 of the 21 episodes that fill it.
+        for _ in 0..3 {
+            assert_eq!(l.observe_episode(25, 100), None);
+        }
         let mut state = crate::algorithm::AlgorithmState {
             algorithm: "sac".into(),
             groups: Default::default(),
@@ -219,7 +278,17 @@ mod tests {
             Lagrange::new(&cfg())
         );
         l.save_into(&mut state).expect("saved");
-        assert_eq!(Lagrange::resume(&cfg(), Some(&state)).expect("resumed"), l);
+        let mut back = Lagrange::resume(&cfg(), Some(&state)).expect("resumed");
+        assert_eq!(back, l);
+        // The resumed window steps on the same episode the killed run's would have.
+        for _ in 0..17 {
+            assert_eq!(back.observe_episode(25, 100), None);
+            l.observe_episode(25, 100);
+        }
+        assert_eq!(back.observe_episode(25, 100), Some(0.25));
+        assert_eq!(l.observe_episode(25, 100), Some(0.25));
+        assert_eq!(back, l);
+        assert!(l.multiplier() > 0.0);
         assert_eq!(
             Lagrange::resume(&cfg(), None).expect("new"),
             Lagrange::new(&cfg())
@@ -295,9 +364,23 @@ mod tests {
             Tensor::from_slice(&[f64::NAN], 1, &Device::Cpu).expect("nan"),
         );
         assert!(Lagrange::from_tensors(&cfg(), &bad).is_err());
-        let mut missing = t;
+        let mut missing = t.clone();
         missing.remove("integral");
         let e = Lagrange::from_tensors(&cfg(), &missing).expect_err("missing");
         assert!(e.to_string().contains("lagrange.integral"), "{e}");
+        // A window of more colliding steps than steps, or of fractions, is refused by name;
+        // a checkpoint without one (from before it was kept) starts an empty one.
+        for window in [[5.0, 3.0], [0.5, 3.0], [f64::NAN, 3.0]] {
+            let mut bad = t.clone();
+            bad.insert(
+                "window".into(),
+                Tensor::from_slice(&window, 2, &Device::Cpu).expect("window"),
+            );
+            let e = Lagrange::from_tensors(&cfg(), &bad).expect_err("bad window");
+            assert!(e.to_string().contains("lagrange.window"), "{e}");
+        }
+        let mut old = t;
+        old.remove("window");
+        assert_eq!(Lagrange::from_tensors(&cfg(), &old).expect("old"), l);
     }
 }

@@ -24,7 +24,7 @@ use alsac_common::{RunId, Shutdown};
 use crate::algorithm::{Algorithm, AlgorithmError, TrainBatch, UpdateStats};
 use crate::build;
 use crate::checkpoint::{self, CheckpointError};
-use crate::lagrange::{CostWindow, Lagrange};
+use crate::lagrange::Lagrange;
 
 /// Added to |TD error| so that no item's priority is ever 0.
 pub const PRIORITY_EPSILON: f32 = 1e-3;
@@ -95,6 +95,17 @@ pub enum LearnerError {
         /// The cause.
         source: std::io::Error,
     },
+    /// The metrics file has other columns than this build writes (and not an older build's
+    /// prefix of them).
+    #[error("{path}: its columns are `{found}`, this build writes `{expected}`; move the file away to start a new one")]
+    MetricsColumns {
+        /// The file.
+        path: PathBuf,
+        /// Its header.
+        found: String,
+        /// This build's header.
+        expected: String,
+    },
     /// The replay server sent a batch of another shape than the config says.
     #[error("service samples: the batch has history {found}, the config says {expected}")]
     BatchShape {
@@ -135,7 +146,10 @@ struct Metrics {
 }
 
 /// Opens `path` for appending (its folder created), writing `header` first when the file is
-/// new or empty: `learner.csv` of either loop, continued across sessions.
+/// new or empty: `learner.csv` of either loop, continued across sessions. A file an older build
+/// wrote with fewer columns (its header a prefix of `header`) is first rewritten under `header`,
+/// its short rows padded with empty fields, so that every row has the header's columns; a file with
+/// other columns is refused, naming both headers, rather than appended to.
 pub(crate) fn open_csv(path: &Path, header: &str) -> Result<fs::File, LearnerError> {
     let err = |source| LearnerError::Metrics {
         path: path.to_path_buf(),
@@ -145,6 +159,39 @@ pub(crate) fn open_csv(path: &Path, header: &str) -> Result<fs::File, LearnerErr
         fs::create_dir_all(parent).map_err(err)?;
     }
     let fresh = fs::metadata(path).map(|m| m.len() == 0).unwrap_or(true);
+    if !fresh {
+        let text = fs::read_to_string(path).map_err(err)?;
+        let found = text.lines().next().unwrap_or_default();
+        if found != header {
+            let Some(added) = header
+                .strip_prefix(found)
+                .filter(|rest| !found.is_empty() && rest.starts_with(','))
+            else {
+                return Err(LearnerError::MetricsColumns {
+                    path: path.to_path_buf(),
+                    found: found.to_string(),
+                    expected: header.to_string(),
+                });
+            };
+            // Rows already as wide as the header (a newer build appended before this check
+            // existed) keep their fields. The columns are numbers: no field holds a comma.
+            let (commas, added) = (header.matches(',').count(), added.matches(',').count());
+            let mut out = String::with_capacity(text.len() + text.lines().count() * added);
+            out.push_str(header);
+            out.push('\n');
+            for line in text.lines().skip(1) {
+                out.push_str(line);
+                for _ in line.matches(',').count()..commas {
+                    out.push(',');
+                }
+                out.push('\n');
+            }
+            let tmp = path.with_extension("csv.tmp");
+            fs::write(&tmp, out)
+                .and_then(|()| fs::rename(&tmp, path))
+                .map_err(err)?;
+        }
+    }
     let mut file = fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -277,7 +324,6 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
         Some(_) => Some(transport.episodes_subscriber()?),
         None => None,
     };
-    let mut cost_window = CostWindow::default();
     let mut last_cost_rate: Option<f64> = None;
 
     let publish = |algorithm: &dyn Algorithm,
@@ -347,9 +393,8 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
                 if h.policy_version.0 == 0 {
                     return;
                 }
-                if let Some(rate) = cost_window.add(e.collision_steps, e.length_steps) {
+                if let Some(rate) = l.observe_episode(e.collision_steps, e.length_steps) {
                     last_cost_rate = Some(rate);
-                    l.observe(rate);
                 }
             })?;
         }
@@ -499,7 +544,41 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
 
 #[cfg(test)]
 mod tests {
-    use super::copy_scaled;
+    use super::{copy_scaled, open_csv, LearnerError};
+    use std::io::Write;
+
+    #[test]
+    fn an_older_metrics_file_is_widened_and_a_foreign_one_refused() {
+        let dir = std::env::temp_dir().join(format!("alsac-csv-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let path = dir.join("learner.csv");
+        // New: the header, then the rows.
+        let mut f = open_csv(&path, "a,b").expect("new");
+        writeln!(f, "1,2").expect("row");
+        drop(f);
+        // A build with a third column continues it: the old rows get an empty field, a row
+        // already three wide keeps its own, and the new rows follow.
+        std::fs::write(&path, "a,b\n1,2\n3,4,5\n").expect("old file");
+        let mut f = open_csv(&path, "a,b,c").expect("widened");
+        writeln!(f, "6,7,8").expect("row");
+        drop(f);
+        let text = std::fs::read_to_string(&path).expect("read");
+        assert_eq!(text, "a,b,c\n1,2,\n3,4,5\n6,7,8\n");
+        // The same header again: appended as it is.
+        drop(open_csv(&path, "a,b,c").expect("same"));
+        assert_eq!(std::fs::read_to_string(&path).expect("read"), text);
+        // Columns that are not a prefix: refused, naming the file and both headers, and the
+        // file is left as it was.
+        let e = open_csv(&path, "a,x,c,d").expect_err("foreign");
+        assert!(matches!(e, LearnerError::MetricsColumns { .. }), "{e}");
+        let shown = e.to_string();
+        assert!(
+            shown.contains("learner.csv") && shown.contains("`a,b,c`"),
+            "{shown}"
+        );
+        assert_eq!(std::fs::read_to_string(&path).expect("read"), text);
+        std::fs::remove_dir_all(&dir).ok();
+    }
     use alsac_common::wire::{BatchLayout, OwnedBatch, SampledBatch};
 
     #[test]

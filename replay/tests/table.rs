@@ -232,15 +232,24 @@ fn non_finite_transitions_are_dropped_and_counted() {
 }
 
 fn filled(sampler: SamplerKind, items: u32) -> ReplayTable {
+    filled_with(sampler, items, |t| t)
+}
+
+/// `filled`, each transition passed through `edit` first.
+fn filled_with(
+    sampler: SamplerKind,
+    items: u32,
+    edit: impl Fn(Transition) -> Transition,
+) -> ReplayTable {
     let mut replay = ReplayTable::new(&config(1000, sampler), 256, 5).expect("table");
     for step in 0..items {
-        replay.insert(&tagged(
+        replay.insert(&edit(tagged(
             step % 3,
             0,
             (step / 20) as u64,
             step % 20,
             step % 20 == 19,
-        ));
+        )));
     }
     let mut batch = batch(64, 2);
     replay.sample_into(batch.view_mut(), 0.5);
@@ -276,6 +285,46 @@ fn snapshot_round_trip_is_identical() {
         let restored = snapshot::restore(&dir, template).expect("restored");
         assert!(restored.from.is_some());
         assert_eq!(restored.replay, replay, "{sampler:?} {items}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}
+
+/// A format-1 snapshot (written before transitions carried a cost) made from a format-2 one:
+/// version 1, and the costs column (after the truncations) cut out.
+fn as_format_1(v2: &[u8], held: usize) -> Vec<u8> {
+    let u64_at = |at: usize| u64::from_le_bytes(v2[at..at + 8].try_into().expect("8 bytes"));
+    // Magic, version, capacity, inserted, 4 counters, 4 words of RNG, then the stream count.
+    let streams = u64_at(8 + 4 + 8 + 8 + 32 + 32) as usize;
+    let columns = 8 + 4 + 8 + 8 + 32 + 32 + 8 + streams * (4 + 4 + 8 + 4 + 8 + 1);
+    let costs = columns + held * (4 * (2 * OBS_DIM + ACTION_DIM + 1) + 2);
+    let mut v1 = v2[..v2.len() - 4].to_vec();
+    assert_eq!(&v1[8..12], &2u32.to_le_bytes(), "a format-2 snapshot");
+    v1[8..12].copy_from_slice(&1u32.to_le_bytes());
+    v1.drain(costs..costs + held);
+    let crc = crc32fast::hash(&v1);
+    v1.extend_from_slice(&crc.to_le_bytes());
+    v1
+}
+
+#[test]
+fn a_format_1_snapshot_is_read_with_every_cost_zero() {
+    for (sampler, items) in [
+        (SamplerKind::Uniform, 700),
+        (SamplerKind::Prioritized, 2_345),
+    ] {
+        let dir = temp_dir("snap-v1");
+        let replay = filled(sampler, items);
+        let path = snapshot::write(&dir, &replay).expect("written");
+        let v2 = std::fs::read(&path).expect("read");
+        std::fs::write(&path, as_format_1(&v2, items.min(1000) as usize)).expect("rewritten");
+        let template = ReplayTable::new(&config(1000, sampler), 256, 99).expect("table");
+        let restored = snapshot::restore(&dir, template).expect("restored");
+        assert_eq!(restored.from.as_deref(), Some(path.as_path()));
+        assert!(restored.skipped.is_empty(), "{:?}", restored.skipped);
+        // Every column the same but the costs, which are all 0.
+        let costless = filled_with(sampler, items, |t| Transition { cost: 0, ..t });
+        assert_ne!(replay, costless, "the original has costs");
+        assert_eq!(restored.replay, costless, "{sampler:?} {items}");
         std::fs::remove_dir_all(&dir).ok();
     }
 }

@@ -514,9 +514,7 @@ impl Ppo {
             opt.insert(format!("{OBS_STATS_PREFIX}{name}"), t);
         }
         if let Some(l) = &self.lagrange {
-            for (name, t) in l.tensors(&self.device)? {
-                opt.insert(format!("{LAGRANGE_PREFIX}{name}"), t);
-            }
+            l.insert_into(&mut opt, &self.device)?;
         }
         groups.insert("optimizer".to_string(), opt);
         Ok(AlgorithmState {
@@ -548,17 +546,12 @@ impl Ppo {
             .partition(|(k, _)| k.starts_with(LAGRANGE_PREFIX));
         // Without a multiplier in the checkpoint (a run from before `[ppo.lagrangian]` was
         // added to its config) the constraint starts from `multiplier_init`.
-        let lagrange = match &self.cfg.lagrangian {
-            None => None,
-            Some(cfg) if lagrange.is_empty() => Some(Lagrange::new(cfg)),
-            Some(cfg) => {
-                let t = lagrange
-                    .into_iter()
-                    .map(|(k, t)| (k[LAGRANGE_PREFIX.len()..].to_string(), t))
-                    .collect();
-                Some(Lagrange::from_tensors(cfg, &t)?)
-            }
-        };
+        let lagrange = self
+            .cfg
+            .lagrangian
+            .as_ref()
+            .map(|cfg| Lagrange::from_group(cfg, Some(&lagrange)))
+            .transpose()?;
         // A checkpoint from before the normaliser has no statistics: it never normalised.
         let obs_stats = if stats.is_empty() {
             ObsStats::default()
