@@ -4,6 +4,11 @@
 //! `checkpoint_every_secs` and when stopped. With `[learner.lagrangian]` it also reads the
 //! actors' episode summaries, steps the multiplier on their cost rate (`lagrange`) and
 //! charges every sampled reward `multiplier x cost` before the update.
+//!
+//! At about 620 lines, 90 of them unit tests of its private helpers, it is over the house
+//! size. The seam is the metrics file (`Metrics`, `open_csv`, shared with `ppo_process`): it
+//! moves out once `LearnerError` lives in a module of its own, since a `metrics` module that
+//! returned it would import this one back (the module-cycle test forbids that).
 
 use std::collections::BTreeMap;
 use std::fs;
@@ -158,9 +163,14 @@ pub(crate) fn open_csv(path: &Path, header: &str) -> Result<fs::File, LearnerErr
     if let Some(parent) = path.parent() {
         fs::create_dir_all(parent).map_err(err)?;
     }
-    let fresh = fs::metadata(path).map(|m| m.len() == 0).unwrap_or(true);
+    let existing = match fs::read_to_string(path) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => String::new(),
+        Err(e) => return Err(err(e)),
+    };
+    let fresh = existing.is_empty();
     if !fresh {
-        let text = fs::read_to_string(path).map_err(err)?;
+        let text = existing;
         let found = text.lines().next().unwrap_or_default();
         if found != header {
             let Some(added) = header
@@ -175,8 +185,8 @@ pub(crate) fn open_csv(path: &Path, header: &str) -> Result<fs::File, LearnerErr
             };
             // Rows already as wide as the header (a newer build appended before this check
             // existed) keep their fields. The columns are numbers: no field holds a comma.
-            let (commas, added) = (header.matches(',').count(), added.matches(',').count());
-            let mut out = String::with_capacity(text.len() + text.lines().count() * added);
+            let commas = header.matches(',').count();
+            let mut out = String::with_capacity(text.len() + text.len() / 8 + added.len());
             out.push_str(header);
             out.push('\n');
             for line in text.lines().skip(1) {
@@ -545,6 +555,7 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
 #[cfg(test)]
 mod tests {
     use super::{copy_scaled, open_csv, LearnerError};
+    use alsac_common::wire::{BatchLayout, OwnedBatch, SampledBatch};
     use std::io::Write;
 
     #[test]
@@ -579,7 +590,6 @@ mod tests {
         assert_eq!(std::fs::read_to_string(&path).expect("read"), text);
         std::fs::remove_dir_all(&dir).ok();
     }
-    use alsac_common::wire::{BatchLayout, OwnedBatch, SampledBatch};
 
     #[test]
     fn the_reward_scale_multiplies_only_the_rewards_and_the_multiplier_charges_costs() {
