@@ -8,7 +8,8 @@ use std::path::PathBuf;
 
 use alsac_common::process_args::{ProcessArgs, ProcessError};
 
-use crate::process::{LearnerError, LearnerReport, LearnerSettings};
+use crate::error::LearnerError;
+use crate::process::{LearnerReport, LearnerSettings};
 
 /// The learner's arguments.
 #[derive(Debug, Clone, clap::Args)]

@@ -6,8 +6,10 @@
 pub mod algorithm;
 pub mod checkpoint;
 pub mod cli;
+pub mod error;
 pub mod fused;
 pub mod lagrange;
+pub mod metrics;
 pub mod ppo;
 pub mod ppo_process;
 pub mod process;
@@ -16,6 +18,7 @@ pub mod sac;
 pub mod td3;
 
 pub use algorithm::{Algorithm, AlgorithmError, AlgorithmState, TrainBatch, UpdateStats};
+pub use error::LearnerError;
 
 use alsac_common::config::{AlgorithmKind, LearnerConfig, LearnerEngine, NetsConfig};
 

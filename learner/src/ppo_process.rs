@@ -20,8 +20,9 @@ use alsac_common::wire::{LearnerStats, PolicyVersion, RolloutHeader};
 use alsac_common::Shutdown;
 
 use crate::checkpoint;
+use crate::error::LearnerError;
 use crate::ppo::{Ppo, PpoStats};
-use crate::process::{LearnerError, LearnerReport, LearnerSettings};
+use crate::process::{LearnerReport, LearnerSettings};
 use crate::rollout_queue::{Offer, QueueCounters, Rollout, RolloutQueue};
 
 /// Columns of PPO's `learner.csv`.
@@ -243,7 +244,7 @@ impl PpoMetrics {
     fn open(path: &Path) -> Result<Self, LearnerError> {
         Ok(Self {
             path: path.to_path_buf(),
-            file: crate::process::open_csv(path, PPO_METRICS_HEADER)?,
+            file: crate::metrics::open_csv(path, PPO_METRICS_HEADER)?,
         })
     }
 

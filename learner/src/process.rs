@@ -3,21 +3,15 @@
 //! (version = update count), write metrics, checkpoint every `checkpoint_every_updates` or
 //! `checkpoint_every_secs` and when stopped. With `[learner.lagrangian]` it also reads the
 //! actors' episode summaries, steps the multiplier on their cost rate (`lagrange`) and
-//! charges every sampled reward `multiplier x cost` before the update.
-//!
-//! At about 620 lines, 90 of them unit tests of its private helpers, it is over the house
-//! size. The seam is the metrics file (`Metrics`, `open_csv`, shared with `ppo_process`): it
-//! moves out once `LearnerError` lives in a module of its own, since a `metrics` module that
-//! returned it would import this one back (the module-cycle test forbids that).
+//! charges every sampled reward `multiplier x cost` before the update. Its errors are
+//! `error::LearnerError`, its metrics file `metrics`.
 
 use std::collections::BTreeMap;
-use std::fs;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use alsac_common::config::{RunConfig, SamplerKind};
-use alsac_common::nets::{config_hash, export_safetensors, WeightsError};
+use alsac_common::nets::{config_hash, export_safetensors};
 use alsac_common::transport::topology::Topology;
 use alsac_common::transport::{Transport, TransportError};
 use alsac_common::wire::{
@@ -26,16 +20,15 @@ use alsac_common::wire::{
 };
 use alsac_common::{RunId, Shutdown};
 
-use crate::algorithm::{Algorithm, AlgorithmError, TrainBatch, UpdateStats};
+use crate::algorithm::{Algorithm, TrainBatch};
 use crate::build;
-use crate::checkpoint::{self, CheckpointError};
+use crate::checkpoint;
+use crate::error::LearnerError;
 use crate::lagrange::Lagrange;
+use crate::metrics::Metrics;
 
 /// Added to |TD error| so that no item's priority is ever 0.
 pub const PRIORITY_EPSILON: f32 = 1e-3;
-/// Columns of `learner.csv`.
-pub const METRICS_HEADER: &str =
-    "updates,wall_secs,critic_loss,actor_loss,alpha,entropy,mean_q,updates_per_sec,sampled_transitions,cost_rate,multiplier";
 
 /// What the learner needs to run.
 #[derive(Debug, Clone)]
@@ -69,58 +62,6 @@ pub struct LearnerReport {
     pub published_version: u64,
 }
 
-/// Why the learner stopped with an error.
-#[derive(Debug, thiserror::Error)]
-pub enum LearnerError {
-    /// The transport failed.
-    #[error(transparent)]
-    Transport(#[from] TransportError),
-    /// Writing or reading a checkpoint failed.
-    #[error(transparent)]
-    Checkpoint(#[from] CheckpointError),
-    /// The newest checkpoint does not fit the configured networks.
-    #[error("checkpoint {path}: {source}")]
-    Restore {
-        /// The checkpoint.
-        path: PathBuf,
-        /// What does not fit.
-        source: AlgorithmError,
-    },
-    /// An update failed.
-    #[error(transparent)]
-    Algorithm(#[from] AlgorithmError),
-    /// Exporting the weights failed.
-    #[error("exporting weights: {0}")]
-    Weights(#[from] WeightsError),
-    /// The metrics file could not be written.
-    #[error("{path}: {source}")]
-    Metrics {
-        /// The file.
-        path: PathBuf,
-        /// The cause.
-        source: std::io::Error,
-    },
-    /// The metrics file has other columns than this build writes (and not an older build's
-    /// prefix of them).
-    #[error("{path}: its columns are `{found}`, this build writes `{expected}`; move the file away to start a new one")]
-    MetricsColumns {
-        /// The file.
-        path: PathBuf,
-        /// Its header.
-        found: String,
-        /// This build's header.
-        expected: String,
-    },
-    /// The replay server sent a batch of another shape than the config says.
-    #[error("service samples: the batch has history {found}, the config says {expected}")]
-    BatchShape {
-        /// The config's K.
-        expected: u32,
-        /// The batch's.
-        found: u32,
-    },
-}
-
 /// What [`prepare`] gives: the algorithm (restored when a checkpoint was found), that
 /// checkpoint, and a warning for each newer damaged checkpoint that was skipped.
 pub type Prepared = (
@@ -143,110 +84,6 @@ pub fn prepare(config: &RunConfig, checkpoint_dir: &Path) -> Result<Prepared, Le
             })?;
     }
     Ok((algorithm, newest, warnings))
-}
-
-struct Metrics {
-    path: PathBuf,
-    file: fs::File,
-}
-
-/// Opens `path` for appending (its folder created), writing `header` first when the file is
-/// new or empty: `learner.csv` of either loop, continued across sessions. A file an older build
-/// wrote with fewer columns (its header a prefix of `header`) is first rewritten under `header`,
-/// its short rows padded with empty fields, so that every row has the header's columns; a file with
-/// other columns is refused, naming both headers, rather than appended to.
-pub(crate) fn open_csv(path: &Path, header: &str) -> Result<fs::File, LearnerError> {
-    let err = |source| LearnerError::Metrics {
-        path: path.to_path_buf(),
-        source,
-    };
-    if let Some(parent) = path.parent() {
-        fs::create_dir_all(parent).map_err(err)?;
-    }
-    let existing = match fs::read_to_string(path) {
-        Ok(text) => text,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => String::new(),
-        Err(e) => return Err(err(e)),
-    };
-    let fresh = existing.is_empty();
-    if !fresh {
-        let text = existing;
-        let found = text.lines().next().unwrap_or_default();
-        if found != header {
-            let Some(added) = header
-                .strip_prefix(found)
-                .filter(|rest| !found.is_empty() && rest.starts_with(','))
-            else {
-                return Err(LearnerError::MetricsColumns {
-                    path: path.to_path_buf(),
-                    found: found.to_string(),
-                    expected: header.to_string(),
-                });
-            };
-            // Rows already as wide as the header (a newer build appended before this check
-            // existed) keep their fields. The columns are numbers: no field holds a comma.
-            let commas = header.matches(',').count();
-            let mut out = String::with_capacity(text.len() + text.len() / 8 + added.len());
-            out.push_str(header);
-            out.push('\n');
-            for line in text.lines().skip(1) {
-                out.push_str(line);
-                for _ in line.matches(',').count()..commas {
-                    out.push(',');
-                }
-                out.push('\n');
-            }
-            let tmp = path.with_extension("csv.tmp");
-            fs::write(&tmp, out)
-                .and_then(|()| fs::rename(&tmp, path))
-                .map_err(err)?;
-        }
-    }
-    let mut file = fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(path)
-        .map_err(err)?;
-    if fresh {
-        writeln!(file, "{header}").map_err(err)?;
-    }
-    Ok(file)
-}
-
-impl Metrics {
-    fn open(path: &Path) -> Result<Self, LearnerError> {
-        Ok(Self {
-            path: path.to_path_buf(),
-            file: open_csv(path, METRICS_HEADER)?,
-        })
-    }
-
-    /// One row; the last two columns (the constraint's cost rate and multiplier) are empty
-    /// without `[learner.lagrangian]`, the cost rate until its first window is full.
-    fn row(
-        &mut self,
-        updates: u64,
-        wall: f64,
-        s: &UpdateStats,
-        ups: f64,
-        sampled: u64,
-        constraint: Option<(Option<f64>, f64)>,
-    ) -> Result<(), LearnerError> {
-        let (cost, multiplier) = match constraint {
-            Some((c, m)) => (c.map(|c| c.to_string()).unwrap_or_default(), m.to_string()),
-            None => (String::new(), String::new()),
-        };
-        writeln!(
-            self.file,
-            "{updates},{wall:.3},{},{},{},{},{},{ups:.2},{sampled},{cost},{multiplier}",
-            s.critic_loss, s.actor_loss, s.alpha, s.entropy, s.mean_q
-        )
-        .and_then(|_| self.file.flush())
-        .map_err(|source| LearnerError::Metrics {
-            path: self.path.clone(),
-            source,
-        })
-    }
 }
 
 /// Copies a sampled batch out of shared memory (168 kB at the paper's sizes) into `local`, so
@@ -554,42 +391,8 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
 
 #[cfg(test)]
 mod tests {
-    use super::{copy_scaled, open_csv, LearnerError};
+    use super::copy_scaled;
     use alsac_common::wire::{BatchLayout, OwnedBatch, SampledBatch};
-    use std::io::Write;
-
-    #[test]
-    fn an_older_metrics_file_is_widened_and_a_foreign_one_refused() {
-        let dir = std::env::temp_dir().join(format!("alsac-csv-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        let path = dir.join("learner.csv");
-        // New: the header, then the rows.
-        let mut f = open_csv(&path, "a,b").expect("new");
-        writeln!(f, "1,2").expect("row");
-        drop(f);
-        // A build with a third column continues it: the old rows get an empty field, a row
-        // already three wide keeps its own, and the new rows follow.
-        std::fs::write(&path, "a,b\n1,2\n3,4,5\n").expect("old file");
-        let mut f = open_csv(&path, "a,b,c").expect("widened");
-        writeln!(f, "6,7,8").expect("row");
-        drop(f);
-        let text = std::fs::read_to_string(&path).expect("read");
-        assert_eq!(text, "a,b,c\n1,2,\n3,4,5\n6,7,8\n");
-        // The same header again: appended as it is.
-        drop(open_csv(&path, "a,b,c").expect("same"));
-        assert_eq!(std::fs::read_to_string(&path).expect("read"), text);
-        // Columns that are not a prefix: refused, naming the file and both headers, and the
-        // file is left as it was.
-        let e = open_csv(&path, "a,x,c,d").expect_err("foreign");
-        assert!(matches!(e, LearnerError::MetricsColumns { .. }), "{e}");
-        let shown = e.to_string();
-        assert!(
-            shown.contains("learner.csv") && shown.contains("`a,b,c`"),
-            "{shown}"
-        );
-        assert_eq!(std::fs::read_to_string(&path).expect("read"), text);
-        std::fs::remove_dir_all(&dir).ok();
-    }
 
     #[test]
     fn the_reward_scale_multiplies_only_the_rewards_and_the_multiplier_charges_costs() {

@@ -11,7 +11,8 @@ use alsac_common::wire::OBS_DIM;
 use alsac_learner::algorithm::{Algorithm, AlgorithmState, TrainBatch};
 use alsac_learner::build;
 use alsac_learner::checkpoint;
-use alsac_learner::process::{prepare, LearnerError};
+use alsac_learner::process::prepare;
+use alsac_learner::LearnerError;
 
 const B: usize = 16;
 const K: usize = 2;
