@@ -1,7 +1,7 @@
 //! The learner's metrics file, `<run dir>/metrics/learner.csv`: opened for appending across
 //! sessions (an older build's narrower file widened, a foreign one refused), one row per
 //! logging interval. The SAC and TD3 loop's rows are written here; PPO's loop writes its own
-//! columns (`ppo_process::PPO_METRICS_HEADER`) through [`open_csv`].
+//! columns (`ppo_process::PPO_METRICS_HEADER`) through `open_csv`.
 
 use std::fs;
 use std::io::Write;
