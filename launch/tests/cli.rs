@@ -251,23 +251,23 @@ fn the_shipped_sac_policy_tracks_the_target_on_fresh_scenes() {
     shipped_policy_tracks("sac-env1");
 }
 
-/// The shipped PPO policy (a diagonal Gaussian with a value network beside it) loads and
-/// tracks through the same `--policy-dir`.
+/// The shipped tracking PPO policy (unconstrained: a diagonal Gaussian with a value network
+/// beside it) loads and tracks through the same `--policy-dir`.
 #[test]
-fn the_shipped_ppo_policy_tracks_the_target_on_fresh_scenes() {
-    shipped_policy_tracks("ppo-env1");
+fn the_shipped_tracking_ppo_policy_tracks_the_target_on_fresh_scenes() {
+    shipped_policy_tracks("ppo-tracking-env1");
 }
 
-/// The shipped PPO-Lagrangian policy tracks and keeps clear: on the same 6 scenes it must be
-/// safer than the tracking PPO policy (67.5%) and steering at the target (44.7%) are, and
-/// still track (measured: 79.7% / 77.8%).
+/// The shipped PPO policy (PPO-Lagrangian) tracks and keeps clear: on the same 6 scenes it
+/// must be safer than the tracking PPO policy (67.5%) and steering at the target (44.7%) are,
+/// and still track (measured: 72.8% / 86.0%).
 #[test]
-fn the_shipped_ppo_lagrangian_policy_tracks_and_keeps_clear() {
-    let report = shipped_policy_tracks("ppo-lagrangian-env1");
+fn the_shipped_ppo_policy_tracks_and_keeps_clear() {
+    let report = shipped_policy_tracks("ppo-env1");
     let safety = report["safety"].as_f64().expect("safety");
     assert!(
         safety > 0.72,
-        "the shipped policy ppo-lagrangian-env1 no longer keeps clear: {report}"
+        "the shipped policy ppo-env1 no longer keeps clear: {report}"
     );
 }
 
