@@ -33,14 +33,13 @@ pub(crate) fn open_csv(path: &Path, header: &str) -> Result<fs::File, LearnerErr
     if let Some(parent) = path.parent() {
         fs::create_dir_all(parent).map_err(err)?;
     }
-    let existing = match fs::read_to_string(path) {
+    let text = match fs::read_to_string(path) {
         Ok(text) => text,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => String::new(),
         Err(e) => return Err(err(e)),
     };
-    let fresh = existing.is_empty();
+    let fresh = text.is_empty();
     if !fresh {
-        let text = existing;
         let found = text.lines().next().unwrap_or_default();
         if found != header {
             let Some(added) = header
