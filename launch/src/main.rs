@@ -24,7 +24,9 @@ struct Cli {
 enum Command {
     /// Train with the embedded default config, or the one given.
     Train {
-        /// Config file (TOML); default: the embedded one (SAC, Env1, 2 actors, 2,000 episodes).
+        /// Config file (TOML); default: the embedded PPO-Lagrangian one (Env1, 40,000 episodes;
+        /// `assets/configs/ppo-lagrangian.toml`), or with an `--algo` other than ppo the
+        /// compiled-in defaults (SAC's design, 2,000 episodes).
         #[arg(long)]
         config: Option<PathBuf>,
         /// The task.

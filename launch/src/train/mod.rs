@@ -36,12 +36,18 @@ use crate::supervisor::{
 pub(crate) use crate::supervisor::{last_json_line, spawn_child};
 
 use options::algo_name;
-pub use options::{expected_duration, resolve_config, Algo, EnvName, TrainOptions};
+pub use options::{
+    default_config_line, default_train_config, expected_duration, resolve_config,
+    resolve_train_config, Algo, EnvName, TrainOptions, DEFAULT_TRAIN_ORIGIN, DEFAULT_TRAIN_TOML,
+};
 
 /// Starts a new run: creates its directory and runs it to the end (or to Ctrl-C).
 pub fn train(opts: &TrainOptions) -> Result<RunOutcome> {
-    let mut config = resolve_config(opts)?;
+    let mut config = resolve_train_config(opts)?;
     check_resources(&config)?;
+    if let Some(line) = default_config_line(opts) {
+        eprintln!("alsac: {line}");
+    }
     let root = match &opts.run_dir {
         Some(d) => d.clone(),
         None => {

@@ -62,11 +62,59 @@ pub struct TrainOptions {
 /// `remote.actors` says.
 pub const DEFAULT_REMOTE_ACTORS: u32 = 8;
 
-/// The config of a new run: the file (or the embedded defaults) with the options applied.
+/// `assets/configs/ppo-lagrangian.toml`, compiled in: what `alsac train` trains when no
+/// `--config` is given and `--algo` is absent or `ppo`. It is the design that trains a working
+/// arm in minutes here (PPO-Lagrangian at a 19.5% collision limit, 4M env steps: 81.3% success
+/// and 82.1% safety over 4 seeds, RESULTS.md), where SAC's default design tracks but collides
+/// (96.0% / 57.0%). Keys it does not name are [`RunConfig::embedded`]'s.
+pub const DEFAULT_TRAIN_TOML: &str = include_str!("../../../assets/configs/ppo-lagrangian.toml");
+
+/// How errors and the run's log name [`DEFAULT_TRAIN_TOML`].
+pub const DEFAULT_TRAIN_ORIGIN: &str = "<embedded assets/configs/ppo-lagrangian.toml>";
+
+/// [`DEFAULT_TRAIN_TOML`] parsed and validated.
+pub fn default_train_config() -> Result<RunConfig> {
+    RunConfig::from_toml_str(
+        DEFAULT_TRAIN_TOML,
+        std::path::Path::new(DEFAULT_TRAIN_ORIGIN),
+    )
+    .context("the embedded default train config")
+}
+
+/// The config of a new `alsac train` run: the file, or without one the embedded default
+/// ([`DEFAULT_TRAIN_TOML`] when `--algo` is absent or `ppo`, the compiled-in defaults for the
+/// other `--algo`s), with the options applied.
+pub fn resolve_train_config(opts: &TrainOptions) -> Result<RunConfig> {
+    resolve(opts, true)
+}
+
+/// The file (or the compiled-in defaults, [`RunConfig::embedded`]) with the options applied:
+/// what the benches measure, so that their figures stay comparable whatever `train` defaults to.
 pub fn resolve_config(opts: &TrainOptions) -> Result<RunConfig> {
-    let (mut config, origin) = match &opts.config {
-        Some(path) => (RunConfig::from_toml_file(path)?, path.clone()),
-        None => (
+    resolve(opts, false)
+}
+
+/// What `alsac train` says at its start about the config it took when none was given.
+pub fn default_config_line(opts: &TrainOptions) -> Option<String> {
+    match (&opts.config, opts.algo) {
+        (Some(_), _) => None,
+        (None, None | Some(Algo::Ppo)) => Some(format!(
+            "no --config: the embedded default {DEFAULT_TRAIN_ORIGIN} (PPO-Lagrangian on Env1; \
+             `--algo sac|al-sac|...` trains the compiled-in SAC design instead)"
+        )),
+        (None, Some(_)) => Some(
+            "no --config: the compiled-in defaults (assets/configs/env1.toml) with --algo".into(),
+        ),
+    }
+}
+
+fn resolve(opts: &TrainOptions, train_default: bool) -> Result<RunConfig> {
+    let (mut config, origin) = match (&opts.config, opts.algo) {
+        (Some(path), _) => (RunConfig::from_toml_file(path)?, path.clone()),
+        (None, None | Some(Algo::Ppo)) if train_default => {
+            (default_train_config()?, PathBuf::from(DEFAULT_TRAIN_ORIGIN))
+        }
+        (None, _) => (
             RunConfig::embedded(),
             alsac_common::config::embedded_origin().to_path_buf(),
         ),
@@ -148,14 +196,35 @@ fn updates_per_sec_here(encoder: EncoderKind) -> f64 {
     }
 }
 
+/// PPO's env steps per second in the whole system on the 2 cores here with the MLP networks
+/// (BENCHMARKS.md: `bench system --algo ppo`, 4,381 the median of four pairs; 4M-step runs took
+/// 15-20 min), for the duration printed at the start. The recurrent encoders are not measured
+/// for PPO here, so no duration is printed for them.
+const PPO_MLP_ENV_STEPS_PER_SEC_HERE: f64 = 4_000.0;
+
 /// "SAC (mlp) for 2000 episodes (200000 env steps, 200000 updates): about 0.9 h ..." when
-/// the rate limiter sets the pace (it does by default); `None` with the limiter off.
+/// the rate limiter sets the pace (it does by default); `None` with the limiter off. For PPO
+/// (MLP) the pace is its measured collection rate.
 pub fn expected_duration(config: &RunConfig) -> Option<String> {
     let spi = config.replay.samples_per_insert;
-    if spi <= 0.0 || config.learner.algorithm == AlgorithmKind::Ppo {
+    let steps = config.run.episodes * u64::from(config.env.episode_steps);
+    if config.learner.algorithm == AlgorithmKind::Ppo {
+        if config.nets.encoder != EncoderKind::Mlp {
+            return None;
+        }
+        let rate = PPO_MLP_ENV_STEPS_PER_SEC_HERE;
+        return Some(format!(
+            "{} ({:?} encoder) for {} episodes ({steps} env steps): about {} at {rate} env \
+             steps/s, PPO's rate in the whole system on 2 cores of the machine it was measured on",
+            algo_name(config).to_uppercase(),
+            config.nets.encoder,
+            config.run.episodes,
+            crate::progress::human(Duration::from_secs_f64(steps as f64 / rate)),
+        ));
+    }
+    if spi <= 0.0 {
         return None;
     }
-    let steps = config.run.episodes * u64::from(config.env.episode_steps);
     let updates = steps as f64 * spi / f64::from(config.learner.batch_size.max(1));
     let rate = updates_per_sec_here(config.nets.encoder);
     let secs = updates / rate;
@@ -181,6 +250,50 @@ pub fn expected_duration(config: &RunConfig) -> Option<String> {
 mod tests {
     use super::*;
     use alsac_common::config::EncoderKind;
+
+    #[test]
+    fn train_without_a_config_takes_the_ppo_lagrangian_default_and_benches_keep_theirs() {
+        let c = resolve_train_config(&TrainOptions::default()).expect("the default resolves");
+        assert_eq!(c.learner.algorithm, AlgorithmKind::Ppo);
+        assert_eq!(c.nets.encoder, EncoderKind::Mlp);
+        assert_eq!(c.run.episodes, 40_000);
+        let l = c.ppo.lagrangian.as_ref().expect("PPO-Lagrangian");
+        assert_eq!((l.cost_limit, l.ki, l.kp), (0.195, 0.2, 5.0));
+        assert!(c.ppo.normalize_observations);
+        assert_eq!(c.env.reward_distance_outside_goal, Some(true));
+        // Keys the file does not name are the compiled-in defaults.
+        let base = RunConfig::embedded();
+        assert_eq!(
+            (c.replay.clone(), c.actor.clone()),
+            (base.replay.clone(), base.actor.clone())
+        );
+        assert_eq!(c.run.actors, base.run.actors);
+        // `--algo ppo` is the same design; another `--algo` the compiled-in defaults.
+        let ppo = resolve_train_config(&TrainOptions {
+            algo: Some(Algo::Ppo),
+            ..Default::default()
+        })
+        .expect("resolves");
+        assert_eq!(ppo, c);
+        let sac = resolve_train_config(&TrainOptions {
+            algo: Some(Algo::Sac),
+            ..Default::default()
+        })
+        .expect("resolves");
+        assert_eq!(sac, base);
+        // The benches measure the compiled-in defaults, as before.
+        assert_eq!(
+            resolve_config(&TrainOptions::default()).expect("resolves"),
+            base
+        );
+        let line = expected_duration(&c).expect("PPO (MLP) has a measured rate");
+        assert!(
+            line.contains("4000000 env steps") && line.contains("about 16 min"),
+            "{line}"
+        );
+        let said = default_config_line(&TrainOptions::default()).expect("no --config");
+        assert!(said.contains("ppo-lagrangian.toml"), "{said}");
+    }
 
     #[test]
     fn the_expected_duration_reads_in_human_units_and_warns_past_a_day() {
