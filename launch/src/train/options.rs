@@ -163,7 +163,9 @@ fn resolve(opts: &TrainOptions, train_default: bool) -> Result<RunConfig> {
     if config.remote.listen.is_some() && config.learner.algorithm == AlgorithmKind::Ppo {
         anyhow::bail!(
             "remote.listen: actors on other hosts carry transitions to the replay server; \
-             PPO's rollout segments are not bridged (yet): train PPO on one host"
+             PPO's rollout segments are not bridged (yet): train PPO on one host, or an \
+             off-policy algorithm across hosts (`--algo sac`, `td3`, `lstm-sac`, `al-sac`; \
+             without --config, `train`'s default is PPO-Lagrangian)"
         );
     }
     config
@@ -293,6 +295,28 @@ mod tests {
         );
         let said = default_config_line(&TrainOptions::default()).expect("no --config");
         assert!(said.contains("ppo-lagrangian.toml"), "{said}");
+    }
+
+    #[test]
+    fn listening_with_the_ppo_default_is_refused_and_names_the_way_out() {
+        let listen = Some("tcp/192.0.2.1:7447".to_string());
+        let err = resolve_train_config(&TrainOptions {
+            listen: listen.clone(),
+            ..Default::default()
+        })
+        .expect_err("PPO's segments are not bridged");
+        let text = format!("{err:#}");
+        assert!(
+            text.contains("remote.listen") && text.contains("--algo sac"),
+            "{text}"
+        );
+        let sac = resolve_train_config(&TrainOptions {
+            listen,
+            algo: Some(Algo::Sac),
+            ..Default::default()
+        })
+        .expect("SAC listens");
+        assert_eq!(sac.remote.actors, DEFAULT_REMOTE_ACTORS);
     }
 
     #[test]
