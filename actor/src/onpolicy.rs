@@ -169,6 +169,13 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
     let mut envs = VecEnv::new(&config.env, &model, e, seed, actor)?;
     let mut rng = Rng::new(seed ^ 0x0ac7);
     let nets_hash = config_hash(&config.nets);
+    // Counts env steps of whole segments, as the off-policy actor's counts transitions: what a
+    // remote actor host sends is checked against it.
+    let mut ledger = settings
+        .ledger
+        .as_deref()
+        .map(crate::ledger::Ledger::open)
+        .transpose()?;
 
     let transport = Transport::connect(
         &settings.run,
@@ -324,6 +331,10 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
         }
         let bootstrap = nets.values(&windows, e)?;
         for (i, seg) in segments.iter().enumerate() {
+            let n = t_len as u64;
+            if let Some(l) = ledger.as_mut() {
+                l.sending(n)?;
+            }
             match rollouts.publish(
                 layout,
                 (actor, EnvId(i as u32)),
@@ -331,9 +342,17 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
                 bootstrap[i],
                 seg,
             ) {
-                Ok(_) => report.published += t_len as u64,
+                Ok(_) => {
+                    report.published += n;
+                    if let Some(l) = ledger.as_mut() {
+                        l.sent(n)?;
+                    }
+                }
                 Err(TransportError::GaveUp { .. }) => {
                     report.held_back += ((e - i) * t_len) as u64;
+                    if let Some(l) = ledger.as_mut() {
+                        l.held_back(n)?;
+                    }
                     break 'rounds;
                 }
                 Err(err) => return Err(err.into()),

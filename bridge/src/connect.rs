@@ -1,7 +1,8 @@
 //! An actor host's bridge: its actors' batches out, the learner's weights in.
 //!
 //! Locally it stands where the replay server and the learner would: it subscribes to the
-//! host's `transitions` and `episodes` services and publishes into its `weights` service. The
+//! host's `transitions` (PPO: `rollouts`, one segment per envelope) and `episodes` services
+//! and publishes into its `weights` service. The
 //! local batches waiting in a row from one actor go to the learner host together, as one
 //! envelope of at most [`COALESCE_TRANSITIONS`] in one zenoh query on `up/<host>`
 //! ([`crate::keys`]) (it never waits to fill one), and that envelope stays in the window until
@@ -21,7 +22,7 @@ use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use alsac_common::config::RunConfig;
+use alsac_common::config::{AlgorithmKind, RunConfig};
 use alsac_common::transport::topology::Topology;
 use alsac_common::transport::Transport;
 use alsac_common::wire::PolicyVersion;
@@ -34,7 +35,7 @@ use zenoh::{Session, Wait};
 
 use crate::envelope::{
     decode, decode_control, encode, encode_control, Ack, EnvelopeHeader, RemoteEpisode, RemoteKind,
-    MAX_EPISODES,
+    SegmentMeta, MAX_EPISODES,
 };
 use crate::keys::Keys;
 use crate::session::{open, Side};
@@ -70,8 +71,10 @@ pub struct ConnectReport {
     pub endpoint: String,
     /// Batches taken from the local services and sent (each counted once).
     pub batches_sent: u64,
-    /// Transitions in those batches.
+    /// Transitions in those batches (PPO: env steps of the rollout segments).
     pub transitions_sent: u64,
+    /// PPO's rollout segments sent (one per batch).
+    pub segments_sent: u64,
     /// Episode summaries sent.
     pub episodes_sent: u64,
     /// Batches the learner host acknowledged as stored.
@@ -100,7 +103,7 @@ pub struct ConnectReport {
 struct InFlight {
     payload: ZBytes,
     kind: RemoteKind,
-    /// Transitions in it (0 for episode summaries).
+    /// Transitions (PPO: segment steps) in it (0 for episode summaries).
     transitions: u64,
     replies: Option<FifoChannelHandler<Reply>>,
     sent: Instant,
@@ -126,6 +129,10 @@ pub fn run(settings: ConnectSettings, shutdown: &Shutdown) -> Result<ConnectRepo
         }
     };
     let mut transitions_in = transport.transitions_subscriber()?;
+    // PPO's actors publish rollout segments instead of transitions.
+    let mut rollouts_in = (config.learner.algorithm == AlgorithmKind::Ppo)
+        .then(|| transport.rollouts_subscriber())
+        .transpose()?;
     let mut episodes_in = transport.episodes_subscriber()?;
     let mut weights_out = transport.weights_publisher()?;
     let weights_sub = session
@@ -151,7 +158,8 @@ pub fn run(settings: ConnectSettings, shutdown: &Shutdown) -> Result<ConnectRepo
         .transpose()?;
     let mut in_flight: VecDeque<InFlight> = VecDeque::new();
     let mut seq = 0u64;
-    let mut newest_weights = 0u64;
+    // PPO's first weights are version 0 (iterations done), SAC's the learner's update count.
+    let mut newest_weights: Option<u64> = None;
     let mut weights_query: Option<(FifoChannelHandler<Reply>, Instant)> = None;
     let mut flush_deadline: Option<Instant> = None;
     // A local batch taken but not yet sent: it belonged to another actor or policy than the
@@ -159,7 +167,14 @@ pub fn run(settings: ConnectSettings, shutdown: &Shutdown) -> Result<ConnectRepo
     let mut carry: Option<Pending> = None;
 
     let mut idle = crate::Idle::default();
+    let mut connected_at = Instant::now();
     loop {
+        // An actor that (re)starts after the newest weights were published gets them when the
+        // publisher updates its connections (history 1): PPO's actors wait for them to collect.
+        if connected_at.elapsed() >= Duration::from_millis(10) {
+            weights_out.update_connections()?;
+            connected_at = Instant::now();
+        }
         if shutdown.is_triggered() && flush_deadline.is_none() {
             flush_deadline = Some(Instant::now() + Duration::from_secs(FLUSH_SECS));
         }
@@ -171,7 +186,7 @@ pub fn run(settings: ConnectSettings, shutdown: &Shutdown) -> Result<ConnectRepo
         while let Ok(Some(s)) = weights_sub.try_recv() {
             samples.push(s.payload().clone());
         }
-        if newest_weights == 0 {
+        if newest_weights.is_none() {
             if let Some((replies, _)) = &weights_query {
                 while let Ok(Some(r)) = replies.try_recv() {
                     if let Ok(s) = r.result() {
@@ -196,13 +211,13 @@ pub fn run(settings: ConnectSettings, shutdown: &Shutdown) -> Result<ConnectRepo
                 e.expect(RemoteKind::Weights)?;
                 Ok(e)
             }) {
-                Ok(e) if e.header.policy_version > newest_weights => {
+                Ok(e) if newest_weights.is_none_or(|v| e.header.policy_version > v) => {
                     weights_out.publish(
                         PolicyVersion(e.header.policy_version),
                         e.header.nets_hash,
                         e.payload,
                     )?;
-                    newest_weights = e.header.policy_version;
+                    newest_weights = Some(e.header.policy_version);
                     report.weights_received += 1;
                 }
                 Ok(_) => {}
@@ -310,6 +325,28 @@ pub fn run(settings: ConnectSettings, shutdown: &Shutdown) -> Result<ConnectRepo
                     encode_control(&episodes),
                     n,
                 )
+            } else if let Some(rollouts) = rollouts_in.as_mut() {
+                // One segment per envelope (256 steps of the MLP's are 42 KB).
+                let mut segment = None;
+                rollouts.drain(1, |h, floats| {
+                    let meta = SegmentMeta {
+                        env: h.env.0,
+                        steps: h.steps,
+                        history_len: h.history_len,
+                        bootstrap_value: h.bootstrap_value,
+                    };
+                    segment = Some((
+                        h.actor.0,
+                        h.header.policy_version.0,
+                        meta.payload(floats),
+                        h.steps as usize,
+                    ));
+                })?;
+                let Some((actor, policy, bytes, steps)) = segment else {
+                    break;
+                };
+                report.segments_sent += 1;
+                (RemoteKind::Rollout, actor, policy, bytes, steps)
             } else {
                 let Some(b) = coalesce(&mut transitions_in, &mut carry)? else {
                     break;

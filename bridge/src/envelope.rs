@@ -20,7 +20,8 @@
 //! little-endian (checked at compile time below).
 
 use alsac_common::wire::{
-    ActorId, EnvId, EpisodeId, EpisodeSummary, Transition, WIRE_MAGIC, WIRE_VERSION,
+    ActorId, EnvId, EpisodeId, EpisodeSummary, RolloutSegment, SegmentLayout, Transition,
+    WIRE_MAGIC, WIRE_VERSION,
 };
 use serde::{Deserialize, Serialize};
 
@@ -52,6 +53,9 @@ pub enum RemoteKind {
     /// An actor host has sent everything its actors published and leaves (actor host ->
     /// learner host): a stopping learner host waits for it before it stops.
     Done,
+    /// One PPO rollout segment of one remote actor (actor host -> learner host): the
+    /// [`SegmentMeta`] then the segment's floats ([`Envelope::rollout`]).
+    Rollout,
 }
 
 /// The header of every envelope.
@@ -343,6 +347,110 @@ impl Envelope<'_> {
             )));
         }
         Ok(episodes)
+    }
+}
+
+/// What a rollout envelope says of its segment besides the floats (the fields of the
+/// iceoryx2 `RolloutHeader` that the envelope header does not carry: its actor is the
+/// envelope's `sender`, its policy version the envelope's). 16 bytes, little-endian, before
+/// the floats.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SegmentMeta {
+    /// The env within the actor.
+    pub env: u32,
+    /// T.
+    pub steps: u32,
+    /// K.
+    pub history_len: u32,
+    /// V of the state after the last step.
+    pub bootstrap_value: f32,
+}
+
+impl SegmentMeta {
+    /// Bytes before the floats.
+    pub const BYTES: usize = 16;
+
+    /// The rollout payload: this meta, then `floats`.
+    pub fn payload(&self, floats: &[f32]) -> Vec<u8> {
+        let mut out = Vec::with_capacity(Self::BYTES + std::mem::size_of_val(floats));
+        for w in [
+            self.env,
+            self.steps,
+            self.history_len,
+            self.bootstrap_value.to_bits(),
+        ] {
+            out.extend_from_slice(&w.to_le_bytes());
+        }
+        out.extend_from_slice(bytemuck::cast_slice(floats));
+        out
+    }
+}
+
+impl Envelope<'_> {
+    /// The segment of a `Rollout` envelope, checked as the learner checks a local one
+    /// ([`RolloutSegment::parse`]: K must be `history_len`, T at most `max_steps`, the floats
+    /// exactly the layout's, every one finite, every flag and mask 0 or 1) before anything is
+    /// allocated for it.
+    pub fn rollout(
+        &self,
+        history_len: usize,
+        max_steps: usize,
+    ) -> Result<(SegmentMeta, Vec<f32>), EnvelopeError> {
+        self.expect(RemoteKind::Rollout)?;
+        let bad = |reason: String| EnvelopeError::Payload {
+            kind: RemoteKind::Rollout,
+            reason,
+        };
+        let Some((head, body)) = self.payload.split_at_checked(SegmentMeta::BYTES) else {
+            return Err(bad(format!(
+                "{} bytes, shorter than its meta",
+                self.payload.len()
+            )));
+        };
+        let word = |i: usize| u32::from_le_bytes([head[i], head[i + 1], head[i + 2], head[i + 3]]);
+        let meta = SegmentMeta {
+            env: word(0),
+            steps: word(4),
+            history_len: word(8),
+            bootstrap_value: f32::from_bits(word(12)),
+        };
+        let layout = SegmentLayout {
+            steps: meta.steps as usize,
+            history_len: meta.history_len as usize,
+        };
+        if layout.history_len != history_len || layout.steps == 0 || layout.steps > max_steps {
+            return Err(bad(format!(
+                "a segment of T = {} and K = {} (this run: T <= {max_steps}, K = {history_len})",
+                meta.steps, meta.history_len
+            )));
+        }
+        if body.len() != layout.float_len() * 4 {
+            return Err(bad(format!(
+                "{} bytes of floats, its shape needs {}",
+                body.len(),
+                layout.float_len() * 4
+            )));
+        }
+        // Copied, not cast: the payload need not be aligned for `f32`.
+        let mut floats = vec![0.0f32; layout.float_len()];
+        bytemuck::cast_slice_mut::<f32, u8>(&mut floats).copy_from_slice(body);
+        let header = alsac_common::wire::RolloutHeader {
+            header: alsac_common::wire::Header::new(
+                alsac_common::wire::MessageKind::RolloutSegment,
+                alsac_common::wire::SenderId::actor(ActorId(self.header.sender)),
+                0,
+                alsac_common::wire::PolicyVersion(self.header.policy_version),
+            ),
+            actor: ActorId(self.header.sender),
+            env: EnvId(meta.env),
+            steps: meta.steps,
+            history_len: meta.history_len,
+            bootstrap_value: meta.bootstrap_value,
+            reserved: 0,
+        };
+        RolloutSegment::parse(&header, &floats, history_len, max_steps)
+            .map_err(|e| bad(e.to_string()))?;
+        Ok((meta, floats))
     }
 }
 

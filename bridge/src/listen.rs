@@ -5,10 +5,11 @@
 //!   ids (kept per name in `hosts_file` for the run's life, so a restarted host gets the same
 //!   ids) and the run's config;
 //! - `up/<host>`: one batch per query, decoded and checked ([`crate::envelope`]), dropped if its
-//!   sequence number was already stored, else published into the local `transitions` (one
-//!   publisher per remote actor id, as if the actor were local) or `episodes` service, and only
-//!   then acknowledged. The publish blocks while the replay's rate limiter holds inserts back,
-//!   so the acknowledgements stop and the actor hosts, out of credits, stop sending;
+//!   sequence number was already stored, else published into the local `transitions` (PPO:
+//!   `rollouts`; one publisher per remote actor id, as if the actor were local) or `episodes`
+//!   service, and only then acknowledged. The publish blocks while the replay's rate limiter
+//!   holds inserts back (PPO: while the learner's queue is full), so the acknowledgements stop
+//!   and the actor hosts, out of credits, stop sending;
 //! - `weights`: the newest weights, for a host that joins between two publications;
 //! - the local `weights` service: each new version is put to every actor host.
 //!
@@ -23,10 +24,12 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 use std::time::Duration;
 
-use alsac_common::config::RunConfig;
+use alsac_common::config::{AlgorithmKind, RunConfig};
 use alsac_common::transport::topology::Topology;
-use alsac_common::transport::{EpisodesPublisher, TransitionsPublisher, Transport};
-use alsac_common::wire::{ActorId, PolicyVersion, SenderId, WIRE_VERSION};
+use alsac_common::transport::{
+    EpisodesPublisher, RolloutsPublisher, TransitionsPublisher, Transport,
+};
+use alsac_common::wire::{ActorId, EnvId, PolicyVersion, SegmentLayout, SenderId, WIRE_VERSION};
 use alsac_common::{RunId, Shutdown};
 use serde::Serialize;
 use zenoh::query::Query;
@@ -65,8 +68,11 @@ pub struct ListenReport {
     pub endpoint: String,
     /// Batch queries received (valid or not).
     pub batches_received: u64,
-    /// Transitions published into the local services, by remote actor id.
+    /// Transitions published into the local services, by remote actor id (PPO: the env
+    /// steps of its rollout segments).
     pub transitions_stored: BTreeMap<u32, u64>,
+    /// PPO's rollout segments published into the local `rollouts` service.
+    pub segments_stored: u64,
     /// Episode summaries published.
     pub episodes_stored: u64,
     /// Batches received again after they were stored (acknowledged, not stored).
@@ -139,6 +145,11 @@ pub fn run(settings: ListenSettings, shutdown: &Shutdown) -> Result<ListenReport
         run: settings.run.as_str().to_string(),
         granted: first_remote..first_remote + config.remote.actors,
         transitions: HashMap::new(),
+        rollouts: HashMap::new(),
+        segment_shape: (config.learner.algorithm == AlgorithmKind::Ppo).then_some(SegmentLayout {
+            steps: config.ppo.segment_steps as usize,
+            history_len: config.nets.history_len as usize,
+        }),
         seen: HashMap::new(),
         active: std::collections::HashSet::new(),
     };
@@ -244,6 +255,9 @@ struct Inbound {
     run: String,
     granted: std::ops::Range<u32>,
     transitions: HashMap<u32, TransitionsPublisher>,
+    /// PPO's runs: one rollouts publisher per remote actor id, and the segments' shape.
+    rollouts: HashMap<u32, RolloutsPublisher>,
+    segment_shape: Option<SegmentLayout>,
     /// Stored sequence numbers per sending bridge (one counter for all its kinds).
     seen: HashMap<u64, Seen>,
     /// Actor hosts (by epoch) that sent batches and have not said they are done.
@@ -309,6 +323,54 @@ impl Inbound {
                     // Not stored (the stop came while the replay held inserts back): not
                     // acknowledged as stored, so the actor host keeps it and sends it again.
                     Err(e) => return Ack::Rejected(format!("retry: local transitions: {e}")),
+                }
+            }
+            RemoteKind::Rollout => {
+                if !self.granted.contains(&h.sender) {
+                    return Ack::Rejected(format!(
+                        "actor {} is not a remote actor of this run (granted {:?})",
+                        h.sender, self.granted
+                    ));
+                }
+                let Some(shape) = self.segment_shape else {
+                    return Ack::Rejected(
+                        "a rollout segment reached a run that is not PPO's".to_string(),
+                    );
+                };
+                let (meta, floats) = match env.rollout(shape.history_len, shape.steps) {
+                    Ok(s) => s,
+                    Err(e) => return Ack::Rejected(e.to_string()),
+                };
+                let publisher = match self.rollouts.entry(h.sender) {
+                    std::collections::hash_map::Entry::Occupied(o) => o.into_mut(),
+                    std::collections::hash_map::Entry::Vacant(v) => {
+                        match transport
+                            .rollouts_publisher(SenderId::actor(ActorId(h.sender)), shutdown)
+                        {
+                            Ok(p) => v.insert(p),
+                            Err(e) => return Ack::Rejected(format!("local rollouts: {e}")),
+                        }
+                    }
+                };
+                let layout = SegmentLayout {
+                    steps: meta.steps as usize,
+                    history_len: meta.history_len as usize,
+                };
+                match publisher.publish(
+                    layout,
+                    (ActorId(h.sender), EnvId(meta.env)),
+                    PolicyVersion(h.policy_version),
+                    meta.bootstrap_value,
+                    &floats,
+                ) {
+                    Ok(_) => {
+                        *report.transitions_stored.entry(h.sender).or_default() +=
+                            u64::from(meta.steps);
+                        report.segments_stored += 1;
+                        true
+                    }
+                    // The learner's queue was full when the stop came: sent again later.
+                    Err(e) => return Ack::Rejected(format!("retry: local rollouts: {e}")),
                 }
             }
             RemoteKind::Episodes => {

@@ -4,9 +4,12 @@
 
 use alsac_bridge::envelope::{
     decode, encode, encode_control, Ack, EnvelopeError, EnvelopeHeader, RemoteEpisode, RemoteKind,
-    MAX_HEADER_BYTES,
+    SegmentMeta, MAX_HEADER_BYTES,
 };
-use alsac_common::wire::{ActorId, PolicyVersion, Transition, WIRE_VERSION};
+use alsac_common::wire::{
+    ActorId, PolicyVersion, RolloutSegment, RolloutSegmentMut, SegmentLayout, Transition,
+    WIRE_VERSION,
+};
 use proptest::prelude::*;
 
 const RUN: &str = "run-a";
@@ -48,6 +51,84 @@ fn a_batch_of_transitions_round_trips_bit_for_bit() {
         (42, 3, 5)
     );
     assert_eq!(env.transitions().expect("valid transitions"), batch);
+}
+
+/// A PPO segment of `steps` steps (K = 1) whose every column is recognisable.
+fn segment(steps: usize) -> (SegmentMeta, Vec<f32>) {
+    let layout = SegmentLayout {
+        steps,
+        history_len: 1,
+    };
+    let mut floats = vec![0.0f32; layout.float_len()];
+    let s = RolloutSegmentMut::split(layout, &mut floats).expect("layout");
+    for (i, v) in s.states.iter_mut().enumerate() {
+        *v = i as f32 * 0.01;
+    }
+    s.mask.fill(1.0);
+    s.actions.fill(-0.25);
+    for t in 0..steps {
+        s.log_probs[t] = -1.5;
+        s.values[t] = t as f32;
+        s.rewards[t] = 0.5;
+        s.costs[t] = f32::from(u8::from(t % 3 == 0));
+    }
+    s.truncated[steps - 1] = 1.0;
+    let meta = SegmentMeta {
+        env: 1,
+        steps: steps as u32,
+        history_len: 1,
+        bootstrap_value: 2.5,
+    };
+    (meta, floats)
+}
+
+fn rollout_envelope(actor: u32, meta: &SegmentMeta, floats: &[f32]) -> Vec<u8> {
+    let payload = meta.payload(floats);
+    let mut h = EnvelopeHeader::new(RemoteKind::Rollout, RUN, 42, actor, &payload);
+    h.sequence = 9;
+    h.policy_version = 4;
+    encode(&h, &payload)
+}
+
+#[test]
+fn a_rollout_segment_round_trips_bit_for_bit_and_a_bad_one_is_named() {
+    let (meta, floats) = segment(40);
+    let bytes = rollout_envelope(2, &meta, &floats);
+    let env = decode(&bytes, RUN).expect("valid envelope");
+    let (got_meta, got) = env.rollout(1, 256).expect("a valid segment");
+    assert_eq!((got_meta, &got), (meta, &floats));
+    // Another K, or a longer segment than the run takes, is refused before any copy.
+    let shape = |e: EnvelopeError| matches!(e, EnvelopeError::Payload { kind: RemoteKind::Rollout, ref reason } if reason.contains("T = 40"));
+    assert!(shape(env.rollout(4, 256).expect_err("K 4")));
+    assert!(shape(env.rollout(1, 32).expect_err("T > 32")));
+    // A flag other than 0 or 1 is what the learner's own check refuses.
+    let mut bad = floats.clone();
+    let layout = SegmentLayout {
+        steps: 40,
+        history_len: 1,
+    };
+    RolloutSegmentMut::split(layout, &mut bad)
+        .expect("layout")
+        .terminals[3] = 0.5;
+    let bytes = rollout_envelope(2, &meta, &bad);
+    let err = decode(&bytes, RUN)
+        .expect("framing")
+        .rollout(1, 256)
+        .expect_err("flag 0.5");
+    assert!(err.to_string().contains("0 or 1"), "{err}");
+    // Floats short of the shape.
+    let bytes = rollout_envelope(2, &meta, &floats[..floats.len() - 1]);
+    let err = decode(&bytes, RUN)
+        .expect("framing")
+        .rollout(1, 256)
+        .expect_err("short");
+    assert!(err.to_string().contains("its shape needs"), "{err}");
+    // A transitions envelope is no segment.
+    let bytes = batch_envelope(2, &transitions(2, 4));
+    assert!(matches!(
+        decode(&bytes, RUN).expect("framing").rollout(1, 256),
+        Err(EnvelopeError::WrongKind { .. })
+    ));
 }
 
 #[test]
@@ -170,6 +251,33 @@ proptest! {
         if let Ok(env) = decode(&bytes, RUN) {
             let _ = env.transitions();
             let _ = env.episodes();
+            let _ = env.rollout(1, 256);
+        }
+    }
+
+    #[test]
+    fn a_mutated_rollout_is_rejected_or_is_a_segment_the_learner_accepts(
+        steps in 1usize..48,
+        edits in proptest::collection::vec((any::<usize>(), any::<u8>()), 1..8),
+        cut in proptest::option::of(any::<usize>()),
+    ) {
+        let (meta, floats) = segment(steps);
+        let mut bytes = rollout_envelope(5, &meta, &floats);
+        for (at, v) in edits {
+            let i = at % bytes.len();
+            bytes[i] ^= v | 1;
+        }
+        if let Some(c) = cut {
+            bytes.truncate(c % (bytes.len() + 1));
+        }
+        if let Ok(env) = decode(&bytes, RUN) {
+            if let Ok((m, fs)) = env.rollout(1, 256) {
+                let layout = SegmentLayout { steps: m.steps as usize, history_len: 1 };
+                prop_assert_eq!(fs.len(), layout.float_len());
+                let seg = RolloutSegment::parse_checked(layout, &fs).expect("its own layout");
+                prop_assert!(fs.iter().all(|v| v.is_finite()) && m.bootstrap_value.is_finite());
+                prop_assert!(seg.terminals.iter().chain(seg.costs).all(|v| *v == 0.0 || *v == 1.0));
+            }
         }
     }
 

@@ -92,10 +92,6 @@ fn out_of_range_values_name_the_field_and_reason() {
             "env.base_repulsion_gain",
         ),
         (
-            "[learner]\nalgorithm = \"ppo\"\n\n[remote]\nlisten = \"tcp/127.0.0.1:7447\"\nactors = 2\n",
-            "remote.listen",
-        ),
-        (
             "[learner.lagrangian]\ncost_limit = 0.0\n",
             "learner.lagrangian.cost_limit",
         ),

@@ -89,9 +89,12 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
     };
     let steps = config.ppo.segment_steps as usize;
     let k = config.nets.history_len as usize;
-    let n = config
-        .ppo
-        .segments(config.run.actors, config.actor.envs_per_actor) as usize;
+    // Remote actors (`[remote]`, through the bridge) count as local ones: with PPO every remote
+    // slot is expected to be filled.
+    let n = config.ppo.segments(
+        config.run.actors + config.remote.actors,
+        config.actor.envs_per_actor,
+    ) as usize;
     let mut queue = RolloutQueue::new(steps, k, config.ppo.max_policy_lag, start_counts);
 
     let transport = Transport::connect(

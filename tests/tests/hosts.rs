@@ -19,7 +19,7 @@ use serde_json::Value;
 use alsac_launch::netns::{ip, Hosts, LEARNER_ADDR};
 
 /// `alsac ARGS` on a host of [`Hosts`].
-trait HostsExt {
+pub(crate) trait HostsExt {
     fn alsac(&self, ns: &str, args: &[&str]) -> Result<Proc>;
 }
 
@@ -32,7 +32,7 @@ impl HostsExt for Hosts {
 }
 
 /// A run directory for one test.
-fn scratch(name: &str) -> PathBuf {
+pub(crate) fn scratch(name: &str) -> PathBuf {
     let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
         .join(format!("hosts-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
@@ -40,7 +40,8 @@ fn scratch(name: &str) -> PathBuf {
     d
 }
 
-fn finish(p: &mut Proc, what: &str, timeout: Duration) -> Result<Value> {
+/// Waits for `p`'s outcome line (JSON), then for its exit, which must be clean.
+pub(crate) fn finish(p: &mut Proc, what: &str, timeout: Duration) -> Result<Value> {
     let v = p
         .json(timeout)
         .with_context(|| format!("{what}'s outcome line"))?;

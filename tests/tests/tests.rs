@@ -2,6 +2,7 @@
 
 mod experiment;
 mod hosts;
+mod hosts_ppo;
 mod modules;
 mod ppo;
 mod replay;

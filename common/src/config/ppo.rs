@@ -50,8 +50,10 @@ pub struct PpoConfig {
     pub normalize_observations: bool,
     /// Steps of one env in one rollout segment (T). Default 256.
     pub segment_steps: u32,
-    /// Segments per iteration (N); 0 means one per env of every actor. Default 0 (8 segments
-    /// of 256 steps with 2 actors x 4 envs: 2,048 steps, SB3's `n_steps` per iteration).
+    /// Segments per iteration (N); 0 means one per env of every actor, local and remote
+    /// (`run.actors + remote.actors`: on a learner host every remote slot is expected to be
+    /// filled). Default 0 (8 segments of 256 steps with 2 actors x 4 envs: 2,048 steps, SB3's
+    /// `n_steps` per iteration).
     pub segments_per_iteration: u32,
     /// Segments collected by a policy more than this many iterations older than the learner's
     /// are dropped (and counted). Default 1: the actors collect the next segment while the

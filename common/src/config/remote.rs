@@ -20,6 +20,8 @@ pub struct RemoteConfig {
     pub listen: Option<String>,
     /// Remote actors the learner host accepts (actor ids `run.actors ..
     /// run.actors + remote.actors`); the iceoryx2 services get a publisher slot for each.
+    /// With PPO every slot is expected to join: an iteration takes one segment per env of
+    /// every local and remote actor (`ppo.segments_per_iteration` unless set).
     /// Default 0 (no bridge). `alsac train --listen` sets it from `--remote-actors`.
     pub actors: u32,
     /// Envelopes (each the local batches of one actor waiting in a row, at most 512

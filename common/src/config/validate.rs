@@ -169,13 +169,6 @@ impl RunConfig {
 
         self.ppo.validate(origin)?;
         self.remote.validate(origin)?;
-        if self.remote.listen.is_some() && self.learner.algorithm == super::AlgorithmKind::Ppo {
-            return Err(f.invalid(
-                "remote.listen",
-                "PPO's rollout segments are not carried between hosts yet: run PPO on one host \
-                 (or SAC / TD3 across hosts)",
-            ));
-        }
         let l = &self.learner;
         f.positive("learner.actor_lr", l.actor_lr)?;
         f.positive("learner.critic_lr", l.critic_lr)?;

@@ -160,14 +160,6 @@ fn resolve(opts: &TrainOptions, train_default: bool) -> Result<RunConfig> {
     if let Some(n) = opts.remote_actors {
         config.remote.actors = n;
     }
-    if config.remote.listen.is_some() && config.learner.algorithm == AlgorithmKind::Ppo {
-        anyhow::bail!(
-            "remote.listen: actors on other hosts carry transitions to the replay server; \
-             PPO's rollout segments are not bridged (yet): train PPO on one host, or an \
-             off-policy algorithm across hosts (`--algo sac`, `td3`, `lstm-sac`, `al-sac`; \
-             without --config, `train`'s default is PPO-Lagrangian)"
-        );
-    }
     config
         .validate(&origin)
         .with_context(|| "after applying the command-line options".to_string())?;
@@ -298,25 +290,14 @@ mod tests {
     }
 
     #[test]
-    fn listening_with_the_ppo_default_is_refused_and_names_the_way_out() {
-        let listen = Some("tcp/192.0.2.1:7447".to_string());
-        let err = resolve_train_config(&TrainOptions {
-            listen: listen.clone(),
+    fn the_ppo_default_listens_for_remote_actors() {
+        let c = resolve_train_config(&TrainOptions {
+            listen: Some("tcp/192.0.2.1:7447".to_string()),
             ..Default::default()
         })
-        .expect_err("PPO's segments are not bridged");
-        let text = format!("{err:#}");
-        assert!(
-            text.contains("remote.listen") && text.contains("--algo sac"),
-            "{text}"
-        );
-        let sac = resolve_train_config(&TrainOptions {
-            listen,
-            algo: Some(Algo::Sac),
-            ..Default::default()
-        })
-        .expect("SAC listens");
-        assert_eq!(sac.remote.actors, DEFAULT_REMOTE_ACTORS);
+        .expect("PPO's segments cross hosts");
+        assert_eq!(c.learner.algorithm, AlgorithmKind::Ppo);
+        assert_eq!(c.remote.actors, DEFAULT_REMOTE_ACTORS);
     }
 
     #[test]
