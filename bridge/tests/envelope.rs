@@ -243,6 +243,17 @@ fn each_kind_of_bad_envelope_is_rejected_by_name() {
     ));
 }
 
+/// Flips bits at the given places (each edit changes its byte), then cuts the envelope short.
+fn mutate(bytes: &mut Vec<u8>, edits: &[(usize, u8)], cut: Option<usize>) {
+    for &(at, v) in edits {
+        let i = at % bytes.len();
+        bytes[i] ^= v | 1;
+    }
+    if let Some(c) = cut {
+        bytes.truncate(c % (bytes.len() + 1));
+    }
+}
+
 proptest! {
     #![proptest_config(ProptestConfig { cases: 2_000, ..ProptestConfig::default() })]
 
@@ -263,13 +274,7 @@ proptest! {
     ) {
         let (meta, floats) = segment(steps);
         let mut bytes = rollout_envelope(5, &meta, &floats);
-        for (at, v) in edits {
-            let i = at % bytes.len();
-            bytes[i] ^= v | 1;
-        }
-        if let Some(c) = cut {
-            bytes.truncate(c % (bytes.len() + 1));
-        }
+        mutate(&mut bytes, &edits, cut);
         if let Ok(env) = decode(&bytes, RUN) {
             if let Ok((m, fs)) = env.rollout(1, 256) {
                 let layout = SegmentLayout { steps: m.steps as usize, history_len: 1 };
@@ -289,13 +294,7 @@ proptest! {
     ) {
         let batch = transitions(3, n);
         let mut bytes = batch_envelope(3, &batch);
-        for (at, v) in edits {
-            let i = at % bytes.len();
-            bytes[i] ^= v | 1;
-        }
-        if let Some(c) = cut {
-            bytes.truncate(c % (bytes.len() + 1));
-        }
+        mutate(&mut bytes, &edits, cut);
         // Whatever passes the checks is self-consistent: the checksum holds and every
         // transition is of the header's actor and finite.
         if let Ok(env) = decode(&bytes, RUN) {

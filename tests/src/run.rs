@@ -96,3 +96,25 @@ pub fn u(v: &Value, path: &[&str]) -> u64 {
 pub fn smoke_config() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../assets/configs/smoke.toml")
 }
+
+/// `received`, `used`, `stale`, `rejected`, `waiting` from the PPO learner's last stop line in
+/// its log (`learner: PPO stopped at iteration N: segments received ..`).
+pub fn ppo_segment_counts(learner_log: &str) -> Option<[u64; 5]> {
+    let line = learner_log
+        .lines()
+        .rev()
+        .find(|l| l.contains("PPO stopped at"))?;
+    let mut out = [0u64; 5];
+    for (i, key) in ["received ", "used ", "stale ", "rejected ", "waiting "]
+        .iter()
+        .enumerate()
+    {
+        let rest = &line[line.find(key)? + key.len()..];
+        out[i] = rest
+            .split(|c: char| !c.is_ascii_digit())
+            .next()?
+            .parse()
+            .ok()?;
+    }
+    Some(out)
+}

@@ -12,24 +12,6 @@ use anyhow::{Context, Result};
 
 use super::hosts::{finish, scratch, HostsExt};
 
-/// `received`, `used`, `stale`, `rejected`, `waiting` from the PPO learner's stop line.
-fn segment_counts(log: &str) -> Option<[u64; 5]> {
-    let line = log.lines().rev().find(|l| l.contains("PPO stopped at"))?;
-    let mut out = [0u64; 5];
-    for (i, key) in ["received ", "used ", "stale ", "rejected ", "waiting "]
-        .iter()
-        .enumerate()
-    {
-        let rest = &line[line.find(key)? + key.len()..];
-        out[i] = rest
-            .split(|c: char| !c.is_ascii_digit())
-            .next()?
-            .parse()
-            .ok()?;
-    }
-    Some(out)
-}
-
 #[test]
 fn remote_ppo_actors_feed_the_learner_and_every_published_segment_arrives() -> Result<()> {
     let hosts = match Hosts::create("p") {
@@ -126,7 +108,7 @@ fn remote_ppo_actors_feed_the_learner_and_every_published_segment_arrives() -> R
     // The learner took every bridged segment, and each is used, stale or waiting.
     let log = read(&learner_dir.join("logs/learner.log"));
     let [received, used, stale, rejected, waiting] =
-        segment_counts(&log).context("the learner's segment counts")?;
+        alsac_tests::run::ppo_segment_counts(&log).context("the learner's segment counts")?;
     assert_eq!((received, rejected), (segments, 0), "{log}");
     assert_eq!(received, used + stale + waiting);
     assert_eq!(used, 4 * iterations, "4 segments an iteration");

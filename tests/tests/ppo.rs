@@ -24,21 +24,7 @@ fn ppo_smoke(root: &Path) -> Result<PathBuf> {
 
 /// `received = used + stale + waiting + rejected`, from the learner's last stop line.
 fn segment_counts(run: &Path) -> Option<[u64; 5]> {
-    let log = read(&run.join("logs/learner.log"));
-    let line = log.lines().rev().find(|l| l.contains("PPO stopped at"))?;
-    let mut out = [0u64; 5];
-    for (i, key) in ["received ", "used ", "stale ", "rejected ", "waiting "]
-        .iter()
-        .enumerate()
-    {
-        let rest = &line[line.find(key)? + key.len()..];
-        out[i] = rest
-            .split(|c: char| !c.is_ascii_digit())
-            .next()?
-            .parse()
-            .ok()?;
-    }
-    Some(out)
+    alsac_tests::run::ppo_segment_counts(&read(&run.join("logs/learner.log")))
 }
 
 #[test]
