@@ -100,6 +100,11 @@ fn out_of_range_values_name_the_field_and_reason() {
             "[learner]\nalgorithm = \"ppo\"\n\n[learner.lagrangian]\n",
             "learner.lagrangian",
         ),
+        ("[learner]\ncost_critic = true\n", "learner.cost_critic"),
+        (
+            "[learner]\nalgorithm = \"td3\"\ncost_critic = true\n\n[learner.lagrangian]\n",
+            "learner.cost_critic",
+        ),
     ] {
         let err = parse(text).expect_err(text);
         assert!(matches!(err, ConfigError::Invalid { .. }), "{text}: {err}");

@@ -136,6 +136,7 @@ fn main() -> Result<()> {
                     rewards: &rewards,
                     terminals: &terms,
                     weights: &weights,
+                    cost: None,
                 })
                 .map_err(|e| anyhow::anyhow!("{e}"))?;
             }

@@ -160,6 +160,7 @@ fn updates(c: &mut Criterion) {
             rewards: &rewards,
             terminals: &zeros,
             weights: &ones,
+            cost: None,
         };
         g.throughput(Throughput::Elements(sac.flops().total() as u64));
         g.bench_function(name, |bch| bch.iter(|| sac.update(&batch).expect("update")));

@@ -33,6 +33,18 @@ pub struct TrainBatch<'a> {
     pub terminals: &'a [f32],
     /// `[B]` importance weights (1 for uniform sampling).
     pub weights: &'a [f32],
+    /// SAC-Lagrangian's cost term when it has a cost critic (`learner.cost_critic`); `None`
+    /// otherwise (RCPO charges the rewards instead, before the batch is made).
+    pub cost: Option<CostTerm<'a>>,
+}
+
+/// The costs of a batch and the multiplier the actor is charged per unit of `Q_c`.
+#[derive(Debug, Clone, Copy)]
+pub struct CostTerm<'a> {
+    /// `[B]` 1 where the step collided.
+    pub costs: &'a [f32],
+    /// The Lagrangian multiplier in the critics' units (times `learner.reward_scale`).
+    pub multiplier: f32,
 }
 
 impl<'a> TrainBatch<'a> {
@@ -48,6 +60,7 @@ impl<'a> TrainBatch<'a> {
             rewards: b.rewards,
             terminals: b.terminals,
             weights: b.weights,
+            cost: None,
         }
     }
 
@@ -67,6 +80,12 @@ impl<'a> TrainBatch<'a> {
         expect("rewards", self.rewards.len(), b)?;
         expect("terminals", self.terminals.len(), b)?;
         expect("weights", self.weights.len(), b)?;
+        if let Some(c) = &self.cost {
+            expect("costs", c.costs.len(), b)?;
+            if !c.multiplier.is_finite() || c.multiplier < 0.0 {
+                return Err(AlgorithmError::Multiplier(c.multiplier));
+            }
+        }
         if b == 0 || k == 0 {
             return Err(AlgorithmError::Batch {
                 what: "batch_size and history_len",
@@ -181,6 +200,12 @@ pub enum AlgorithmError {
         /// The update.
         update: u64,
     },
+    /// The cost term's multiplier is negative or not finite.
+    #[error("the Lagrangian multiplier of the cost term is {0}, want a finite value >= 0")]
+    Multiplier(f32),
+    /// A cost critic was configured and the batch carries no cost term, or the other way.
+    #[error("{0}")]
+    CostTerm(&'static str),
     /// PPO asked of the off-policy loop.
     #[error("ppo is on-policy: it learns from the actors' rollout segments (learner::ppo_process), not from replay batches")]
     OnPolicy,

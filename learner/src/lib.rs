@@ -6,6 +6,7 @@
 pub mod algorithm;
 pub mod checkpoint;
 pub mod cli;
+pub mod cost_critic;
 pub mod error;
 pub mod fused;
 pub mod lagrange;

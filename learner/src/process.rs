@@ -3,7 +3,8 @@
 //! (version = update count), write metrics, checkpoint every `checkpoint_every_updates` or
 //! `checkpoint_every_secs` and when stopped. With `[learner.lagrangian]` it also reads the
 //! actors' episode summaries, steps the multiplier on their cost rate (`lagrange`) and
-//! charges every sampled reward `multiplier x cost` before the update. Its errors are
+//! charges every sampled reward `multiplier x cost` before the update, or with
+//! `learner.cost_critic` hands SAC the costs and the multiplier for its cost critic. Its errors are
 //! `error::LearnerError`, its metrics file `metrics`.
 
 use std::collections::BTreeMap;
@@ -20,7 +21,7 @@ use alsac_common::wire::{
 };
 use alsac_common::{RunId, Shutdown};
 
-use crate::algorithm::{Algorithm, TrainBatch};
+use crate::algorithm::{Algorithm, CostTerm, TrainBatch};
 use crate::build;
 use crate::checkpoint;
 use crate::error::LearnerError;
@@ -142,10 +143,15 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
     if let Some(l) = &lagrange {
         eprintln!(
             "learner: collision constraint at most {} of steps, multiplier {} (stepped every {} \
-             env steps of finished episodes)",
+             env steps of finished episodes), charged {}",
             l.limit(),
             l.multiplier(),
-            crate::lagrange::LAGRANGE_WINDOW_STEPS
+            crate::lagrange::LAGRANGE_WINDOW_STEPS,
+            if config.learner.cost_critic {
+                "to the actor on a critic of the cost (learner.cost_critic)"
+            } else {
+                "to the sampled rewards (RCPO)"
+            }
         );
     }
     drop(resumed);
@@ -288,15 +294,22 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
             });
         }
         let multiplier = lagrange.as_ref().map_or(0.0, |l| l.multiplier() as f32);
-        copy_scaled(
-            &mut local,
-            &batch,
-            config.learner.reward_scale as f32,
-            multiplier,
-        );
+        let reward_scale = config.learner.reward_scale as f32;
+        // With a cost critic the rewards stay the environment's and the actor is charged the
+        // multiplier (in the critics' units) on Q_c; without one (RCPO) the rewards are.
+        let cost_critic = config.learner.cost_critic;
+        let charged = if cost_critic { 0.0 } else { multiplier };
+        copy_scaled(&mut local, &batch, reward_scale, charged);
         drop(response);
         pending = Some(client.request(b, beta, max_wait, PolicyVersion(algorithm.updates()))?);
-        let train = TrainBatch::of(&local.view());
+        let view = local.view();
+        let mut train = TrainBatch::of(&view);
+        if cost_critic {
+            train.cost = Some(CostTerm {
+                costs: view.costs,
+                multiplier: multiplier * reward_scale,
+            });
+        }
         let stats = algorithm.update(&train)?;
         sampled_here += train.batch_size as u64;
         updates_here += 1;

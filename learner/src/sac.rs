@@ -6,6 +6,9 @@
 //! temperature; batch 256; gamma 0.99; tau 0.005; target entropy -|A| = -3. Time-limit
 //! truncations bootstrap; true terminals do not. Importance weights from prioritized replay
 //! scale the critic loss, and |TD error| of the first critic is the new priority.
+//!
+//! With `learner.cost_critic` it is SAC-Lagrangian with a critic of the cost
+//! ([`crate::cost_critic`]): the actor loss gains `multiplier x Q_c(s, a~pi)`.
 
 use std::collections::{BTreeMap, HashMap};
 
@@ -22,6 +25,7 @@ use crate::algorithm::{
     load_vars, normal_noise, pairs, polyak, Algorithm, AlgorithmError, AlgorithmState,
     BatchTensors, CandleError, TrainBatch, UpdateStats,
 };
+use crate::cost_critic::{CostCritic, COST_OPT_PREFIX};
 
 /// The SAC learner state.
 pub struct Sac {
@@ -45,6 +49,8 @@ pub struct Sac {
     rng: Rng,
     updates: u64,
     priorities: Vec<f32>,
+    /// `learner.cost_critic`.
+    cost: Option<CostCritic>,
 }
 
 impl Sac {
@@ -109,6 +115,11 @@ impl Sac {
             rng: Rng::new(seed),
             updates: 0,
             priorities: Vec::new(),
+            cost: if learner.cost_critic {
+                Some(CostCritic::new(learner, nets, seed)?)
+            } else {
+                None
+            },
         })
     }
 
@@ -135,6 +146,11 @@ impl Sac {
     /// The target critics' variables.
     pub fn target_vars(&self) -> &VarMap {
         &self.target_vars
+    }
+
+    /// The cost critic's variables and its target's (`qc.*`), with `learner.cost_critic`.
+    pub fn cost_vars(&self) -> Option<(&VarMap, &VarMap)> {
+        self.cost.as_ref().map(|c| (&c.vars, &c.target_vars))
     }
 
     /// The temperature's variable (`log_alpha`).
@@ -167,6 +183,24 @@ impl Sac {
         ] {
             opt.eps = eps;
         }
+        if let Some(c) = &mut self.cost {
+            c.opt.eps = eps;
+        }
+    }
+
+    /// The variables each saved group holds: the cost critic's beside the reward critics'.
+    fn saved_maps(&self) -> [(&'static str, Vec<(&'static str, &VarMap)>); 3] {
+        let mut critics = vec![("", &self.critic_vars)];
+        let mut targets = vec![("", &self.target_vars)];
+        if let Some((online, target)) = self.cost_vars() {
+            critics.push(("", online));
+            targets.push(("", target));
+        }
+        [
+            ("actor", vec![("", &self.actor_vars)]),
+            ("critics", critics),
+            ("targets", targets),
+        ]
     }
 
     pub(crate) fn rng_mut(&mut self) -> &mut Rng {
@@ -178,6 +212,7 @@ impl Sac {
     }
 
     fn step(&mut self, batch: &TrainBatch) -> Result<UpdateStats, AlgorithmError> {
+        check_cost_term(self.cost.is_some(), batch)?;
         let t = BatchTensors::new(batch, &self.device)?;
         let b = batch.batch_size;
         let alpha = self.log_alpha.as_tensor().exp()?.detach();
@@ -202,6 +237,10 @@ impl Sac {
         let grads = critic_loss.backward()?;
         self.critic_opt.step(&grads)?;
         self.priorities = e1.abs()?.to_vec1::<f32>()?;
+        let cost_pass = match (&mut self.cost, &batch.cost) {
+            (Some(c), Some(term)) => Some(c.update(&t, term, &next.action, self.gamma)?),
+            _ => None,
+        };
 
         // Actor: maximise min Q(s, a~pi) - alpha log pi, through the updated critics' heads on
         // the encodings of s the critic update computed (detached: the actor loss trains the
@@ -213,7 +252,10 @@ impl Sac {
             .q1
             .q_encoded(&enc1.detach(), &pi.action)?
             .minimum(&self.critic.q2.q_encoded(&enc2.detach(), &pi.action)?)?;
-        let actor_loss = ((&alpha_b * &pi.log_prob)? - &q_pi)?.mean_all()?;
+        let mut actor_loss = ((&alpha_b * &pi.log_prob)? - &q_pi)?.mean_all()?;
+        if let (Some(c), Some(pass), Some(term)) = (&self.cost, &cost_pass, &batch.cost) {
+            actor_loss = (actor_loss + c.actor_term(pass, &pi.action, term.multiplier)?)?;
+        }
         let grads = actor_loss.backward()?;
         // The actor loss also reaches the critics; only the actor's optimiser uses it.
         self.actor_opt.step(&grads)?;
@@ -228,6 +270,9 @@ impl Sac {
         self.alpha_opt.step(&grads)?;
 
         polyak(&self.target_pairs, self.tau)?;
+        if let Some(c) = &self.cost {
+            c.polyak(self.tau)?;
+        }
         self.updates += 1;
         let u = self.updates;
         Ok(UpdateStats {
@@ -272,24 +317,29 @@ impl Algorithm for Sac {
 
     fn state(&self) -> Result<AlgorithmState, AlgorithmError> {
         let mut groups = BTreeMap::new();
-        for (name, map) in [
-            ("actor", &self.actor_vars),
-            ("critics", &self.critic_vars),
-            ("targets", &self.target_vars),
+        let cost = self.cost_vars();
+        for (name, map, cost_map) in [
+            ("actor", &self.actor_vars, None),
+            ("critics", &self.critic_vars, cost.map(|c| c.0)),
+            ("targets", &self.target_vars, cost.map(|c| c.1)),
         ] {
             let mut tensors = HashMap::new();
             export(map, "", &mut tensors)?;
+            if let Some(m) = cost_map {
+                export(m, "", &mut tensors)?;
+            }
             groups.insert(name.to_string(), tensors);
         }
         let mut opt = HashMap::new();
-        export_adam(
-            &[
-                ("actor.", &self.actor_opt),
-                ("critic.", &self.critic_opt),
-                ("alpha.", &self.alpha_opt),
-            ],
-            &mut opt,
-        )?;
+        let mut opts = vec![
+            ("actor.", &self.actor_opt),
+            ("critic.", &self.critic_opt),
+            ("alpha.", &self.alpha_opt),
+        ];
+        if let Some(c) = &self.cost {
+            opts.push((COST_OPT_PREFIX, &c.opt));
+        }
+        export_adam(&opts, &mut opt)?;
         groups.insert("optimizer".into(), opt);
         Ok(AlgorithmState {
             algorithm: self.name().into(),
@@ -311,29 +361,44 @@ impl Algorithm for Sac {
             group: "manifest".into(),
             tensor: "log_alpha".into(),
         })?;
-        let checks = [
-            ("actor", &self.actor_vars),
-            ("critics", &self.critic_vars),
-            ("targets", &self.target_vars),
-        ];
-        for (name, map) in checks {
-            check_vars(name, group(state, name)?, &[("", map)])?;
+        for (name, maps) in &self.saved_maps() {
+            check_vars(name, group(state, name)?, maps)?;
         }
-        let opt = adam_states(group(state, "optimizer")?, &["actor.", "critic.", "alpha."]);
-        load_adams(
-            &mut [
-                ("actor.", &mut self.actor_opt),
-                ("critic.", &mut self.critic_opt),
-                ("alpha.", &mut self.alpha_opt),
-            ],
-            &opt,
-        )?;
-        for (name, map) in checks {
-            load_vars(group(state, name)?, &[("", map)])?;
+        let mut prefixes = vec!["actor.", "critic.", "alpha."];
+        if self.cost.is_some() {
+            prefixes.push(COST_OPT_PREFIX);
+        }
+        let opt = adam_states(group(state, "optimizer")?, &prefixes);
+        let mut opts = vec![
+            ("actor.", &mut self.actor_opt),
+            ("critic.", &mut self.critic_opt),
+            ("alpha.", &mut self.alpha_opt),
+        ];
+        if let Some(c) = &mut self.cost {
+            opts.push((COST_OPT_PREFIX, &mut c.opt));
+        }
+        load_adams(&mut opts, &opt)?;
+        for (name, maps) in &self.saved_maps() {
+            load_vars(group(state, name)?, maps)?;
         }
         self.log_alpha.set(&Tensor::new(log_alpha, &self.device)?)?;
         self.updates = state.updates;
         self.rng = Rng::from_state(state.rng);
         Ok(())
+    }
+}
+
+/// Fails unless the batch carries a cost term exactly when the learner has a cost critic.
+pub(crate) fn check_cost_term(has_critic: bool, batch: &TrainBatch) -> Result<(), AlgorithmError> {
+    match (has_critic, batch.cost.is_some()) {
+        (true, false) => Err(AlgorithmError::CostTerm(
+            "this SAC has a cost critic (learner.cost_critic) and the batch carries no costs and \
+             multiplier",
+        )),
+        (false, true) => Err(AlgorithmError::CostTerm(
+            "the batch carries a cost term and this SAC has no cost critic (learner.cost_critic \
+             is false)",
+        )),
+        _ => Ok(()),
     }
 }

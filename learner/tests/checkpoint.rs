@@ -82,6 +82,7 @@ impl Batches {
             rewards: &self.rewards,
             terminals: &self.terminals,
             weights: &self.weights,
+            cost: None,
         }
     }
 }

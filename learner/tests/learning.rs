@@ -99,6 +99,7 @@ fn train_and_evaluate(
                 rewards: &rewards,
                 terminals: &terminals,
                 weights: &weights,
+                cost: None,
             })
             .expect("update");
         }

@@ -1,5 +1,5 @@
 //! The whole system from `alsac train`: a short run's outputs and counters, children killed
-//! mid-run, a killed launcher and `alsac resume`, a truncated checkpoint, the run lock, and the
+//! mid-run, SAC-Lagrangian with and without a cost critic, a killed launcher and `alsac resume`, a truncated checkpoint, the run lock, and the
 //! checks that stop a launcher before any child starts.
 
 use std::path::{Path, PathBuf};
@@ -222,6 +222,69 @@ fn a_sac_lagrangian_run_steps_its_multiplier_on_the_episodes_and_resume_keeps_it
     assert!(
         first_after.2 >= before.2 && first_after.2 > 1.0,
         "resumed at {first_after:?}, stopped at {before:?}"
+    );
+    let _ = std::fs::remove_dir_all(&root);
+    Ok(())
+}
+
+/// The names of a safetensors file's tensors, from its header (8 bytes of length, JSON).
+fn tensor_names(file: &Path) -> Result<Vec<String>> {
+    let bytes = std::fs::read(file)?;
+    let len = u64::from_le_bytes(bytes.get(..8).context("a header")?.try_into()?) as usize;
+    let header: Value = serde_json::from_slice(bytes.get(8..8 + len).context("the header")?)?;
+    Ok(header
+        .as_object()
+        .context("a JSON object")?
+        .keys()
+        .filter(|k| *k != "__metadata__")
+        .cloned()
+        .collect())
+}
+
+#[test]
+fn a_sac_lagrangian_run_with_a_cost_critic_trains_and_checkpoints_it() -> Result<()> {
+    let root = scratch("cost-critic");
+    let config = root.join("cost.toml");
+    let text = read(&smoke()).replacen("[learner]\n", "[learner]\ncost_critic = true\n", 1);
+    assert!(
+        text.contains("cost_critic = true"),
+        "the smoke config has a [learner] table"
+    );
+    std::fs::write(
+        &config,
+        text + "\n[learner.lagrangian]\ncost_limit = 0.1\nmultiplier_init = 2.0\n",
+    )?;
+    let run = root.join("run");
+    let out = outcome(
+        &mut train_with(&config, &run, 60)?,
+        Duration::from_secs(300),
+    )?;
+    assert_eq!(out["interrupted"], false, "{out}");
+    assert!(u(&out, &["learner", "updates"]) > 0, "{out}");
+    let log = read(&run.join("logs/learner.log"));
+    assert!(
+        log.contains("charged to the actor on a critic of the cost"),
+        "{log}"
+    );
+    // The checkpoint holds the cost critic beside the reward critics, and its target.
+    let newest = run
+        .join("checkpoints")
+        .join(format!("ckpt-{:012}", checkpoints(&run)[0]));
+    for group in ["critics", "targets"] {
+        let names = tensor_names(&newest.join(format!("{group}.safetensors")))?;
+        assert!(
+            names.iter().any(|n| n.starts_with("qc.")),
+            "{group}: {names:?}"
+        );
+        assert!(
+            names.iter().any(|n| n.starts_with("q2.")),
+            "{group}: {names:?}"
+        );
+    }
+    let names = tensor_names(&newest.join("optimizer.safetensors"))?;
+    assert!(
+        names.iter().any(|n| n.starts_with("cost.adam.m.qc.")),
+        "{names:?}"
     );
     let _ = std::fs::remove_dir_all(&root);
     Ok(())

@@ -293,6 +293,14 @@ pub struct LearnerConfig {
     /// reward charged `multiplier x cost` before the update (RCPO's penalised reward).
     /// Absent: none. Default absent.
     pub lagrangian: Option<LagrangianConfig>,
+    /// SAC-Lagrangian with a cost critic: instead of charging every sampled reward
+    /// `multiplier x cost` (RCPO, one critic of the penalised reward), SAC learns the collision
+    /// cost with its own critic (`Q_c`, a target without the entropy term) and its actor
+    /// maximises `min(Q1, Q2) - multiplier x Q_c - alpha log pi`, so that a new multiplier
+    /// moves the actor at once instead of after the critics have relearnt the penalised
+    /// return (the Lagrangian SAC of Ha et al. 2020 and of OmniSafe). Needs
+    /// `[learner.lagrangian]` and SAC. Default false.
+    pub cost_critic: bool,
 }
 
 impl Default for LearnerConfig {
@@ -320,6 +328,7 @@ impl Default for LearnerConfig {
             engine: LearnerEngine::Fused,
             precision: Precision::Fp32,
             lagrangian: None,
+            cost_critic: false,
         }
     }
 }

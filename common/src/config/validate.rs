@@ -199,6 +199,13 @@ impl RunConfig {
             }
             lag.validate(&Fields::new(origin, "learner.lagrangian."))?;
         }
+        if l.cost_critic && (l.lagrangian.is_none() || l.algorithm != super::AlgorithmKind::Sac) {
+            return Err(f.invalid(
+                "learner.cost_critic",
+                "the cost critic is SAC-Lagrangian's: it needs learner.algorithm = \"sac\" and \
+                 a [learner.lagrangian] table",
+            ));
+        }
         if l.batch_size > self.transport.max_batch {
             return Err(f.invalid(
                 "learner.batch_size",

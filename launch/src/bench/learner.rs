@@ -53,6 +53,7 @@ pub fn learner(config: &RunConfig, seconds: f64) -> Result<LearnerBench> {
         rewards: &rewards,
         terminals: &terminals,
         weights: &weights,
+        cost: None,
     };
     for _ in 0..3 {
         algo.update(&batch)?;

@@ -30,6 +30,7 @@
 //! | `nets::Encoder` | `common::nets::Encoder` |
 //! | `nets::GaussianPolicy` | `common::nets::GaussianPolicy` |
 //! | `nets::QNetwork` (two: the twin critics) | `common::nets::QNetwork` (`TwinQ`) |
+//! | `cost::FusedCost` (`learner.cost_critic`) | [`crate::cost_critic::CostCritic`] |
 //! | [`FusedSac`] | [`crate::sac::Sac`] |
 //!
 //! The update's phases share one workspace struct; the layer code is in `kernels`, the flat
@@ -40,6 +41,7 @@
 // zipped iterators, and layer passes take their tensors as arguments.
 #![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
 
+mod cost;
 mod group;
 pub mod kernels;
 pub mod layout;
@@ -59,7 +61,8 @@ use alsac_common::wire::{ACTION_DIM, OBS_DIM};
 use crate::algorithm::{
     normal_values, Algorithm, AlgorithmError, AlgorithmState, TrainBatch, UpdateStats,
 };
-use crate::sac::Sac;
+use crate::sac::{check_cost_term, Sac};
+use cost::FusedCost;
 use group::{FlatAdam, Group};
 use kernels::Threads;
 use layout::{Layout, LayoutError};
@@ -203,6 +206,8 @@ pub struct FusedSac {
     split: usize,
     batch: usize,
     history: usize,
+    /// `learner.cost_critic`.
+    cost: Option<FusedCost>,
 }
 
 /// The FLOPs of one update, by part (multiply-adds count 2; element-wise work not counted).
@@ -245,7 +250,12 @@ impl FusedSac {
             .map_or(critic_g.layout.len(), |(_, _, r)| r.start);
         let log_alpha = plain.log_alpha_value()?;
         let target_entropy = plain.target_entropy() as f32;
+        let cost = plain
+            .cost_vars()
+            .map(|(online, target)| FusedCost::new(cfg, online, target, learner.critic_lr))
+            .transpose()?;
         Ok(Self {
+            cost,
             actor,
             critics,
             actor_g,
@@ -280,6 +290,9 @@ impl FusedSac {
         ] {
             opt.eps = eps;
         }
+        if let Some(c) = &mut self.cost {
+            c.g.adam.eps = eps;
+        }
         self.plain.set_adam_eps(eps);
     }
 
@@ -299,7 +312,14 @@ impl FusedSac {
         // the actor's heads, state window and features of K states, and the input gradients
         // (only) of the two heads in the actor loss.
         let backward = 2.0 * (2.0 * (feat_k + win + qhead) + policy + win + feat_k) + 2.0 * qhead;
-        UpdateFlops { forward, backward }
+        let (cf, cb) = match self.cost {
+            Some(_) => FusedCost::flops(feat_k + win + qhead, qhead),
+            None => (0.0, 0.0),
+        };
+        UpdateFlops {
+            forward: forward + cf,
+            backward: backward + cb,
+        }
     }
 
     fn sync_actor(&self) -> Result<(), AlgorithmError> {
@@ -314,6 +334,7 @@ impl FusedSac {
 
     fn step(&mut self, batch: &TrainBatch) -> Result<UpdateStats, AlgorithmError> {
         batch.check()?;
+        check_cost_term(self.cost.is_some(), batch)?;
         // Parameters may have been replaced since the last update (a restore, a new engine
         // at a freed one's address): no weight packed before is trusted.
         kernels::bf16::weights_changed();
@@ -397,6 +418,11 @@ impl FusedSac {
         self.critic_g
             .adam
             .step(&mut self.critic_g.p, &self.critic_g.g);
+        // The cost critic, after the reward critics (as in the reference), on all threads.
+        let full = CriticInputs { th, ..inputs };
+        if let (Some(c), Some(term)) = (&mut self.cost, &batch.cost) {
+            c.update(batch, term, &ws.pi_next.action, &full, self.gamma);
+        }
 
         // Actor: maximise min Q(s, a~pi) - alpha log pi, through the updated critics' heads on
         // the critics' encodings of s (detached).
@@ -431,6 +457,9 @@ impl FusedSac {
             let w = &mut ws.critics[j];
             self.critics[j].backward(pc, None, &dq[j], &mut w.pi_q, th);
             self.critics[j].add_daction(&w.pi_q, &mut ws.daction);
+        }
+        if let (Some(c), Some(term)) = (&mut self.cost, &batch.cost) {
+            actor_loss += c.actor_term(&ws.pi.action, term.multiplier, b, &mut ws.daction, th);
         }
         self.actor_g.g.fill(0.0);
         self.actor.backward(
@@ -468,6 +497,9 @@ impl FusedSac {
         // Polyak: target <- tau online + (1 - tau) target.
         let (tau, keep) = (self.tau, 1.0 - self.tau);
         kernels::polyak(&mut self.target_p, &self.critic_g.p, tau, keep);
+        if let Some(c) = &mut self.cost {
+            c.polyak(tau);
+        }
         kernels::bf16::weights_changed();
         self.updates += 1;
         let u = self.updates;
@@ -541,6 +573,9 @@ impl Algorithm for FusedSac {
             .save(&self.critic_g.layout, "critic.", &mut opt)?;
         let alpha_layout = Layout::of(self.plain.alpha_vars())?;
         self.alpha_adam.save(&alpha_layout, "alpha.", &mut opt)?;
+        if let Some(c) = &self.cost {
+            c.save(&mut critics, &mut targets, &mut opt)?;
+        }
         groups.insert("actor".to_string(), actor);
         groups.insert("critics".to_string(), critics);
         groups.insert("targets".to_string(), targets);
@@ -575,6 +610,9 @@ impl Algorithm for FusedSac {
             .load(&self.critic_g.layout, &strip("critic."))?;
         let alpha_layout = Layout::of(self.plain.alpha_vars())?;
         self.alpha_adam.load(&alpha_layout, &strip("alpha."))?;
+        if let (Some(c), Some((online, target))) = (&mut self.cost, self.plain.cost_vars()) {
+            c.load(online, target, &strip(crate::cost_critic::COST_OPT_PREFIX))?;
+        }
         self.log_alpha = self.plain.log_alpha_value()?;
         self.updates = state.updates;
         self.actor_stale.set(false);

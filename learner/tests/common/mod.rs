@@ -1,5 +1,8 @@
-//! The small task the learning tests share.
+//! What the learner tests share: the small task the learning tests learn (here), the engine
+//! tests' batches and comparisons (`engines`).
 #![allow(dead_code)]
+
+pub mod engines;
 
 use alsac_common::rng::Rng;
 use alsac_common::wire::OBS_DIM;
