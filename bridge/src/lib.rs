@@ -26,6 +26,7 @@ pub mod listen;
 pub mod probe;
 pub mod seen;
 pub mod session;
+pub mod stored;
 
 use std::path::PathBuf;
 

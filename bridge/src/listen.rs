@@ -5,7 +5,8 @@
 //!   ids (kept per name in `hosts_file` for the run's life, so a restarted host gets the same
 //!   ids) and the run's config;
 //! - `up/<host>`: one batch per query, decoded and checked ([`crate::envelope`]), dropped if its
-//!   sequence number was already stored, else published into the local `transitions` (PPO:
+//!   sequence number was already stored (by this process or an earlier one of the run:
+//!   [`crate::stored`]), else published into the local `transitions` (PPO:
 //!   `rollouts`; one publisher per remote actor id, as if the actor were local) or `episodes`
 //!   service, and only then acknowledged. The publish blocks while the replay's rate limiter
 //!   holds inserts back (PPO: while the learner's queue is full), so the acknowledgements stop
@@ -40,8 +41,8 @@ use crate::envelope::{
     Join, RemoteKind,
 };
 use crate::keys::Keys;
-use crate::seen::Seen;
 use crate::session::{open, Side};
+use crate::stored::Stored;
 use crate::BridgeError;
 
 /// What the learner host's bridge needs.
@@ -150,7 +151,12 @@ pub fn run(settings: ListenSettings, shutdown: &Shutdown) -> Result<ListenReport
             steps: config.ppo.segment_steps as usize,
             history_len: config.nets.history_len as usize,
         }),
-        seen: HashMap::new(),
+        stored_file: Stored::path_beside(&settings.hosts_file),
+        stored: Stored::load(
+            &Stored::path_beside(&settings.hosts_file),
+            settings.run.as_str(),
+        )?,
+        save_failed: false,
         active: std::collections::HashSet::new(),
     };
     // Kept as `ZBytes`: a put or a reply shares its buffer instead of copying megabytes.
@@ -234,7 +240,7 @@ pub fn run(settings: ListenSettings, shutdown: &Shutdown) -> Result<ListenReport
             let Ok(Some(q)) = up_q.try_recv() else { break };
             busy = true;
             report.batches_received += 1;
-            let ack = state.take(&q, &mut episodes_out, &transport, shutdown, &mut report);
+            let ack = state.take(&q, &mut episodes_out, &transport, shutdown);
             if let Ack::Rejected(reason) = &ack {
                 report.rejected += 1;
                 report.last_rejection = Some(reason.clone());
@@ -246,6 +252,11 @@ pub fn run(settings: ListenSettings, shutdown: &Shutdown) -> Result<ListenReport
         idle.pass(busy);
     }
     let _ = session.close().wait();
+    let stored = &state.stored;
+    report.transitions_stored = stored.transitions.clone();
+    report.segments_stored = stored.segments;
+    report.episodes_stored = stored.episodes;
+    report.duplicates = stored.duplicates;
     Ok(report)
 }
 
@@ -258,8 +269,11 @@ struct Inbound {
     /// PPO's runs: one rollouts publisher per remote actor id, and the segments' shape.
     rollouts: HashMap<u32, RolloutsPublisher>,
     segment_shape: Option<SegmentLayout>,
-    /// Stored sequence numbers per sending bridge (one counter for all its kinds).
-    seen: HashMap<u64, Seen>,
+    /// The run's stored counts and sequence numbers per sending bridge (one counter for all
+    /// its kinds), from earlier processes of the run too, and where they are kept.
+    stored: Stored,
+    stored_file: PathBuf,
+    save_failed: bool,
     /// Actor hosts (by epoch) that sent batches and have not said they are done.
     active: std::collections::HashSet<u64>,
 }
@@ -272,7 +286,6 @@ impl Inbound {
         episodes_out: &mut EpisodesPublisher,
         transport: &Transport,
         shutdown: &Shutdown,
-        report: &mut ListenReport,
     ) -> Ack {
         let bytes = q.payload().map(|p| p.to_bytes()).unwrap_or_default();
         let env = match decode(&bytes, &self.run) {
@@ -286,8 +299,13 @@ impl Inbound {
         }
         self.active.insert(h.host);
         let key = h.host;
-        if self.seen.get(&key).is_some_and(|s| s.contains(h.sequence)) {
-            report.duplicates += 1;
+        if self
+            .stored
+            .seen
+            .get(&key)
+            .is_some_and(|s| s.contains(h.sequence))
+        {
+            self.stored.duplicates += 1;
             return Ack::Duplicate;
         }
         let stored = match h.kind {
@@ -316,8 +334,7 @@ impl Inbound {
                 };
                 match publisher.publish(&batch) {
                     Ok(_) => {
-                        *report.transitions_stored.entry(h.sender).or_default() +=
-                            batch.len() as u64;
+                        *self.stored.transitions.entry(h.sender).or_default() += batch.len() as u64;
                         true
                     }
                     // Not stored (the stop came while the replay held inserts back): not
@@ -364,9 +381,9 @@ impl Inbound {
                     &floats,
                 ) {
                     Ok(_) => {
-                        *report.transitions_stored.entry(h.sender).or_default() +=
+                        *self.stored.transitions.entry(h.sender).or_default() +=
                             u64::from(meta.steps);
-                        report.segments_stored += 1;
+                        self.stored.segments += 1;
                         true
                     }
                     // The learner's queue was full when the stop came: sent again later.
@@ -390,7 +407,7 @@ impl Inbound {
                     {
                         return Ack::Rejected(format!("retry: local episodes: {err}"));
                     }
-                    report.episodes_stored += 1;
+                    self.stored.episodes += 1;
                 }
                 true
             }
@@ -405,7 +422,15 @@ impl Inbound {
             }
         };
         if stored {
-            self.seen.entry(key).or_default().insert(h.sequence);
+            self.stored.seen.entry(key).or_default().insert(h.sequence);
+            // Published already: a failed write costs the restart-proof count, not the batch
+            // (said once, not once a batch).
+            if let Err(e) = self.stored.save(&self.stored_file) {
+                if !self.save_failed {
+                    eprintln!("bridge: warning: could not keep the stored counts: {e}");
+                }
+                self.save_failed = true;
+            }
         }
         Ack::Stored
     }

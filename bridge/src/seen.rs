@@ -14,7 +14,7 @@ use std::collections::BTreeSet;
 pub const MAX_ABOVE_FLOOR: usize = 1 << 16;
 
 /// The sequence numbers one sender had stored.
-#[derive(Debug, Default, Clone)]
+#[derive(Debug, Default, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Seen {
     floor: u64,
     above: BTreeSet<u64>,

@@ -6,12 +6,13 @@
 //! under `/tmp`), and neither host reads the other's folder. The
 //! addresses (192.0.2.0/24, TEST-NET-1) exist only inside the namespaces the test creates,
 //! which are removed at the end. Where namespaces cannot be created (not root, no `ip`), the
-//! test says so on stderr and does nothing else.
+//! test says so on stderr and does nothing else. The first test also kills the learner host's
+//! bridge mid-run: its restarted process keeps the run's counts and de-duplication.
 
 use std::path::PathBuf;
 use std::time::Duration;
 
-use alsac_tests::run::{read, u};
+use alsac_tests::run::{pid_of, read, sigkill, u, wait_for};
 use alsac_tests::{alsac, Proc};
 use anyhow::{bail, Context, Result};
 use serde_json::Value;
@@ -99,6 +100,29 @@ fn remote_actors_feed_the_learner_and_every_published_transition_arrives() -> Re
             "--patience-secs",
             "60",
         ],
+    )?;
+    // Once batches are stored, the learner host's bridge is killed; the launcher restarts it,
+    // and the new process goes on with the run's counts and stored sequence numbers
+    // (bridge-stored.json): the batches the actor host sends again are not stored twice, and
+    // the report below counts the whole run.
+    let stored_file = learner_dir.join("bridge-stored.json");
+    let first = wait_for(
+        "the learner host's bridge to store a batch",
+        Duration::from_secs(120),
+        || {
+            let state: Value = serde_json::from_str(&read(&stored_file)).ok()?;
+            let any = state["transitions"]
+                .as_object()?
+                .values()
+                .any(|v| v.as_u64() > Some(0));
+            any.then(|| pid_of(&learner_dir, "bridge")).flatten()
+        },
+    )?;
+    sigkill(first);
+    wait_for(
+        "the launcher to restart the bridge",
+        Duration::from_secs(60),
+        || pid_of(&learner_dir, "bridge").filter(|p| *p != first && *p != 0),
     )?;
     let run = finish(&mut learner, "the learner host", Duration::from_secs(300))
         .with_context(|| read(&learner_dir.join("logs/bridge.log")))?;
