@@ -279,6 +279,18 @@ struct Inbound {
 }
 
 impl Inbound {
+    /// Refuses a batch of an actor id this run did not give to a remote host.
+    fn check_granted(&self, sender: u32) -> Result<(), Ack> {
+        if self.granted.contains(&sender) {
+            Ok(())
+        } else {
+            Err(Ack::Rejected(format!(
+                "actor {sender} is not a remote actor of this run (granted {:?})",
+                self.granted
+            )))
+        }
+    }
+
     /// Checks, de-duplicates and publishes one batch; the acknowledgement to send.
     fn take(
         &mut self,
@@ -310,27 +322,20 @@ impl Inbound {
         }
         let stored = match h.kind {
             RemoteKind::Transitions => {
-                if !self.granted.contains(&h.sender) {
-                    return Ack::Rejected(format!(
-                        "actor {} is not a remote actor of this run (granted {:?})",
-                        h.sender, self.granted
-                    ));
+                if let Err(ack) = self.check_granted(h.sender) {
+                    return ack;
                 }
                 let batch = match env.transitions() {
                     Ok(b) => b,
                     Err(e) => return Ack::Rejected(e.to_string()),
                 };
-                let publisher = match self.transitions.entry(h.sender) {
-                    std::collections::hash_map::Entry::Occupied(o) => o.into_mut(),
-                    std::collections::hash_map::Entry::Vacant(v) => {
-                        match transport.transitions_publisher_until(
-                            SenderId::actor(ActorId(h.sender)),
-                            shutdown,
-                        ) {
-                            Ok(p) => v.insert(p),
-                            Err(e) => return Ack::Rejected(format!("local transitions: {e}")),
-                        }
-                    }
+                let made = publisher(&mut self.transitions, h.sender, "transitions", || {
+                    transport
+                        .transitions_publisher_until(SenderId::actor(ActorId(h.sender)), shutdown)
+                });
+                let publisher = match made {
+                    Ok(p) => p,
+                    Err(ack) => return ack,
                 };
                 match publisher.publish(&batch) {
                     Ok(_) => {
@@ -343,11 +348,8 @@ impl Inbound {
                 }
             }
             RemoteKind::Rollout => {
-                if !self.granted.contains(&h.sender) {
-                    return Ack::Rejected(format!(
-                        "actor {} is not a remote actor of this run (granted {:?})",
-                        h.sender, self.granted
-                    ));
+                if let Err(ack) = self.check_granted(h.sender) {
+                    return ack;
                 }
                 let Some(shape) = self.segment_shape else {
                     return Ack::Rejected(
@@ -358,16 +360,12 @@ impl Inbound {
                     Ok(s) => s,
                     Err(e) => return Ack::Rejected(e.to_string()),
                 };
-                let publisher = match self.rollouts.entry(h.sender) {
-                    std::collections::hash_map::Entry::Occupied(o) => o.into_mut(),
-                    std::collections::hash_map::Entry::Vacant(v) => {
-                        match transport
-                            .rollouts_publisher(SenderId::actor(ActorId(h.sender)), shutdown)
-                        {
-                            Ok(p) => v.insert(p),
-                            Err(e) => return Ack::Rejected(format!("local rollouts: {e}")),
-                        }
-                    }
+                let made = publisher(&mut self.rollouts, h.sender, "rollouts", || {
+                    transport.rollouts_publisher(SenderId::actor(ActorId(h.sender)), shutdown)
+                });
+                let publisher = match made {
+                    Ok(p) => p,
+                    Err(ack) => return ack,
                 };
                 let layout = SegmentLayout {
                     steps: meta.steps as usize,
@@ -433,6 +431,23 @@ impl Inbound {
             }
         }
         Ack::Stored
+    }
+}
+
+/// The local publisher of remote actor `id` in `map`, made on its first batch; a failure to
+/// make it is the batch's rejection, naming the `service`.
+fn publisher<'a, P, E: std::fmt::Display>(
+    map: &'a mut HashMap<u32, P>,
+    id: u32,
+    service: &str,
+    make: impl FnOnce() -> Result<P, E>,
+) -> Result<&'a mut P, Ack> {
+    match map.entry(id) {
+        std::collections::hash_map::Entry::Occupied(o) => Ok(o.into_mut()),
+        std::collections::hash_map::Entry::Vacant(v) => match make() {
+            Ok(p) => Ok(v.insert(p)),
+            Err(e) => Err(Ack::Rejected(format!("local {service}: {e}"))),
+        },
     }
 }
 
