@@ -9,11 +9,11 @@ use alsac_common::config::NetsConfig;
 use alsac_common::nets::candle::Tensor;
 use alsac_common::nets::candle_nn::VarMap;
 
+use super::critic::{CriticInputs, CriticWork};
 use super::group::Group;
 use super::kernels::{self, Threads};
 use super::layout::LayoutError;
 use super::nets::QNetwork;
-use super::{CriticInputs, CriticWork};
 use crate::algorithm::{CostTerm, TrainBatch};
 use crate::cost_critic::{COST_CRITIC_PREFIX, COST_OPT_PREFIX};
 

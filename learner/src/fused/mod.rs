@@ -42,6 +42,7 @@
 #![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
 
 mod cost;
+mod critic;
 mod group;
 pub mod kernels;
 pub mod layout;
@@ -63,10 +64,11 @@ use crate::algorithm::{
 };
 use crate::sac::{check_cost_term, Sac};
 use cost::FusedCost;
+use critic::{both, CriticInputs, CriticWork};
 use group::{FlatAdam, Group};
 use kernels::Threads;
 use layout::{Layout, LayoutError};
-use nets::{EncoderTape, GaussianPolicy, GaussianPolicyTape, QNetwork, QNetworkTape};
+use nets::{EncoderTape, GaussianPolicy, GaussianPolicyTape, QNetwork};
 
 impl From<LayoutError> for AlgorithmError {
     fn from(e: LayoutError) -> Self {
@@ -91,96 +93,6 @@ struct Workspace {
     y: Vec<f32>,
     dq: [Vec<f32>; 2],
     daction: Vec<f32>,
-}
-
-/// One critic's share of an update: its target and online passes, independent of the other
-/// critic's, so that with two threads the two run side by side.
-#[derive(Default)]
-struct CriticWork {
-    target_enc: EncoderTape,
-    target_q: QNetworkTape,
-    enc: EncoderTape,
-    q: QNetworkTape,
-    pi_q: QNetworkTape,
-    dq: Vec<f32>,
-    denc: Vec<f32>,
-    /// A whole-layout gradient buffer of which this critic writes only its own range.
-    g: Vec<f32>,
-}
-
-/// The inputs every critic pass reads.
-struct CriticInputs<'a> {
-    states: &'a [f32],
-    mask: &'a [f32],
-    b: usize,
-    k: usize,
-    th: Threads,
-}
-
-impl CriticWork {
-    /// Q'(s', a') of the target network.
-    fn target(&mut self, q: &QNetwork, pt: &[f32], next_action: &[f32], x: &CriticInputs) {
-        let (st, mask, b, k, th) = (x.states, x.mask, x.b, x.k, x.th);
-        q.encoder
-            .features(pt, st, 1, k + 1, b, &mut self.target_enc, th);
-        q.encoder
-            .window(pt, st, mask, 1, k, 0, &mut self.target_enc, th);
-        q.q(
-            pt,
-            self.target_enc.out(0),
-            next_action,
-            b,
-            &mut self.target_q,
-            th,
-        );
-    }
-
-    /// The online critic's weighted squared TD error, its gradients into `self.g` (its range
-    /// zeroed first); returns the sum of `w e^2`.
-    #[allow(clippy::too_many_arguments)]
-    fn online(
-        &mut self,
-        q: &QNetwork,
-        pc: &[f32],
-        range: std::ops::Range<usize>,
-        batch: &TrainBatch,
-        y: &[f32],
-        x: &CriticInputs,
-    ) -> f64 {
-        let (st, mask, b, k, th) = (x.states, x.mask, x.b, x.k, x.th);
-        kernels::ensure(&mut self.g, pc.len());
-        self.g[range].fill(0.0);
-        q.encoder.features(pc, st, 0, k, b, &mut self.enc, th);
-        q.encoder.window(pc, st, mask, 0, k, 0, &mut self.enc, th);
-        q.q(pc, self.enc.out(0), batch.actions, b, &mut self.q, th);
-        kernels::ensure(&mut self.dq, b);
-        let mut loss = 0.0f64;
-        for r in 0..b {
-            let e = self.q.q()[r] - y[r];
-            loss += (e * e * batch.weights[r]) as f64;
-            self.dq[r] = 2.0 * e * batch.weights[r] / b as f32;
-        }
-        q.backward(pc, Some(&mut self.g), &self.dq, &mut self.q, th);
-        q.denc(&self.q, &mut self.denc);
-        q.encoder
-            .backward(pc, &mut self.g, st, mask, 0, &self.denc, &mut self.enc, th);
-        loss
-    }
-}
-
-/// Runs `f` for both critics, side by side on two rayon threads when `par`.
-fn both<A: Send>(
-    par: bool,
-    work: &mut [CriticWork; 2],
-    f: impl Fn(usize, &mut CriticWork) -> A + Sync,
-) -> [A; 2] {
-    let [w0, w1] = work;
-    if par {
-        let (a, b) = rayon::join(|| f(0, w0), || f(1, w1));
-        [a, b]
-    } else {
-        [f(0, w0), f(1, w1)]
-    }
 }
 
 /// SAC with the fused engine; the same results as [`Sac`] to float rounding.
