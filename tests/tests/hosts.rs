@@ -724,6 +724,54 @@ fn the_same_run_goes_over_tls() -> Result<()> {
 }
 
 #[test]
+fn two_hosts_of_one_process_coexist_and_a_dead_process_s_namespaces_are_removed() -> Result<()> {
+    // A pid that no longer runs: a child's, once reaped.
+    let mut child = std::process::Command::new("true").spawn()?;
+    child.wait()?;
+    let dead = child.id();
+    let stale = format!("alsac-lz{dead}-0");
+    if let Err(why) = ip(&["netns", "add", &stale]) {
+        eprintln!(
+            "SKIPPED two_hosts_of_one_process...: cannot create network namespaces here: {why}"
+        );
+        return Ok(());
+    }
+    let listed = || -> Result<String> {
+        let out = std::process::Command::new("ip")
+            .args(["netns", "list"])
+            .output()?;
+        Ok(String::from_utf8_lossy(&out.stdout).into_owned())
+    };
+    let names = |s: &str| -> Vec<String> {
+        s.lines()
+            .filter_map(|l| l.split_whitespace().next())
+            .map(str::to_string)
+            .collect()
+    };
+    assert!(names(&listed()?).contains(&stale));
+    // The same tag twice in one process (tests are threads of one binary).
+    let first = Hosts::create("z").map_err(anyhow::Error::msg)?;
+    let second = Hosts::create("z").map_err(anyhow::Error::msg)?;
+    let now = names(&listed()?);
+    assert!(
+        !now.contains(&stale),
+        "the dead pid's namespace is still there: {now:?}"
+    );
+    for ns in [&first.learner, &first.actor, &second.learner, &second.actor] {
+        assert!(now.contains(ns), "{ns} missing from {now:?}");
+    }
+    assert_ne!(first.learner, second.learner);
+    drop(second);
+    let after = names(&listed()?);
+    assert!(
+        after.contains(&first.learner) && after.contains(&first.actor),
+        "{after:?}"
+    );
+    drop(first);
+    Ok(())
+}
+
+#[test]
 fn bench_hosts_moves_every_transition_through_the_bridge_and_times_the_weights() -> Result<()> {
     // The bench makes its own namespaces; these only tell whether it can here.
     if let Err(why) = Hosts::create("p") {
