@@ -2,7 +2,9 @@
 
 mod experiment;
 mod hosts;
+mod hosts_harness;
 mod hosts_ppo;
+mod hosts_tls;
 mod modules;
 mod ppo;
 mod replay;
