@@ -9,7 +9,7 @@
 //! test says so on stderr and does nothing else. The first test also kills the learner host's
 //! bridge mid-run: its restarted process keeps the run's counts and de-duplication.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use alsac_tests::run::{pid_of, read, sigkill, u, wait_for};
@@ -19,9 +19,31 @@ use serde_json::Value;
 
 use alsac_launch::netns::{ip, Hosts, LEARNER_ADDR};
 
-/// `alsac ARGS` on a host of [`Hosts`].
+/// `alsac ARGS` on a host of [`Hosts`], and the two hosts' commands every test starts with.
 pub(crate) trait HostsExt {
     fn alsac(&self, ns: &str, args: &[&str]) -> Result<Proc>;
+
+    /// `alsac train --config CONFIG --actors 0 --episodes N --listen ENDPOINT --remote-actors 2
+    /// --run-dir DIR EXTRA..` on the learner host: no actor of its own, so every transition it
+    /// learns from is remote.
+    fn learner_host(
+        &self,
+        config: &Path,
+        episodes: u32,
+        endpoint: &str,
+        run_dir: &Path,
+        extra: &[&str],
+    ) -> Result<Proc>;
+
+    /// `alsac actors --connect ENDPOINT --actors 2 --name NAME --run-dir DIR EXTRA..` on the
+    /// actor host.
+    fn actor_host(
+        &self,
+        endpoint: &str,
+        name: &str,
+        run_dir: &Path,
+        extra: &[&str],
+    ) -> Result<Proc>;
 }
 
 impl HostsExt for Hosts {
@@ -29,6 +51,72 @@ impl HostsExt for Hosts {
         let mut cmd = self.command(ns, alsac()?);
         cmd.args(args);
         Proc::spawn(cmd)
+    }
+
+    fn learner_host(
+        &self,
+        config: &Path,
+        episodes: u32,
+        endpoint: &str,
+        run_dir: &Path,
+        extra: &[&str],
+    ) -> Result<Proc> {
+        let (config, episodes, run_dir) = (
+            config.to_string_lossy(),
+            episodes.to_string(),
+            run_dir.to_string_lossy(),
+        );
+        let mut args = vec![
+            "train",
+            "--config",
+            &config,
+            "--actors",
+            "0",
+            "--episodes",
+            &episodes,
+            "--listen",
+            endpoint,
+            "--remote-actors",
+            "2",
+            "--run-dir",
+            &run_dir,
+        ];
+        args.extend_from_slice(extra);
+        self.alsac(&self.learner, &args)
+    }
+
+    fn actor_host(
+        &self,
+        endpoint: &str,
+        name: &str,
+        run_dir: &Path,
+        extra: &[&str],
+    ) -> Result<Proc> {
+        let run_dir = run_dir.to_string_lossy();
+        let mut args = vec![
+            "actors",
+            "--connect",
+            endpoint,
+            "--actors",
+            "2",
+            "--name",
+            name,
+            "--run-dir",
+            &run_dir,
+        ];
+        args.extend_from_slice(extra);
+        self.alsac(&self.actor, &args)
+    }
+}
+
+/// The two hosts (tag `tag`), or `None` after saying on stderr why `test` is skipped.
+pub(crate) fn hosts_or_skip(tag: &str, test: &str) -> Option<Hosts> {
+    match Hosts::create(tag) {
+        Ok(h) => Some(h),
+        Err(why) => {
+            eprintln!("SKIPPED {test}: cannot create network namespaces here: {why}");
+            None
+        }
     }
 }
 
@@ -55,52 +143,17 @@ pub(crate) fn finish(p: &mut Proc, what: &str, timeout: Duration) -> Result<Valu
 
 #[test]
 fn remote_actors_feed_the_learner_and_every_published_transition_arrives() -> Result<()> {
-    let hosts = match Hosts::create("s") {
-        Ok(h) => h,
-        Err(why) => {
-            eprintln!("SKIPPED remote_actors_feed_the_learner...: cannot create network namespaces here: {why}");
-            return Ok(());
-        }
+    let Some(hosts) = hosts_or_skip("s", "remote_actors_feed_the_learner...") else {
+        return Ok(());
     };
     let root = scratch("smoke");
     let (learner_dir, actor_dir) = (root.join("learner"), root.join("actor-host"));
     let smoke = alsac_tests::run::smoke_config();
     let endpoint = format!("tcp/{LEARNER_ADDR}:7447");
     // The learner host runs no actor of its own: every transition it learns from is remote.
-    let mut learner = hosts.alsac(
-        &hosts.learner,
-        &[
-            "train",
-            "--config",
-            &smoke.to_string_lossy(),
-            "--actors",
-            "0",
-            "--episodes",
-            "60",
-            "--listen",
-            &endpoint,
-            "--remote-actors",
-            "2",
-            "--run-dir",
-            &learner_dir.to_string_lossy(),
-        ],
-    )?;
-    let mut actor_host = hosts.alsac(
-        &hosts.actor,
-        &[
-            "actors",
-            "--connect",
-            &endpoint,
-            "--actors",
-            "2",
-            "--name",
-            "host-b",
-            "--run-dir",
-            &actor_dir.to_string_lossy(),
-            "--patience-secs",
-            "60",
-        ],
-    )?;
+    let mut learner = hosts.learner_host(&smoke, 60, &endpoint, &learner_dir, &[])?;
+    let mut actor_host =
+        hosts.actor_host(&endpoint, "host-b", &actor_dir, &["--patience-secs", "60"])?;
     // Once batches are stored, the learner host's bridge is killed; the launcher restarts it,
     // and the new process goes on with the run's counts and stored sequence numbers
     // (bridge-stored.json): the batches the actor host sends again are not stored twice, and
@@ -197,12 +250,8 @@ fn probe(
 
 #[test]
 fn a_peer_without_the_credentials_gets_nothing_in_and_no_weights() -> Result<()> {
-    let hosts = match Hosts::create("c") {
-        Ok(h) => h,
-        Err(why) => {
-            eprintln!("SKIPPED a_peer_without_the_credentials...: cannot create network namespaces here: {why}");
-            return Ok(());
-        }
+    let Some(hosts) = hosts_or_skip("c", "a_peer_without_the_credentials...") else {
+        return Ok(());
     };
     let root = scratch("auth");
     let (learner_dir, actor_dir) = (root.join("learner"), root.join("actor-host"));
@@ -227,39 +276,12 @@ fn a_peer_without_the_credentials_gets_nothing_in_and_no_weights() -> Result<()>
         ),
     )?;
     let endpoint = format!("tcp/{LEARNER_ADDR}:7447");
-    let mut learner = hosts.alsac(
-        &hosts.learner,
-        &[
-            "train",
-            "--config",
-            &learner_cfg.to_string_lossy(),
-            "--actors",
-            "0",
-            "--episodes",
-            "1500",
-            "--listen",
-            &endpoint,
-            "--remote-actors",
-            "2",
-            "--run-dir",
-            &learner_dir.to_string_lossy(),
-        ],
-    )?;
-    let mut actor_host = hosts.alsac(
-        &hosts.actor,
-        &[
-            "actors",
-            "--connect",
-            &endpoint,
-            "--actors",
-            "2",
-            "--name",
-            "host-b",
-            "--config",
-            &actor_cfg.to_string_lossy(),
-            "--run-dir",
-            &actor_dir.to_string_lossy(),
-        ],
+    let mut learner = hosts.learner_host(&learner_cfg, 1500, &endpoint, &learner_dir, &[])?;
+    let mut actor_host = hosts.actor_host(
+        &endpoint,
+        "host-b",
+        &actor_dir,
+        &["--config", &actor_cfg.to_string_lossy()],
     )?;
     let run_id =
         alsac_tests::run::wait_for("the learner host's run id", Duration::from_secs(60), || {
@@ -334,49 +356,15 @@ fn episodes_in(dir: &std::path::Path) -> usize {
 
 #[test]
 fn the_link_down_for_10_s_blocks_the_remote_actors_and_loses_nothing() -> Result<()> {
-    let hosts = match Hosts::create("d") {
-        Ok(h) => h,
-        Err(why) => {
-            eprintln!("SKIPPED the_link_down...: cannot create network namespaces here: {why}");
-            return Ok(());
-        }
+    let Some(hosts) = hosts_or_skip("d", "the_link_down...") else {
+        return Ok(());
     };
     let root = scratch("link");
     let (learner_dir, actor_dir) = (root.join("learner"), root.join("actor-host"));
     let smoke = alsac_tests::run::smoke_config();
     let endpoint = format!("tcp/{LEARNER_ADDR}:7447");
-    let mut learner = hosts.alsac(
-        &hosts.learner,
-        &[
-            "train",
-            "--config",
-            &smoke.to_string_lossy(),
-            "--actors",
-            "0",
-            "--episodes",
-            "600",
-            "--listen",
-            &endpoint,
-            "--remote-actors",
-            "2",
-            "--run-dir",
-            &learner_dir.to_string_lossy(),
-        ],
-    )?;
-    let mut actor_host = hosts.alsac(
-        &hosts.actor,
-        &[
-            "actors",
-            "--connect",
-            &endpoint,
-            "--actors",
-            "2",
-            "--name",
-            "host-b",
-            "--run-dir",
-            &actor_dir.to_string_lossy(),
-        ],
-    )?;
+    let mut learner = hosts.learner_host(&smoke, 600, &endpoint, &learner_dir, &[])?;
+    let mut actor_host = hosts.actor_host(&endpoint, "host-b", &actor_dir, &[])?;
     alsac_tests::run::wait_for("60 episodes", Duration::from_secs(180), || {
         (episodes_in(&learner_dir) >= 60).then_some(())
     })?;
@@ -457,56 +445,22 @@ fn published(actor_dir: &std::path::Path) -> u64 {
 
 #[test]
 fn a_killed_actor_host_rejoins_with_its_ids_and_waits_for_a_resumed_learner_host() -> Result<()> {
-    let hosts = match Hosts::create("k") {
-        Ok(h) => h,
-        Err(why) => {
-            eprintln!(
-                "SKIPPED a_killed_actor_host...: cannot create network namespaces here: {why}"
-            );
-            return Ok(());
-        }
+    let Some(hosts) = hosts_or_skip("k", "a_killed_actor_host...") else {
+        return Ok(());
     };
     let root = scratch("rejoin");
     let (learner_dir, actor_dir) = (root.join("learner"), root.join("actor-host"));
     let smoke = alsac_tests::run::smoke_config();
     let endpoint = format!("tcp/{LEARNER_ADDR}:7447");
     let learner_dir_s = learner_dir.to_string_lossy().into_owned();
-    let mut learner = hosts.alsac(
-        &hosts.learner,
-        &[
-            "train",
-            "--config",
-            &smoke.to_string_lossy(),
-            "--actors",
-            "0",
-            "--episodes",
-            "500",
-            "--listen",
-            &endpoint,
-            "--remote-actors",
-            "2",
-            "--run-dir",
-            &learner_dir_s,
-        ],
-    )?;
-    let actor_args = [
-        "actors",
-        "--connect",
-        &endpoint,
-        "--actors",
-        "2",
-        "--name",
-        "host-b",
-        "--run-dir",
-        &actor_dir.to_string_lossy(),
-    ];
-    let mut actor_host = hosts.alsac(&hosts.actor, &actor_args)?;
+    let mut learner = hosts.learner_host(&smoke, 500, &endpoint, &learner_dir, &[])?;
+    let mut actor_host = hosts.actor_host(&endpoint, "host-b", &actor_dir, &[])?;
     alsac_tests::run::wait_for("40 episodes", Duration::from_secs(180), || {
         (episodes_in(&learner_dir) >= 40).then_some(())
     })?;
     // The actor host dies at once; a new one with the same name gets the same ids back.
     actor_host.kill()?;
-    let mut actor_host = hosts.alsac(&hosts.actor, &actor_args)?;
+    let mut actor_host = hosts.actor_host(&endpoint, "host-b", &actor_dir, &[])?;
     alsac_tests::run::wait_for(
         "episodes of the rejoined host",
         Duration::from_secs(120),
@@ -542,18 +496,27 @@ fn a_killed_actor_host_rejoins_with_its_ids_and_waits_for_a_resumed_learner_host
     let sent = &host["bridge"];
     assert_eq!(u(sent, &["unacknowledged_at_exit"]), 0, "{sent}");
     assert_eq!(u(sent, &["rejected"]), 0, "{sent}");
-    // The resumed learner host stored remote transitions of both actors.
-    let mut last_session = 0;
+    // The learner host stored remote transitions of both actors. Its count spans the whole
+    // run: the resumed bridge went on from bridge-stored.json.
+    let mut stored_by_learner = 0;
     for a in ["0", "1"] {
         let n = u(&run["bridge"], &["transitions_stored", a]);
         assert!(n > 0, "{run}");
-        last_session += n;
+        stored_by_learner += n;
     }
     // The host's account spans both of its sessions (its bridge's ledger outlived the
-    // SIGKILL): at least what the resumed learner host stored was acknowledged, everything
-    // published is acknowledged or counted as lost, and nothing is left in the window.
+    // SIGKILL). Every batch it saw acknowledged as stored was stored. Beyond those the learner
+    // host stored only batches whose acknowledgement was lost: sent again and answered as
+    // duplicates (those in the window when the learner host was interrupted), or left in the
+    // killed bridge's window (`unacknowledged`). Everything published is acknowledged or
+    // counted as lost, and nothing is left in the window.
     let account = &host["transitions"];
-    assert!(u(account, &["stored"]) >= last_session, "{account} {run}");
+    let (stored, duplicates) = (u(account, &["stored"]), u(account, &["duplicates"]));
+    assert!(stored <= stored_by_learner, "{account} {run}");
+    assert!(
+        stored_by_learner <= stored + duplicates + u(account, &["unacknowledged"]),
+        "{account} {run}"
+    );
     assert_eq!(u(account, &["in_window"]), 0, "{account}");
     assert!(
         u(account, &["lost_at_least"]) <= u(account, &["lost_at_most"]),
@@ -561,8 +524,7 @@ fn a_killed_actor_host_rejoins_with_its_ids_and_waits_for_a_resumed_learner_host
     );
     // The bridge's ledger never counts more acknowledged than the actors' ledgers published.
     assert!(
-        u(account, &["stored"]) + u(account, &["duplicates"])
-            <= u(account, &["published"]) + u(account, &["uncertain"]),
+        stored + duplicates <= u(account, &["published"]) + u(account, &["uncertain"]),
         "{account}"
     );
     let _ = std::fs::remove_dir_all(&root);

@@ -6,20 +6,16 @@
 
 use std::time::Duration;
 
-use alsac_launch::netns::{Hosts, LEARNER_ADDR};
+use alsac_launch::netns::LEARNER_ADDR;
 use alsac_tests::run::{read, u};
 use anyhow::{Context, Result};
 
-use super::hosts::{finish, scratch, HostsExt};
+use super::hosts::{finish, hosts_or_skip, scratch, HostsExt};
 
 #[test]
 fn remote_ppo_actors_feed_the_learner_and_every_published_segment_arrives() -> Result<()> {
-    let hosts = match Hosts::create("p") {
-        Ok(h) => h,
-        Err(why) => {
-            eprintln!("SKIPPED remote_ppo_actors_feed_the_learner...: cannot create network namespaces here: {why}");
-            return Ok(());
-        }
+    let Some(hosts) = hosts_or_skip("p", "remote_ppo_actors_feed_the_learner...") else {
+        return Ok(());
     };
     let root = scratch("ppo");
     let (learner_dir, actor_dir) = (root.join("learner"), root.join("actor-host"));
@@ -35,42 +31,10 @@ fn remote_ppo_actors_feed_the_learner_and_every_published_segment_arrives() -> R
     )?;
     let endpoint = format!("tcp/{LEARNER_ADDR}:7447");
     // No local actor on the learner host: every segment it learns from is remote.
-    let mut learner = hosts.alsac(
-        &hosts.learner,
-        &[
-            "train",
-            "--algo",
-            "ppo",
-            "--config",
-            &config.to_string_lossy(),
-            "--actors",
-            "0",
-            "--episodes",
-            "40",
-            "--listen",
-            &endpoint,
-            "--remote-actors",
-            "2",
-            "--run-dir",
-            &learner_dir.to_string_lossy(),
-        ],
-    )?;
-    let mut actor_host = hosts.alsac(
-        &hosts.actor,
-        &[
-            "actors",
-            "--connect",
-            &endpoint,
-            "--actors",
-            "2",
-            "--name",
-            "host-p",
-            "--run-dir",
-            &actor_dir.to_string_lossy(),
-            "--patience-secs",
-            "60",
-        ],
-    )?;
+    let mut learner =
+        hosts.learner_host(&config, 40, &endpoint, &learner_dir, &["--algo", "ppo"])?;
+    let mut actor_host =
+        hosts.actor_host(&endpoint, "host-p", &actor_dir, &["--patience-secs", "60"])?;
     let run = finish(&mut learner, "the learner host", Duration::from_secs(300))
         .with_context(|| read(&learner_dir.join("logs/bridge.log")))?;
     let host = finish(&mut actor_host, "the actor host", Duration::from_secs(120))

@@ -4,11 +4,11 @@
 
 use std::time::Duration;
 
-use alsac_launch::netns::{Hosts, LEARNER_ADDR};
+use alsac_launch::netns::LEARNER_ADDR;
 use alsac_tests::run::{read, u};
 use anyhow::{Context, Result};
 
-use super::hosts::{finish, scratch, HostsExt};
+use super::hosts::{finish, hosts_or_skip, scratch, HostsExt};
 
 /// A CA and a certificate for the learner host's address (openssl), in `dir`.
 fn certificates(dir: &std::path::Path) -> Result<(), String> {
@@ -81,14 +81,8 @@ fn certificates(dir: &std::path::Path) -> Result<(), String> {
 
 #[test]
 fn the_same_run_goes_over_tls() -> Result<()> {
-    let hosts = match Hosts::create("t") {
-        Ok(h) => h,
-        Err(why) => {
-            eprintln!(
-                "SKIPPED the_same_run_goes_over_tls: cannot create network namespaces here: {why}"
-            );
-            return Ok(());
-        }
+    let Some(hosts) = hosts_or_skip("t", "the_same_run_goes_over_tls") else {
+        return Ok(());
     };
     let root = scratch("tls");
     if let Err(why) = certificates(&root) {
@@ -113,39 +107,12 @@ fn the_same_run_goes_over_tls() -> Result<()> {
         format!("[remote]\ntls_root_ca = {:?}\n", root.join("ca.pem")),
     )?;
     let endpoint = format!("tls/{LEARNER_ADDR}:7447");
-    let mut learner = hosts.alsac(
-        &hosts.learner,
-        &[
-            "train",
-            "--config",
-            &learner_cfg.to_string_lossy(),
-            "--actors",
-            "0",
-            "--episodes",
-            "60",
-            "--listen",
-            &endpoint,
-            "--remote-actors",
-            "2",
-            "--run-dir",
-            &learner_dir.to_string_lossy(),
-        ],
-    )?;
-    let mut actor_host = hosts.alsac(
-        &hosts.actor,
-        &[
-            "actors",
-            "--connect",
-            &endpoint,
-            "--actors",
-            "2",
-            "--name",
-            "host-b",
-            "--config",
-            &actor_cfg.to_string_lossy(),
-            "--run-dir",
-            &actor_dir.to_string_lossy(),
-        ],
+    let mut learner = hosts.learner_host(&learner_cfg, 60, &endpoint, &learner_dir, &[])?;
+    let mut actor_host = hosts.actor_host(
+        &endpoint,
+        "host-b",
+        &actor_dir,
+        &["--config", &actor_cfg.to_string_lossy()],
     )?;
     let run = finish(&mut learner, "the learner host", Duration::from_secs(300))
         .with_context(|| read(&learner_dir.join("logs/bridge.log")))?;
