@@ -56,7 +56,7 @@ static CREATED: AtomicU32 = AtomicU32::new(0);
 
 /// The pid in a namespace name of [`Hosts`] (`alsac-l<tag><pid>-<k>` or `alsac-a...`), if it
 /// is one.
-pub fn pid_of_namespace(name: &str) -> Option<u32> {
+fn pid_of_namespace(name: &str) -> Option<u32> {
     let rest = name
         .strip_prefix("alsac-l")
         .or_else(|| name.strip_prefix("alsac-a"))?;
