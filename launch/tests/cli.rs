@@ -271,6 +271,18 @@ fn the_shipped_ppo_policy_tracks_and_keeps_clear() {
     );
 }
 
+/// The shipped SAC-Lagrangian policy tracks and keeps clear on the same 6 scenes, where the
+/// unconstrained SAC policy (`sac-env1`) has 47.3% safety (measured: 75.7% / 85.5%).
+#[test]
+fn the_shipped_sac_lagrangian_policy_tracks_and_keeps_clear() {
+    let report = shipped_policy_tracks("sac-lagrangian-env1");
+    let safety = report["safety"].as_f64().expect("safety");
+    assert!(
+        safety > 0.72,
+        "the shipped policy sac-lagrangian-env1 no longer keeps clear: {report}"
+    );
+}
+
 fn shipped_policy_tracks(name: &str) -> serde_json::Value {
     let dir = std::env::temp_dir().join(format!("alsac-shipped-{name}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("temp dir");
