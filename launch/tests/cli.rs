@@ -263,23 +263,23 @@ fn the_shipped_tracking_ppo_policy_tracks_the_target_on_fresh_scenes() {
 /// and still track (measured: 72.8% / 86.0%).
 #[test]
 fn the_shipped_ppo_policy_tracks_and_keeps_clear() {
-    let report = shipped_policy_tracks("ppo-env1");
-    let safety = report["safety"].as_f64().expect("safety");
-    assert!(
-        safety > 0.72,
-        "the shipped policy ppo-env1 no longer keeps clear: {report}"
-    );
+    shipped_policy_keeps_clear("ppo-env1");
 }
 
 /// The shipped SAC-Lagrangian policy tracks and keeps clear on the same 6 scenes, where the
 /// unconstrained SAC policy (`sac-env1`) has 47.3% safety (measured: 75.7% / 85.5%).
 #[test]
 fn the_shipped_sac_lagrangian_policy_tracks_and_keeps_clear() {
-    let report = shipped_policy_tracks("sac-lagrangian-env1");
+    shipped_policy_keeps_clear("sac-lagrangian-env1");
+}
+
+/// [`shipped_policy_tracks`], and more than 72% safety on its 6 scenes.
+fn shipped_policy_keeps_clear(name: &str) {
+    let report = shipped_policy_tracks(name);
     let safety = report["safety"].as_f64().expect("safety");
     assert!(
         safety > 0.72,
-        "the shipped policy sac-lagrangian-env1 no longer keeps clear: {report}"
+        "the shipped policy {name} no longer keeps clear: {report}"
     );
 }
 
