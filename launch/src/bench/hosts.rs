@@ -64,6 +64,9 @@ pub struct HostsBench {
     pub collection_env_steps_per_sec: (f64, f64),
     /// Every repeat's (local, remote) collection.
     pub collection_repeats: Vec<(f64, f64)>,
+    /// Every collection repeat's (local, remote) CPU, percent of one core per process over
+    /// the window; the remote side's `remote-*` processes run on the actor host.
+    pub collection_cpu: Vec<(CpuShares, CpuShares)>,
     /// The full system's updates/s, (local, remote) medians.
     pub updates_per_sec: (f64, f64),
     /// Median publication-to-arrival time of the weights, ms.
@@ -80,6 +83,36 @@ pub struct HostsBench {
     pub actors: u32,
     /// Seconds each full-system window was measured.
     pub seconds: f64,
+}
+
+/// Percent of one core per process over a window, by the process's name.
+pub type CpuShares = Vec<(String, f64)>;
+
+/// `shares` with the actors summed (`actors 2x 93%`, `remote-actors ...`), one line.
+fn cpu_summary(shares: &[(String, f64)]) -> String {
+    let mut parts: Vec<String> = Vec::new();
+    for prefix in ["actor-", "remote-actor-"] {
+        let actors: Vec<f64> = shares
+            .iter()
+            .filter(|(n, _)| n.starts_with(prefix))
+            .map(|(_, c)| *c)
+            .collect();
+        if !actors.is_empty() {
+            parts.push(format!(
+                "{}s {:.0}% ({} processes)",
+                prefix.trim_end_matches('-'),
+                actors.iter().sum::<f64>(),
+                actors.len()
+            ));
+        }
+    }
+    for (n, c) in shares {
+        if !n.starts_with("actor-") && !n.starts_with("remote-actor-") {
+            parts.push(format!("{n} {c:.0}%"));
+        }
+    }
+    let total: f64 = shares.iter().map(|(_, c)| c).sum();
+    format!("{}; all {total:.0}%", parts.join(", "))
 }
 
 /// What `alsac bench hosts` was asked.
@@ -287,6 +320,7 @@ pub fn hosts(opts: &HostsOptions) -> Result<HostsBench> {
 
     let mut system_repeats = Vec::new();
     let mut collection_repeats = Vec::new();
+    let mut collection_cpu = Vec::new();
     let mut updates = Vec::new();
     if !opts.bridge_only {
         for r in 0..opts.repeats.max(1) {
@@ -315,6 +349,7 @@ pub fn hosts(opts: &HostsOptions) -> Result<HostsBench> {
                 local.stored_transitions_per_sec,
                 remote.stored_transitions_per_sec,
             ));
+            collection_cpu.push((local.cpu_percent, remote.cpu_percent));
         }
     }
     let mut cl: Vec<f64> = collection_repeats.iter().map(|p| p.0).collect();
@@ -338,6 +373,7 @@ pub fn hosts(opts: &HostsOptions) -> Result<HostsBench> {
         system_repeats,
         collection_env_steps_per_sec: (quantile(&mut cl, 0.5), quantile(&mut cr, 0.5)),
         collection_repeats,
+        collection_cpu,
         updates_per_sec: (quantile(&mut ul, 0.5), quantile(&mut ur, 0.5)),
         weights_latency_ms: quantile(&mut latencies.clone(), 0.5),
         weights_latency_p90_ms: quantile(&mut latencies.clone(), 0.9),
@@ -387,6 +423,7 @@ fn system_pair(
     // The remote actors must join and start before the window: a longer warm-up for both.
     let warmup = "12";
     let seconds = opts.seconds.to_string();
+    let actor_host_dir = dir.join("actor-host");
     let system = |toml: &Path, sub: &str| -> Result<Peer> {
         let mut cmd = hosts.command(&hosts.learner, exe);
         cmd.args(["bench", "hosts-peer", "system", "--warmup-secs", warmup])
@@ -394,6 +431,13 @@ fn system_pair(
             .args(collection.then_some("--collection"))
             .args([os("--config"), toml.as_os_str().to_owned()])
             .args([os("--dir"), dir.join(sub).into_os_string()]);
+        if sub == "remote" {
+            // The actor host's launcher writes its children's pids there: their CPU too.
+            cmd.args([
+                os("--other-pids"),
+                actor_host_dir.join("pids").into_os_string(),
+            ]);
+        }
         Peer::spawn(
             &format!("the {sub} system"),
             cmd,
@@ -408,7 +452,7 @@ fn system_pair(
     let mut cmd = hosts.command(&hosts.actor, exe);
     cmd.args(["actors", "--connect", &endpoint, "--name", "bench-host"])
         .args(["--actors", &opts.actors.to_string()])
-        .args([os("--run-dir"), dir.join("actor-host").into_os_string()])
+        .args([os("--run-dir"), actor_host_dir.into_os_string()])
         .args(["--patience-secs", "60"]);
     let actor_host = Peer::spawn("the actor host", cmd, &dir.join("actor-host.log"))?;
     let remote_phase: super::system::Phase = learner.json(patience, &dir.join("remote.log"))?;
@@ -466,6 +510,14 @@ pub fn report(r: &HostsBench, json: Option<&PathBuf>) -> Result<()> {
                 .collect::<Vec<_>>()
         );
     }
+    for (i, (l, m)) in r.collection_cpu.iter().enumerate() {
+        println!(
+            "collection repeat {} CPU (% of one core): local: {}; remote: {}",
+            i + 1,
+            cpu_summary(l),
+            cpu_summary(m)
+        );
+    }
     if let Some(path) = json {
         let v = serde_json::json!({
             "bridge_transitions_per_sec": r.bridge_transitions_per_sec,
@@ -478,4 +530,26 @@ pub fn report(r: &HostsBench, json: Option<&PathBuf>) -> Result<()> {
             .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cpu_summary_sums_each_hosts_actors_and_names_the_rest() {
+        let shares: CpuShares = vec![
+            ("replay".into(), 10.0),
+            ("bridge".into(), 20.0),
+            ("remote-bridge".into(), 30.0),
+            ("remote-actor-0".into(), 60.0),
+            ("remote-actor-1".into(), 70.0),
+        ];
+        assert_eq!(
+            cpu_summary(&shares),
+            "remote-actors 130% (2 processes), replay 10%, bridge 20%, remote-bridge 30%; all 190%"
+        );
+        let local: CpuShares = vec![("actor-0".into(), 90.0), ("actor-1".into(), 95.0)];
+        assert_eq!(cpu_summary(&local), "actors 185% (2 processes); all 185%");
+    }
 }

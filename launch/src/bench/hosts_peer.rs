@@ -101,6 +101,10 @@ pub enum PeerRole {
         /// Actors and replay only (the rate limiter off), no learner.
         #[arg(long)]
         collection: bool,
+        /// A launcher's `pids` file (`<name> <pid>` lines) whose processes' CPU the window
+        /// also reports, as `remote-<name>`: the actor host's, which this host did not start.
+        #[arg(long)]
+        other_pids: Option<PathBuf>,
     },
 }
 
@@ -167,6 +171,7 @@ pub fn peer(role: &PeerRole) -> Result<()> {
             seconds,
             warmup_secs,
             collection,
+            other_pids,
         } => {
             let c = RunConfig::from_toml_file(config)?;
             std::fs::create_dir_all(dir)?;
@@ -177,6 +182,7 @@ pub fn peer(role: &PeerRole) -> Result<()> {
                 !collection,
                 *seconds,
                 Duration::from_secs_f64(*warmup_secs),
+                other_pids.as_deref(),
             )?;
             println!("{}", serde_json::to_string(&phase)?);
             Ok(())

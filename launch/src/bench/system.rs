@@ -83,6 +83,20 @@ fn cpu_ticks(pid: u32) -> Option<u64> {
     Some(f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?)
 }
 
+/// `remote-<name>` and pid of each line `<name> <pid>` of a launcher's `pids` file (pid 0,
+/// a child not running, is left out); nothing where the file cannot be read.
+fn other_pids(path: &Path) -> Vec<(String, u32)> {
+    std::fs::read_to_string(path)
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| {
+            let (name, pid) = l.rsplit_once(' ')?;
+            let pid: u32 = pid.trim().parse().ok()?;
+            (pid > 0).then(|| (format!("remote-{name}"), pid))
+        })
+        .collect()
+}
+
 struct Kids(Vec<(String, Child)>);
 
 impl Drop for Kids {
@@ -101,6 +115,7 @@ pub(crate) fn phase(
     with_learner: bool,
     seconds: f64,
     warmup: Duration,
+    others: Option<&Path>,
 ) -> Result<Phase> {
     let run = crate::unique_run_id(if with_learner {
         "bench-full"
@@ -234,7 +249,15 @@ pub(crate) fn phase(
     };
     let (t0, r0) = fresh(&mut replay_stats)?;
     let r0 = r0.or(last_replay);
-    let cpu0: Vec<Option<u64>> = kids.0.iter().map(|(_, c)| cpu_ticks(c.id())).collect();
+    // Processes this phase did not start but whose CPU it reports (`bench hosts`: the actor
+    // host's bridge and actors, from the `pids` file its launcher writes), named `remote-*`.
+    let watched: Vec<(String, u32)> = kids
+        .0
+        .iter()
+        .map(|(n, c)| (n.clone(), c.id()))
+        .chain(others.map(other_pids).unwrap_or_default())
+        .collect();
+    let cpu0: Vec<Option<u64>> = watched.iter().map(|(_, p)| cpu_ticks(*p)).collect();
     let steal0 = cpu_steal();
     let l0 = learner_stats.latest()?.map(|(_, s)| s).or(last_learner);
     let mut env_steps = 0u64;
@@ -246,7 +269,7 @@ pub(crate) fn phase(
     let r1 = r1.or(r0);
     let l1 = learner_stats.latest()?.map(|(_, s)| s).or(l0);
     let dt = (t1 - t0).as_secs_f64();
-    let cpu1: Vec<Option<u64>> = kids.0.iter().map(|(_, c)| cpu_ticks(c.id())).collect();
+    let cpu1: Vec<Option<u64>> = watched.iter().map(|(_, p)| cpu_ticks(*p)).collect();
     let steal_percent = match (steal0, cpu_steal()) {
         (Some((s0, t0)), Some((s1, t1))) if t1 > t0 => {
             100.0 * s1.saturating_sub(s0) as f64 / (t1 - t0) as f64
@@ -255,8 +278,7 @@ pub(crate) fn phase(
     };
     // SAFETY: sysconf is always safe to call.
     let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
-    let cpu_percent = kids
-        .0
+    let cpu_percent = watched
         .iter()
         .zip(cpu0.iter().zip(&cpu1))
         .map(|((name, _), (a, b))| {
@@ -322,7 +344,15 @@ pub fn system(config: &RunConfig, seconds: f64, repeats: usize) -> Result<System
     let collection = if config.learner.algorithm == AlgorithmKind::Ppo {
         Phase::default()
     } else {
-        phase(&unlimited_path, &unlimited, &dir, false, seconds, WARMUP)?
+        phase(
+            &unlimited_path,
+            &unlimited,
+            &dir,
+            false,
+            seconds,
+            WARMUP,
+            None,
+        )?
     };
 
     // The standalone learner as its own process with the same threads, then the full system,
@@ -368,7 +398,7 @@ pub fn system(config: &RunConfig, seconds: f64, repeats: usize) -> Result<System
     if config.learner.algorithm == AlgorithmKind::Ppo {
         let mut fulls = Vec::new();
         for _ in 0..repeats.max(1) {
-            let mut full = phase(&config_path, &config, &dir, true, seconds, WARMUP)?;
+            let mut full = phase(&config_path, &config, &dir, true, seconds, WARMUP, None)?;
             full.efficiency = f64::NAN;
             fulls.push(full);
         }
@@ -390,7 +420,7 @@ pub fn system(config: &RunConfig, seconds: f64, repeats: usize) -> Result<System
     let mut runs = Vec::new();
     for _ in 0..repeats.max(1) {
         let alone = standalone()?;
-        let mut full = phase(&config_path, &config, &dir, true, seconds, WARMUP)?;
+        let mut full = phase(&config_path, &config, &dir, true, seconds, WARMUP, None)?;
         full.efficiency = full.updates_per_sec / alone.updates_per_sec.max(1e-9);
         runs.push((alone, full));
     }
@@ -490,4 +520,47 @@ pub fn report_system(r: &SystemBench, json: Option<&PathBuf>) -> Result<()> {
             .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn other_pids_reads_a_launchers_pids_file_and_skips_stopped_children() {
+        let dir = std::env::temp_dir().join(format!("alsac-other-pids-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let file = dir.join("pids");
+        std::fs::write(&file, "bridge 4242\nactor-3 0\nactor-4 77\ngarbage\n").expect("write");
+        let got = other_pids(&file);
+        assert_eq!(
+            got,
+            vec![
+                ("remote-bridge".to_string(), 4242),
+                ("remote-actor-4".to_string(), 77)
+            ]
+        );
+        assert!(other_pids(&dir.join("absent")).is_empty());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn cpu_ticks_of_this_process_grow_with_work() {
+        let me = std::process::id();
+        let before = cpu_ticks(me).expect("own /proc stat");
+        // Busy until the count moves (a tick is 10 ms of CPU), for 10 s of wall time at most.
+        let start = Instant::now();
+        let mut x = 1u64;
+        let mut after = before;
+        while after == before && start.elapsed() < Duration::from_secs(10) {
+            for _ in 0..1_000_000 {
+                x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+            }
+            after = cpu_ticks(me).expect("own /proc stat");
+        }
+        assert!(
+            after > before,
+            "{before} -> {after} ticks after 10 s of work"
+        );
+    }
 }
