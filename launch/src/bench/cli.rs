@@ -109,9 +109,14 @@ pub enum BenchCommand {
         /// Weights versions timed per repeat.
         #[arg(long, default_value_t = 20)]
         versions: u64,
-        /// Seconds each full-system window is measured.
+        /// Seconds each collection-alone window is measured.
         #[arg(long, default_value_t = 10.0)]
         seconds: f64,
+        /// Seconds each whole-system window (rate limiter on) is measured: the learner holds
+        /// collection to about 40 env steps/s there, and the replay's count moves by one
+        /// 64-transition batch at a time, a sixth of a 10-second window's count.
+        #[arg(long, default_value_t = 40.0)]
+        system_seconds: f64,
         /// Repeats of each measurement (medians are reported).
         #[arg(long, default_value_t = 3)]
         repeats: usize,
@@ -153,10 +158,16 @@ impl BenchCommand {
                 batch,
                 versions,
                 seconds,
+                system_seconds,
                 repeats,
                 bridge_only,
                 json,
             } => {
+                for (flag, s) in [("--seconds", seconds), ("--system-seconds", system_seconds)] {
+                    if !(1.0..=600.0).contains(&s) {
+                        bail!("{flag} {s}: must lie in 1..=600");
+                    }
+                }
                 let resolve = |algo| {
                     crate::train::resolve_config(&crate::train::TrainOptions {
                         config: config.clone(),
@@ -178,6 +189,7 @@ impl BenchCommand {
                     batch,
                     versions: versions.clamp(1, 1_000),
                     seconds,
+                    system_seconds,
                     repeats,
                     bridge_only,
                 };

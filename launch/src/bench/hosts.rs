@@ -81,8 +81,10 @@ pub struct HostsBench {
     pub algorithm: String,
     /// Actors.
     pub actors: u32,
-    /// Seconds each full-system window was measured.
+    /// Seconds each whole-system window was measured.
     pub seconds: f64,
+    /// Seconds each collection-alone window was measured.
+    pub collection_seconds: f64,
 }
 
 /// Percent of one core per process over a window, by the process's name.
@@ -130,8 +132,10 @@ pub struct HostsOptions {
     pub batch: usize,
     /// Weights versions per repeat.
     pub versions: u64,
-    /// Seconds per full-system window.
+    /// Seconds per collection-alone window.
     pub seconds: f64,
+    /// Seconds per whole-system window (rate limiter on).
+    pub system_seconds: f64,
     /// Repeats of each measurement.
     pub repeats: usize,
     /// Skip the full system (only the bridge and the weights).
@@ -385,7 +389,8 @@ pub fn hosts(opts: &HostsOptions) -> Result<HostsBench> {
         )
         .to_lowercase(),
         actors: opts.actors,
-        seconds: opts.seconds,
+        seconds: opts.system_seconds,
+        collection_seconds: opts.seconds,
     })
 }
 
@@ -422,7 +427,12 @@ fn system_pair(
     std::fs::write(&remote_toml, remote.to_toml_string()?)?;
     // The remote actors must join and start before the window: a longer warm-up for both.
     let warmup = "12";
-    let seconds = opts.seconds.to_string();
+    let window = if collection {
+        opts.seconds
+    } else {
+        opts.system_seconds
+    };
+    let seconds = window.to_string();
     let actor_host_dir = dir.join("actor-host");
     let system = |toml: &Path, sub: &str| -> Result<Peer> {
         let mut cmd = hosts.command(&hosts.learner, exe);
@@ -444,7 +454,7 @@ fn system_pair(
             &dir.join(format!("{sub}.log")),
         )
     };
-    let patience = Duration::from_secs_f64(opts.seconds + 120.0);
+    let patience = Duration::from_secs_f64(window + 120.0);
     let mut local = system(&local_toml, "local")?;
     let local_phase: super::system::Phase = local.json(patience, &dir.join("local.log"))?;
     drop(local);
@@ -501,8 +511,9 @@ pub fn report(r: &HostsBench, json: Option<&PathBuf>) -> Result<()> {
     if !r.collection_repeats.is_empty() {
         let (l, m) = r.collection_env_steps_per_sec;
         println!(
-            "collection alone (limiter off, no learner): local {l:.0} env steps/s, remote {m:.0} \
-             ({:+.1}%); pairs {:?}",
+            "collection alone (limiter off, no learner, {} s windows): local {l:.0} env steps/s, \
+             remote {m:.0} ({:+.1}%); pairs {:?}",
+            r.collection_seconds,
             100.0 * (m / l.max(1e-9) - 1.0),
             r.collection_repeats
                 .iter()
