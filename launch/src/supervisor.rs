@@ -253,6 +253,20 @@ pub(crate) fn write_pids(dir: &RunDir, children: &[Supervised]) {
     }
 }
 
+/// The `<name> <pid>` lines [`write_pids`] wrote at `path`, children not running (pid 0) and
+/// unreadable lines left out; nothing where the file cannot be read.
+pub(crate) fn read_pids(path: &Path) -> Vec<(String, u32)> {
+    fs::read_to_string(path)
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| {
+            let (name, pid) = l.rsplit_once(' ')?;
+            let pid: u32 = pid.trim().parse().ok()?;
+            (pid > 0).then(|| (name.to_string(), pid))
+        })
+        .collect()
+}
+
 /// A flag raised by SIGINT or SIGTERM.
 pub(crate) fn install_stop_flag() -> Result<Arc<AtomicBool>> {
     let flag = Arc::new(AtomicBool::new(false));

@@ -83,17 +83,12 @@ fn cpu_ticks(pid: u32) -> Option<u64> {
     Some(f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?)
 }
 
-/// `remote-<name>` and pid of each line `<name> <pid>` of a launcher's `pids` file (pid 0,
-/// a child not running, is left out); nothing where the file cannot be read.
+/// `remote-<name>` and pid of each child in a launcher's `pids` file
+/// ([`crate::supervisor::read_pids`]).
 fn other_pids(path: &Path) -> Vec<(String, u32)> {
-    std::fs::read_to_string(path)
-        .unwrap_or_default()
-        .lines()
-        .filter_map(|l| {
-            let (name, pid) = l.rsplit_once(' ')?;
-            let pid: u32 = pid.trim().parse().ok()?;
-            (pid > 0).then(|| (format!("remote-{name}"), pid))
-        })
+    crate::supervisor::read_pids(path)
+        .into_iter()
+        .map(|(name, pid)| (format!("remote-{name}"), pid))
         .collect()
 }
 
