@@ -6,7 +6,8 @@
 //! - `keys`: the run's zenoh key expressions.
 //! - `session`: the zenoh session of each side (one endpoint, no scouting, auth and TLS).
 //! - `seen`: the sequence numbers already stored, per sending bridge (resends are idempotent).
-//! - `listen`: the learner host's bridge (remote batches in, weights and the stop out).
+//! - `listen`: the learner host's bridge (remote batches in, weights and the stop out), and
+//!   `sliced`, which publishes a remote envelope locally in the actors' own batch size.
 //! - `connect`: an actor host's bridge (local batches out under a credit window, weights in),
 //!   and `join`, the question an actor host asks before its actors start.
 //! - `ledger`: an actor host bridge's counts in a file that outlives a SIGKILL.
@@ -26,6 +27,7 @@ pub mod listen;
 pub mod probe;
 pub mod seen;
 pub mod session;
+mod sliced;
 pub mod stored;
 
 use std::path::PathBuf;

@@ -42,6 +42,7 @@ use crate::envelope::{
 };
 use crate::keys::Keys;
 use crate::session::{open, Side};
+use crate::sliced::publish_sliced;
 use crate::stored::Stored;
 use crate::BridgeError;
 
@@ -158,6 +159,8 @@ pub fn run(settings: ListenSettings, shutdown: &Shutdown) -> Result<ListenReport
         )?,
         save_failed: false,
         active: std::collections::HashSet::new(),
+        slice: config.actor.publish_batch_transitions as usize,
+        partial: HashMap::new(),
     };
     // Kept as `ZBytes`: a put or a reply shares its buffer instead of copying megabytes.
     let mut latest_weights: Option<(u64, zenoh::bytes::ZBytes)> = None;
@@ -276,6 +279,12 @@ struct Inbound {
     save_failed: bool,
     /// Actor hosts (by epoch) that sent batches and have not said they are done.
     active: std::collections::HashSet<u64>,
+    /// Transitions per local publish: the actors' own batch size, so that an envelope of up
+    /// to 512 reaches the replay's rate limiter in the lumps a local actor sends.
+    slice: usize,
+    /// Envelopes (host, sequence) whose publish stopped part way: how many of their
+    /// transitions are stored already, so that the resend stores only the rest.
+    partial: HashMap<(u64, u64), usize>,
 }
 
 impl Inbound {
@@ -337,14 +346,21 @@ impl Inbound {
                     Ok(p) => p,
                     Err(ack) => return ack,
                 };
-                match publisher.publish(&batch) {
-                    Ok(_) => {
+                let part = (key, h.sequence);
+                let from = self.partial.get(&part).copied().unwrap_or(0);
+                match publish_sliced(&batch, from, self.slice, |s| publisher.publish(s)) {
+                    Ok(()) => {
+                        self.partial.remove(&part);
                         *self.stored.transitions.entry(h.sender).or_default() += batch.len() as u64;
                         true
                     }
-                    // Not stored (the stop came while the replay held inserts back): not
-                    // acknowledged as stored, so the actor host keeps it and sends it again.
-                    Err(e) => return Ack::Rejected(format!("retry: local transitions: {e}")),
+                    // Not all stored (the stop came while the replay held inserts back): not
+                    // acknowledged as stored, so the actor host keeps it and sends it again;
+                    // the slices stored already are not stored twice.
+                    Err((at, e)) => {
+                        self.partial.insert(part, at);
+                        return Ack::Rejected(format!("retry: local transitions: {e}"));
+                    }
                 }
             }
             RemoteKind::Rollout => {
