@@ -5,7 +5,7 @@
 
 use std::collections::HashMap;
 
-use alsac_common::config::{EncoderKind, LearnerConfig, LearnerEngine, Precision};
+use alsac_common::config::{ActorLrAnneal, EncoderKind, LearnerConfig, LearnerEngine, Precision};
 use alsac_common::nets::candle::{Device, Tensor};
 use alsac_common::wire::OBS_DIM;
 use alsac_learner::algorithm::Algorithm;
@@ -277,4 +277,61 @@ fn bf16_products_give_the_fp32_gradients_within_bf16_rounding() {
             );
         }
     }
+}
+
+/// `learner.actor_lr_anneal`: both engines follow the same schedule (the same parameters after
+/// ten updates that cross the whole line), and from a final factor of 0 on the actor stays
+/// where it is while the critics go on learning.
+#[test]
+fn the_actor_rate_anneals_alike_in_both_engines_and_stops_at_zero() {
+    let k = 4;
+    let (mut learner, nets) = configs(EncoderKind::Mlp, k, 5e-4);
+    let constant = learner.clone();
+    learner.actor_lr_anneal = Some(ActorLrAnneal {
+        from_update: 2,
+        to_update: 6,
+        final_factor: 0.0,
+    });
+    let mut plain = Sac::new(&learner, &nets, 3).expect("plain");
+    let mut fused = FusedSac::new(&learner, &nets, 3).expect("fused");
+    let mut steady = FusedSac::new(&constant, &nets, 3).expect("fused, constant rate");
+    let mut after_six = HashMap::new();
+    for i in 0..10 {
+        let data = Data::new(24, k, 100 + i);
+        plain.update(&data.batch()).expect("plain update");
+        fused.update(&data.batch()).expect("fused update");
+        steady.update(&data.batch()).expect("constant-rate update");
+        if i == 5 {
+            after_six = flat(&fused.state().expect("state"));
+        }
+    }
+    let (sf, sp) = (
+        flat(&fused.state().expect("state")),
+        flat(&plain.state().expect("state")),
+    );
+    let (e, name) = worst(&sf, &sp, 1e-6);
+    assert!(
+        e < 1e-4,
+        "{name} differs between the engines by {e} (relative)"
+    );
+    let moved = |a: &HashMap<String, Vec<f32>>, b: &HashMap<String, Vec<f32>>, group: &str| {
+        a.iter()
+            .filter(|(n, _)| n.starts_with(group))
+            .flat_map(|(n, v)| v.iter().zip(&b[n]).map(|(x, y)| (x - y).abs()))
+            .fold(0.0f32, f32::max)
+    };
+    assert_eq!(
+        moved(&sf, &after_six, "actor/"),
+        0.0,
+        "the actor moved after its rate reached 0"
+    );
+    assert!(
+        moved(&sf, &after_six, "critics/") > 0.0,
+        "the critics stopped with the actor"
+    );
+    let sc = flat(&steady.state().expect("state"));
+    assert!(
+        moved(&sf, &sc, "actor/") > 1e-5,
+        "the anneal changed nothing against the constant rate"
+    );
 }

@@ -13,11 +13,13 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+mod anneal;
 mod check;
 mod ppo;
 mod remote;
 mod task;
 mod validate;
+pub use anneal::{actor_lr_at, ActorLrAnneal};
 pub use ppo::{LagrangianConfig, PpoConfig};
 pub use remote::RemoteConfig;
 pub use task::{BaseAction, ObservationKind, RewardVariant, RewardWeights, Task, TaskConfig};
@@ -242,6 +244,9 @@ pub struct LearnerConfig {
     pub algorithm: AlgorithmKind,
     /// Actor learning rate. Default 5e-4.
     pub actor_lr: f64,
+    /// `[learner.actor_lr_anneal]`: the actor's rate lowered linearly over a stretch of
+    /// updates (SAC and TD3). Absent: constant. Default absent.
+    pub actor_lr_anneal: Option<ActorLrAnneal>,
     /// Critic learning rate. Default 5e-4.
     pub critic_lr: f64,
     /// Entropy temperature learning rate (SAC). Default 5e-4.
@@ -308,6 +313,7 @@ impl Default for LearnerConfig {
         Self {
             algorithm: AlgorithmKind::Sac,
             actor_lr: 5e-4,
+            actor_lr_anneal: None,
             critic_lr: 5e-4,
             alpha_lr: 5e-4,
             initial_alpha: 1.0,

@@ -171,6 +171,15 @@ impl RunConfig {
         self.remote.validate(origin)?;
         let l = &self.learner;
         f.positive("learner.actor_lr", l.actor_lr)?;
+        if let Some(a) = &l.actor_lr_anneal {
+            if l.algorithm == super::AlgorithmKind::Ppo {
+                return Err(f.invalid(
+                    "learner.actor_lr_anneal",
+                    "PPO's rate is ppo.learning_rate; the anneal is SAC's and TD3's actor's",
+                ));
+            }
+            a.validate(&Fields::new(origin, "learner.actor_lr_anneal."))?;
+        }
         f.positive("learner.critic_lr", l.critic_lr)?;
         f.positive("learner.alpha_lr", l.alpha_lr)?;
         f.positive("learner.initial_alpha", l.initial_alpha)?;

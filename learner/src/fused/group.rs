@@ -35,6 +35,11 @@ impl FlatAdam {
         }
     }
 
+    /// Sets the learning rate of the next steps (`learner.actor_lr_anneal`).
+    pub(super) fn set_lr(&mut self, lr: f64) {
+        self.lr = lr;
+    }
+
     pub(super) fn step(&mut self, p: &mut [f32], g: &[f32]) {
         kernels::bf16::weights_changed();
         self.step += 1;
