@@ -12,7 +12,7 @@
 
 use std::collections::{BTreeMap, HashMap};
 
-use alsac_common::config::{actor_lr_at, ActorLrAnneal, LearnerConfig, NetsConfig};
+use alsac_common::config::{ActorLrSchedule, LearnerConfig, NetsConfig};
 use alsac_common::nets::adam::Adam;
 use alsac_common::nets::candle::{DType, Device, Tensor, Var, D};
 use alsac_common::nets::candle_nn::{Init, VarBuilder, VarMap};
@@ -44,7 +44,7 @@ pub struct Sac {
     critic_opt: Adam,
     alpha_opt: Adam,
     /// `learner.actor_lr` and its anneal, applied before each actor step.
-    actor_lr: (f64, Option<ActorLrAnneal>),
+    actor_lr: ActorLrSchedule,
     gamma: f64,
     tau: f64,
     target_entropy: f64,
@@ -97,7 +97,7 @@ impl Sac {
             actor_opt: Adam::new(&actor_vars, learner.actor_lr)?,
             critic_opt: Adam::new(&critic_vars, learner.critic_lr)?,
             alpha_opt: Adam::new(&alpha_vars, learner.alpha_lr)?,
-            actor_lr: (learner.actor_lr, learner.actor_lr_anneal),
+            actor_lr: ActorLrSchedule::new(learner),
             device,
             actor_vars,
             actor,
@@ -261,8 +261,7 @@ impl Sac {
         }
         let grads = actor_loss.backward()?;
         // The actor loss also reaches the critics; only the actor's optimiser uses it.
-        let (lr, anneal) = self.actor_lr;
-        self.actor_opt.lr = actor_lr_at(lr, anneal.as_ref(), self.updates);
+        self.actor_opt.lr = self.actor_lr.at(self.updates);
         self.actor_opt.step(&grads)?;
 
         // Temperature: alpha follows the entropy target.

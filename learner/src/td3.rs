@@ -8,7 +8,7 @@
 
 use std::collections::{BTreeMap, HashMap};
 
-use alsac_common::config::{actor_lr_at, ActorLrAnneal, LearnerConfig, NetsConfig};
+use alsac_common::config::{ActorLrSchedule, LearnerConfig, NetsConfig};
 use alsac_common::nets::adam::Adam;
 use alsac_common::nets::candle::{DType, Device, Tensor, Var, D};
 use alsac_common::nets::candle_nn::{VarBuilder, VarMap};
@@ -37,7 +37,7 @@ pub struct Td3 {
     actor_opt: Adam,
     critic_opt: Adam,
     /// `learner.actor_lr` and its anneal, applied before each actor step.
-    actor_lr: (f64, Option<ActorLrAnneal>),
+    actor_lr: ActorLrSchedule,
     gamma: f64,
     tau: f64,
     policy_noise: f64,
@@ -71,7 +71,7 @@ impl Td3 {
         hard_update(&critic_pairs)?;
         Ok(Self {
             actor_opt: Adam::new(&actor_vars, learner.actor_lr)?,
-            actor_lr: (learner.actor_lr, learner.actor_lr_anneal),
+            actor_lr: ActorLrSchedule::new(learner),
             critic_opt: Adam::new(&critic_vars, learner.critic_lr)?,
             device,
             actor_vars,
@@ -132,8 +132,7 @@ impl Td3 {
             let actor_loss = self.critic.q1.q(&t.s, &t.s_mask, &pi)?.mean_all()?.neg()?;
             let grads = actor_loss.backward()?;
             // The schedule counts critic updates, as `learner.actor_lr_anneal` says.
-            let (lr, anneal) = self.actor_lr;
-            self.actor_opt.lr = actor_lr_at(lr, anneal.as_ref(), u - 1);
+            self.actor_opt.lr = self.actor_lr.at(u - 1);
             self.actor_opt.step(&grads)?;
             self.last_actor_loss = finite(actor_loss.to_scalar::<f32>()?, "the actor loss", u)?;
             polyak(&self.actor_pairs, self.tau)?;

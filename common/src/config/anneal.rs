@@ -57,9 +57,28 @@ impl ActorLrAnneal {
     }
 }
 
-/// The actor's learning rate after `updates` updates, under `anneal` if there is one.
-pub fn actor_lr_at(actor_lr: f64, anneal: Option<&ActorLrAnneal>, updates: u64) -> f64 {
-    anneal.map_or(actor_lr, |a| actor_lr * a.factor(updates))
+/// The actor's learning rate over a run: `learner.actor_lr` under `learner.actor_lr_anneal`
+/// if there is one. Each engine keeps one and asks it before each actor step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ActorLrSchedule {
+    base: f64,
+    anneal: Option<ActorLrAnneal>,
+}
+
+impl ActorLrSchedule {
+    /// The schedule a learner config asks for.
+    pub fn new(learner: &super::LearnerConfig) -> Self {
+        Self {
+            base: learner.actor_lr,
+            anneal: learner.actor_lr_anneal,
+        }
+    }
+
+    /// The rate for the update that follows `updates` finished ones.
+    pub fn at(&self, updates: u64) -> f64 {
+        self.anneal
+            .map_or(self.base, |a| self.base * a.factor(updates))
+    }
 }
 
 #[cfg(test)]
@@ -82,8 +101,13 @@ mod tests {
         assert!((a.factor(250) - 0.4).abs() < 1e-12);
         assert_eq!(a.factor(300), 0.2);
         assert_eq!(a.factor(10_000), 0.2);
-        assert!((actor_lr_at(5e-4, Some(&a), 200) - 3e-4).abs() < 1e-15);
-        assert_eq!(actor_lr_at(5e-4, None, 200), 5e-4);
+        let mut learner = crate::config::LearnerConfig {
+            actor_lr: 5e-4,
+            ..Default::default()
+        };
+        assert_eq!(ActorLrSchedule::new(&learner).at(200), 5e-4);
+        learner.actor_lr_anneal = Some(a);
+        assert!((ActorLrSchedule::new(&learner).at(200) - 3e-4).abs() < 1e-15);
     }
 
     #[test]

@@ -19,7 +19,7 @@ mod ppo;
 mod remote;
 mod task;
 mod validate;
-pub use anneal::{actor_lr_at, ActorLrAnneal};
+pub use anneal::{ActorLrAnneal, ActorLrSchedule};
 pub use ppo::{LagrangianConfig, PpoConfig};
 pub use remote::RemoteConfig;
 pub use task::{BaseAction, ObservationKind, RewardVariant, RewardWeights, Task, TaskConfig};

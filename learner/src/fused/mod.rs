@@ -54,7 +54,7 @@ pub use precision::{bf16_backend, bf16_products, precision_line};
 use std::cell::Cell;
 use std::collections::HashMap;
 
-use alsac_common::config::{actor_lr_at, ActorLrAnneal, LearnerConfig, NetsConfig};
+use alsac_common::config::{ActorLrSchedule, LearnerConfig, NetsConfig};
 use alsac_common::nets::candle::Tensor;
 use alsac_common::nets::candle_nn::VarMap;
 use alsac_common::wire::{ACTION_DIM, OBS_DIM};
@@ -111,7 +111,7 @@ pub struct FusedSac {
     tau: f32,
     target_entropy: f32,
     /// `learner.actor_lr` and its anneal, applied before each actor step.
-    actor_lr: (f64, Option<ActorLrAnneal>),
+    actor_lr: ActorLrSchedule,
     updates: u64,
     priorities: Vec<f32>,
     /// The actor's `VarMap` is behind the flat parameters.
@@ -185,7 +185,7 @@ impl FusedSac {
             gamma: learner.gamma as f32,
             tau: learner.tau as f32,
             target_entropy,
-            actor_lr: (learner.actor_lr, learner.actor_lr_anneal),
+            actor_lr: ActorLrSchedule::new(learner),
             updates: 0,
             priorities: Vec::new(),
             actor_stale: Cell::new(false),
@@ -399,10 +399,7 @@ impl FusedSac {
             th,
         );
         ws.pi.denc = denc;
-        let (lr, anneal) = self.actor_lr;
-        self.actor_g
-            .adam
-            .set_lr(actor_lr_at(lr, anneal.as_ref(), self.updates));
+        self.actor_g.adam.set_lr(self.actor_lr.at(self.updates));
         self.actor_g.adam.step(&mut self.actor_g.p, &self.actor_g.g);
         self.actor_stale.set(true);
 
