@@ -72,8 +72,12 @@ pub struct SystemBench {
     /// alone always runs with the limiter off.
     pub samples_per_insert: f64,
     /// Every (standalone updates/s, full updates/s, efficiency) pair, measured back to back;
-    /// `full` and the efficiency above are the pair of median efficiency.
+    /// `full` and the efficiency above are the pair of median efficiency. Empty for PPO,
+    /// which has no standalone figure to pair with.
     pub pairs: Vec<(f64, f64, f64)>,
+    /// The full system's env steps/s in every repeat, in the order measured (`full` is the
+    /// median repeat: by env steps/s for PPO, by efficiency otherwise).
+    pub full_env_steps_per_sec: Vec<f64>,
 }
 
 fn cpu_ticks(pid: u32) -> Option<u64> {
@@ -397,6 +401,7 @@ pub fn system(config: &RunConfig, seconds: f64, repeats: usize) -> Result<System
             full.efficiency = f64::NAN;
             fulls.push(full);
         }
+        let full_env_steps_per_sec = fulls.iter().map(|f| f.env_steps_per_sec).collect();
         fulls.sort_by(|a, b| a.env_steps_per_sec.total_cmp(&b.env_steps_per_sec));
         let full = fulls.swap_remove(fulls.len() / 2);
         let _ = std::fs::remove_dir_all(&dir);
@@ -410,6 +415,7 @@ pub fn system(config: &RunConfig, seconds: f64, repeats: usize) -> Result<System
             seconds,
             samples_per_insert: config.replay.samples_per_insert,
             pairs: Vec::new(),
+            full_env_steps_per_sec,
         });
     }
     let mut runs = Vec::new();
@@ -423,6 +429,7 @@ pub fn system(config: &RunConfig, seconds: f64, repeats: usize) -> Result<System
         .iter()
         .map(|(a, f)| (a.updates_per_sec, f.updates_per_sec, f.efficiency))
         .collect();
+    let full_env_steps_per_sec = runs.iter().map(|(_, f)| f.env_steps_per_sec).collect();
     runs.sort_by(|a, b| a.1.efficiency.total_cmp(&b.1.efficiency));
     let (alone, full) = runs.swap_remove(runs.len() / 2);
     let _ = std::fs::remove_dir_all(&dir);
@@ -436,6 +443,7 @@ pub fn system(config: &RunConfig, seconds: f64, repeats: usize) -> Result<System
         seconds,
         samples_per_insert: config.replay.samples_per_insert,
         pairs,
+        full_env_steps_per_sec,
     })
 }
 
@@ -483,11 +491,19 @@ pub fn report_system(r: &SystemBench, json: Option<&PathBuf>) -> Result<()> {
         );
     }
     if on_policy {
+        let runs: Vec<String> = r
+            .full_env_steps_per_sec
+            .iter()
+            .map(|e| format!("{e:.0}"))
+            .collect();
         println!(
-            "PPO: {:.0} env steps/s collected and consumed, {:.2} iterations/s (the median run \
-             by env steps/s); no efficiency: a standalone learner runs every epoch, the full \
-             system's iterations stop on the KL bound",
-            r.full.env_steps_per_sec, r.full.updates_per_sec
+            "PPO: {:.0} env steps/s collected and consumed, {:.2} iterations/s (the median of \
+             {} runs by env steps/s: {}); no efficiency: a standalone learner runs every \
+             epoch, the full system's iterations stop on the KL bound",
+            r.full.env_steps_per_sec,
+            r.full.updates_per_sec,
+            runs.len(),
+            runs.join(", ")
         );
     } else {
         println!(
