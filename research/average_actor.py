@@ -38,7 +38,7 @@ def main(argv):
     ckpts = [Path(a) for a in argv[2:]]
     if out.exists():
         sys.exit(f"{out}: exists; refusing to overwrite")
-    prefix, header, _ = read_safetensors(ckpts[-1] / "actor.safetensors")
+    prefix, header, last_data = read_safetensors(ckpts[-1] / "actor.safetensors")
     sums = {}
     for c in ckpts:
         p, h, data = read_safetensors(c / "actor.safetensors")
@@ -55,7 +55,7 @@ def main(argv):
             acc = sums.setdefault(name, [0.0] * len(v))
             for i, x in enumerate(v):
                 acc[i] += x
-    body = bytearray(len(read_safetensors(ckpts[-1] / "actor.safetensors")[2]))
+    body = bytearray(len(last_data))
     for name, acc in sums.items():
         b, e = header[name]["data_offsets"]
         mean = array.array("f", (x / len(ckpts) for x in acc))
