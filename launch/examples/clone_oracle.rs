@@ -169,6 +169,7 @@ fn main() -> Result<()> {
         ),
         config: "config.toml".into(),
         actor: "actor.safetensors".into(),
+        averaged: false,
     };
     std::fs::write(
         out.join(alsac_launch::eval::POLICY_MANIFEST),

@@ -40,7 +40,7 @@ fn window(k: usize, obs: &[f32; OBS_DIM]) -> (Vec<f32>, Vec<f32>) {
 }
 
 fn load(run: &Path) -> Result<Loaded> {
-    let trained = load_trained(&PolicySource::Run(run.to_path_buf()))?
+    let trained = load_trained(&PolicySource::Run(run.to_path_buf()), false)?
         .with_context(|| format!("{}: not a trained run", run.display()))?;
     let config = trained.config;
     if config.nets.encoder != alsac_common::config::EncoderKind::Mlp {

@@ -57,6 +57,9 @@ pub struct EvalOptions {
     /// Where to draw episode 0 (default: the run's `plots/` folder; nothing for a policy
     /// folder, a baseline or a loose checkpoint unless given).
     pub plot: Option<PathBuf>,
+    /// Evaluate a checkpoint's online actor even where it holds an averaged one
+    /// (`learner.actor_average`), which is evaluated otherwise.
+    pub online_actor: bool,
 }
 
 /// One episode's metrics.
@@ -84,6 +87,10 @@ pub struct EvalReport {
     pub source: Option<PathBuf>,
     /// The policy's update count, if trained.
     pub updates: Option<u64>,
+    /// Whether the weights evaluated are the learner's averaged actor (`learner.actor_average`)
+    /// rather than the online one.
+    #[serde(default)]
+    pub averaged_actor: bool,
     /// `env1` or `env2`.
     pub env: String,
     /// The base seed of the scenes.
@@ -133,6 +140,8 @@ pub struct Trained {
     pub updates: Option<u64>,
     /// The run's `plots/` folder, where there is one.
     pub plots: Option<PathBuf>,
+    /// The weights are the learner's averaged actor (`learner.actor_average`).
+    pub averaged: bool,
 }
 
 /// The manifest of a shipped policy folder.
@@ -151,13 +160,33 @@ pub struct PolicyManifest {
     pub config: String,
     /// The actor's weights beside it.
     pub actor: String,
+    /// The weights are the learner's averaged actor (`learner.actor_average`), not its online
+    /// one. Absent: false.
+    #[serde(default)]
+    pub averaged: bool,
 }
 
 /// The manifest file of a policy folder.
 pub const POLICY_MANIFEST: &str = "policy.toml";
 
+/// The actor file of a checkpoint the evaluation reads: the averaged actor where the checkpoint
+/// holds one (`learner.actor_average`) unless `online` asks for the online one, and whether it
+/// is the average.
+fn checkpoint_actor(
+    manifest: &alsac_learner::checkpoint::Manifest,
+    online: bool,
+) -> (String, bool) {
+    let averaged = format!("{}.safetensors", alsac_learner::average::GROUP);
+    if !online && manifest.files.iter().any(|f| f.name == averaged) {
+        (averaged, true)
+    } else {
+        ("actor.safetensors".to_string(), false)
+    }
+}
+
 /// Reads a trained policy: the config and actor weights of `source` (`None` for a baseline).
-pub fn load_trained(source: &PolicySource) -> Result<Option<Trained>> {
+/// A checkpoint's averaged actor is read where it has one, unless `online_actor`.
+pub fn load_trained(source: &PolicySource, online_actor: bool) -> Result<Option<Trained>> {
     let (ckpt, config_path, plots) = match source {
         PolicySource::Baseline(_) => return Ok(None),
         PolicySource::PolicyDir(d) => {
@@ -177,6 +206,7 @@ pub fn load_trained(source: &PolicySource) -> Result<Option<Trained>> {
                 origin: d.clone(),
                 updates: Some(m.updates),
                 plots: None,
+                averaged: m.averaged,
             }));
         }
         PolicySource::Run(d) => {
@@ -203,7 +233,8 @@ pub fn load_trained(source: &PolicySource) -> Result<Option<Trained>> {
     };
     let config = RunConfig::from_toml_file(&config_path)?;
     let manifest = alsac_learner::checkpoint::read(&ckpt)?.manifest;
-    let actor = ckpt.join("actor.safetensors");
+    let (file, averaged) = checkpoint_actor(&manifest, online_actor);
+    let actor = ckpt.join(file);
     let weights = std::fs::read(&actor).with_context(|| format!("reading {}", actor.display()))?;
     Ok(Some(Trained {
         config,
@@ -211,6 +242,7 @@ pub fn load_trained(source: &PolicySource) -> Result<Option<Trained>> {
         origin: ckpt,
         updates: Some(manifest.updates),
         plots: plots.filter(|p| p.is_dir()),
+        averaged,
     }))
 }
 
@@ -288,7 +320,7 @@ impl Agent {
 
 /// Evaluates the policy of `opts` on `opts.episodes` fresh episodes.
 pub fn eval(opts: &EvalOptions) -> Result<EvalReport> {
-    let trained = load_trained(&opts.source)?;
+    let trained = load_trained(&opts.source, opts.online_actor)?;
     let mut config = match (&trained, &opts.config) {
         (Some(t), None) => t.config.clone(),
         (Some(_), Some(c)) => bail!(
@@ -434,6 +466,7 @@ pub fn eval(opts: &EvalOptions) -> Result<EvalReport> {
         policy: name,
         source: trained.as_ref().map(|t| t.origin.clone()),
         updates: trained.as_ref().and_then(|t| t.updates),
+        averaged_actor: trained.as_ref().is_some_and(|t| t.averaged),
         env: format!("{:?}", config.env.task).to_lowercase(),
         seed: opts.seed,
         episodes: rows.len(),
@@ -448,26 +481,26 @@ pub fn eval(opts: &EvalOptions) -> Result<EvalReport> {
     })
 }
 
-/// Copies the newest checkpoint's actor of run `run` and the run's config into `dir` with a
-/// [`PolicyManifest`], so that `alsac eval --policy-dir dir` can load it without the run.
+/// Copies the newest checkpoint's actor of run `run` (its averaged actor where it holds one,
+/// `learner.actor_average`) and the run's config into `dir` with a [`PolicyManifest`], so that
+/// `alsac eval --policy-dir dir` can load it without the run.
 pub fn write_policy_dir(run: &Path, dir: &Path, algo: &str, trained_by: &str) -> Result<()> {
     let (newest, _) = alsac_learner::checkpoint::newest(&run.join("checkpoints"))?;
     let c = newest.with_context(|| format!("{}: no complete checkpoint", run.display()))?;
     let config = RunConfig::from_toml_file(&run.join("config.toml"))?;
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    std::fs::copy(
-        c.path.join("actor.safetensors"),
-        dir.join("actor.safetensors"),
-    )
-    .with_context(|| format!("copying the actor into {}", dir.display()))?;
+    let (file, averaged) = checkpoint_actor(&c.manifest, false);
+    std::fs::copy(c.path.join(file), dir.join("actor.safetensors"))
+        .with_context(|| format!("copying the actor into {}", dir.display()))?;
     std::fs::write(dir.join("config.toml"), config.to_toml_string()?)?;
     let manifest = PolicyManifest {
         algo: algo.to_string(),
         env: format!("{:?}", config.env.task).to_lowercase(),
-        updates: alsac_learner::checkpoint::read(&c.path)?.manifest.updates,
+        updates: c.manifest.updates,
         trained_by: trained_by.to_string(),
         config: "config.toml".into(),
         actor: "actor.safetensors".into(),
+        averaged,
     };
     std::fs::write(
         dir.join(POLICY_MANIFEST),
@@ -478,9 +511,16 @@ pub fn write_policy_dir(run: &Path, dir: &Path, algo: &str, trained_by: &str) ->
 
 /// Prints the report as a table.
 pub fn print(report: &EvalReport) {
+    let actor = if report.averaged_actor {
+        " (the averaged actor)"
+    } else {
+        ""
+    };
     match (&report.source, report.updates) {
-        (Some(s), Some(u)) => println!("{} from {} (update {u})", report.policy, s.display()),
-        _ => println!("{}", report.policy),
+        (Some(s), Some(u)) => {
+            println!("{}{actor} from {} (update {u})", report.policy, s.display())
+        }
+        _ => println!("{}{actor}", report.policy),
     }
     println!(
         "{:>8} {:>9} {:>9} {:>11}",

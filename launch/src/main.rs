@@ -124,6 +124,10 @@ enum Command {
         /// Also write the report as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
+        /// A run's or checkpoint's online actor, where the learner also kept an averaged one
+        /// (`learner.actor_average`; the average is evaluated otherwise).
+        #[arg(long, conflicts_with_all = ["policy_dir", "policy"])]
+        online_actor: bool,
     },
     /// Run a grid of training runs (algorithm x env x reward x seed) with their evaluations
     /// and the baselines, resumably, and write its report (Table 2's form).
@@ -271,12 +275,18 @@ fn finish(outcome: &alsac_launch::train::RunOutcome) -> Result<()> {
             seed: 900_001,
             threads: 2,
             plot: Some(outcome.run_dir.join("plots").join("eval-episode0.png")),
+            online_actor: false,
         })?;
         let path = outcome.run_dir.join("eval.json");
         std::fs::write(&path, serde_json::to_string_pretty(&report)?)
             .with_context(|| format!("writing {}", path.display()))?;
         eprintln!(
-            "alsac: final policy on 50 fresh scenes: success {:.1}%, safety {:.1}%, return {:.1} ({})",
+            "alsac: final policy{} on 50 fresh scenes: success {:.1}%, safety {:.1}%, return {:.1} ({})",
+            if report.averaged_actor {
+                " (the averaged actor)"
+            } else {
+                ""
+            },
             100.0 * report.success,
             100.0 * report.safety,
             report.episode_return,
@@ -372,6 +382,7 @@ fn main() -> Result<()> {
             threads,
             plot,
             json,
+            online_actor,
         } => {
             use alsac_launch::eval::PolicySource;
             let source = match (run, checkpoint, policy_dir, policy) {
@@ -389,6 +400,7 @@ fn main() -> Result<()> {
                 seed,
                 threads,
                 plot,
+                online_actor,
             })?;
             alsac_launch::eval::print(&report);
             if let Some(path) = json {

@@ -1,5 +1,6 @@
 //! Exact checkpoints of a learner: one folder per checkpoint, `ckpt-<updates>/`, holding
-//! `actor`, `critics`, `targets` and `optimizer` as safetensors files, a `manifest.json`
+//! `actor`, `critics`, `targets` and `optimizer` as safetensors files (and `actor_average`
+//! when the learner keeps an averaged actor, `learner.actor_average`), a `manifest.json`
 //! (format version, algorithm, counters, temperature, RNG state, network config hash, and the
 //! length and CRC-32 of every file), and a `COMPLETE` marker written last.
 //!
@@ -23,6 +24,9 @@ use crate::algorithm::AlgorithmState;
 pub const FORMAT_VERSION: u32 = 1;
 /// The tensor files of a checkpoint, in order.
 pub const GROUPS: [&str; 4] = ["actor", "critics", "targets", "optimizer"];
+/// The tensor files a checkpoint holds when its state has them: read when the manifest lists
+/// them.
+pub const OPTIONAL_GROUPS: [&str; 1] = [crate::average::GROUP];
 const MANIFEST: &str = "manifest.json";
 const MARKER: &str = "COMPLETE";
 const PREFIX: &str = "ckpt-";
@@ -164,8 +168,11 @@ pub fn save(
         fs::remove_dir_all(&tmp).map_err(io(&tmp, "removing a stale temporary folder"))?;
     }
     fs::create_dir(&tmp).map_err(io(&tmp, "creating"))?;
-    let mut files = Vec::with_capacity(GROUPS.len());
-    for group in GROUPS {
+    let mut files = Vec::with_capacity(GROUPS.len() + OPTIONAL_GROUPS.len());
+    let present = OPTIONAL_GROUPS
+        .into_iter()
+        .filter(|g| state.groups.contains_key(*g));
+    for group in GROUPS.into_iter().chain(present) {
         let empty = HashMap::new();
         let tensors: &HashMap<String, Tensor> = state.groups.get(group).unwrap_or(&empty);
         let bytes =
@@ -294,7 +301,14 @@ pub fn read(path: &Path) -> Result<Checkpoint, CheckpointError> {
         });
     }
     let mut groups = BTreeMap::new();
-    for group in GROUPS {
+    let listed = |g: &&str| {
+        manifest
+            .files
+            .iter()
+            .any(|f| f.name == format!("{g}.safetensors"))
+    };
+    let optional: Vec<&str> = OPTIONAL_GROUPS.into_iter().filter(listed).collect();
+    for group in GROUPS.into_iter().chain(optional) {
         let file = format!("{group}.safetensors");
         let entry = manifest
             .files

@@ -4,6 +4,7 @@
 #![warn(missing_docs)]
 
 pub mod algorithm;
+pub mod average;
 pub mod checkpoint;
 pub mod cli;
 pub mod cost_critic;

@@ -25,6 +25,7 @@ use crate::algorithm::{
     load_vars, normal_noise, pairs, polyak, Algorithm, AlgorithmError, AlgorithmState,
     BatchTensors, CandleError, TrainBatch, UpdateStats,
 };
+use crate::average::CandleAverage;
 use crate::cost_critic::{CostCritic, COST_OPT_PREFIX};
 
 /// The SAC learner state.
@@ -53,6 +54,8 @@ pub struct Sac {
     priorities: Vec<f32>,
     /// `learner.cost_critic`.
     cost: Option<CostCritic>,
+    /// `learner.actor_average`.
+    average: CandleAverage,
 }
 
 impl Sac {
@@ -123,6 +126,7 @@ impl Sac {
             } else {
                 None
             },
+            average: CandleAverage::new(learner.actor_average),
         })
     }
 
@@ -154,6 +158,11 @@ impl Sac {
     /// The cost critic's variables and its target's (`qc.*`), with `learner.cost_critic`.
     pub fn cost_vars(&self) -> Option<(&VarMap, &VarMap)> {
         self.cost.as_ref().map(|c| (&c.vars, &c.target_vars))
+    }
+
+    /// The averaged actor's variables (`learner.actor_average`), once averaging has begun.
+    pub fn average_vars(&self) -> Option<&VarMap> {
+        self.average.vars()
     }
 
     /// The temperature's variable (`log_alpha`).
@@ -279,6 +288,7 @@ impl Sac {
         }
         self.updates += 1;
         let u = self.updates;
+        self.average.after_update(&self.actor_vars, u)?;
         Ok(UpdateStats {
             critic_loss: finite(critic_loss.to_scalar::<f32>()?, "the critic loss", u)?,
             actor_loss: finite(actor_loss.to_scalar::<f32>()?, "the actor loss", u)?,
@@ -345,6 +355,7 @@ impl Algorithm for Sac {
         }
         export_adam(&opts, &mut opt)?;
         groups.insert("optimizer".into(), opt);
+        self.average.save(&mut groups)?;
         Ok(AlgorithmState {
             algorithm: self.name().into(),
             groups,
@@ -368,6 +379,7 @@ impl Algorithm for Sac {
         for (name, maps) in &self.saved_maps() {
             check_vars(name, group(state, name)?, maps)?;
         }
+        self.average.check(state, &self.actor_vars)?;
         let mut prefixes = vec!["actor.", "critic.", "alpha."];
         if self.cost.is_some() {
             prefixes.push(COST_OPT_PREFIX);
@@ -385,6 +397,7 @@ impl Algorithm for Sac {
         for (name, maps) in &self.saved_maps() {
             load_vars(group(state, name)?, maps)?;
         }
+        self.average.restore(state, &self.actor_vars)?;
         self.log_alpha.set(&Tensor::new(log_alpha, &self.device)?)?;
         self.updates = state.updates;
         self.rng = Rng::from_state(state.rng);

@@ -20,6 +20,7 @@ use crate::algorithm::{
     load_vars, normal_noise, pairs, polyak, Algorithm, AlgorithmError, AlgorithmState,
     BatchTensors, CandleError, TrainBatch, UpdateStats,
 };
+use crate::average::CandleAverage;
 
 /// The TD3 learner state.
 pub struct Td3 {
@@ -48,6 +49,9 @@ pub struct Td3 {
     updates: u64,
     last_actor_loss: f32,
     priorities: Vec<f32>,
+    /// `learner.actor_average` (averaged after every critic update: the actor moves on every
+    /// `policy_delay`-th).
+    average: CandleAverage,
 }
 
 impl Td3 {
@@ -94,6 +98,7 @@ impl Td3 {
             updates: 0,
             last_actor_loss: 0.0,
             priorities: Vec::new(),
+            average: CandleAverage::new(learner.actor_average),
         })
     }
 
@@ -138,6 +143,7 @@ impl Td3 {
             polyak(&self.actor_pairs, self.tau)?;
             polyak(&self.critic_pairs, self.tau)?;
         }
+        self.average.after_update(&self.actor_vars, u)?;
         Ok(UpdateStats {
             critic_loss: finite(critic_loss.to_scalar::<f32>()?, "the critic loss", u)?,
             actor_loss: self.last_actor_loss,
@@ -206,6 +212,7 @@ impl Algorithm for Td3 {
             Tensor::new(self.last_actor_loss, &self.device)?,
         );
         groups.insert("optimizer".into(), opt);
+        self.average.save(&mut groups)?;
         Ok(AlgorithmState {
             algorithm: self.name().into(),
             groups,
@@ -233,6 +240,7 @@ impl Algorithm for Td3 {
             ("actor.", &self.actor_target_vars),
         ];
         check_vars("targets", group(state, "targets")?, &target_maps)?;
+        self.average.check(state, &self.actor_vars)?;
         let opt_group = group(state, "optimizer")?;
         let last_actor_loss = opt_group
             .get("last_actor_loss")
@@ -252,6 +260,7 @@ impl Algorithm for Td3 {
         load_vars(group(state, "actor")?, &[("", &self.actor_vars)])?;
         load_vars(group(state, "critics")?, &[("", &self.critic_vars)])?;
         load_vars(group(state, "targets")?, &target_maps)?;
+        self.average.restore(state, &self.actor_vars)?;
         self.last_actor_loss = last_actor_loss;
         self.updates = state.updates;
         self.rng = Rng::from_state(state.rng);

@@ -2,10 +2,13 @@
 //! mismatch names the tensor and both shapes, truncated and incomplete checkpoints are skipped,
 //! only the newest few are kept.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
-use alsac_common::config::{AlgorithmKind, EncoderKind, LearnerConfig, NetsConfig, RunConfig};
+use alsac_common::config::{
+    ActorAverage, AlgorithmKind, EncoderKind, LearnerConfig, NetsConfig, RunConfig,
+};
+use alsac_common::nets::candle::Tensor;
 use alsac_common::rng::Rng;
 use alsac_common::wire::OBS_DIM;
 use alsac_learner::algorithm::{Algorithm, AlgorithmState, TrainBatch};
@@ -138,6 +141,21 @@ fn fingerprint(state: &AlgorithmState) -> BTreeMap<String, Vec<u32>> {
     out
 }
 
+/// A group's tensors, in name order, as one vector.
+fn values(group: &HashMap<String, Tensor>) -> Vec<f32> {
+    let mut names: Vec<&String> = group.keys().collect();
+    names.sort();
+    names
+        .into_iter()
+        .flat_map(|n| {
+            group[n]
+                .flatten_all()
+                .and_then(|t| t.to_vec1::<f32>())
+                .expect("f32")
+        })
+        .collect()
+}
+
 fn save(dir: &Path, algo: &dyn Algorithm, keep: usize) -> std::path::PathBuf {
     let state = algo.state().expect("state");
     let counters = BTreeMap::from([("sampled_transitions".to_string(), 7u64)]);
@@ -168,19 +186,41 @@ fn a_checkpoint_round_trip_is_bit_exact() {
     }
 }
 
+/// With and without an averaged actor (`learner.actor_average`, begun at update 4: the
+/// interruption at 7 falls inside it).
 #[test]
 fn an_interrupted_and_resumed_learner_matches_an_uninterrupted_one() {
-    for kind in [AlgorithmKind::Sac, AlgorithmKind::Td3] {
+    let cases = [AlgorithmKind::Sac, AlgorithmKind::Td3]
+        .into_iter()
+        .flat_map(|k| [(k, None), (k, Some((4, 0.0))), (k, Some((4, 0.3)))]);
+    for (kind, average) in cases {
+        let learner_cfg = |kind| LearnerConfig {
+            actor_average: average.map(|(from_update, tau)| ActorAverage { from_update, tau }),
+            ..learner(kind)
+        };
         let dir = tempfile::tempdir().expect("tmp");
-        let mut whole = build(&learner(kind), &nets(vec![16, 16]), 5).expect("build");
+        let mut whole = build(&learner_cfg(kind), &nets(vec![16, 16]), 5).expect("build");
         train(whole.as_mut(), 0, 20);
+        let groups = whole.state().expect("state").groups;
+        assert_eq!(
+            groups.contains_key("actor_average"),
+            average.is_some(),
+            "{kind:?} {average:?}: the state holds an average exactly when one is configured"
+        );
+        if average.is_some() {
+            assert_ne!(
+                values(&groups["actor_average"]),
+                values(&groups["actor"]),
+                "{kind:?} {average:?}: the average is the online actor"
+            );
+        }
 
-        let mut first = build(&learner(kind), &nets(vec![16, 16]), 5).expect("build");
+        let mut first = build(&learner_cfg(kind), &nets(vec![16, 16]), 5).expect("build");
         train(first.as_mut(), 0, 7); // an odd count: TD3 is between actor updates
         save(dir.path(), first.as_ref(), 3);
         drop(first);
         let mut config = RunConfig {
-            learner: learner(kind),
+            learner: learner_cfg(kind),
             nets: nets(vec![16, 16]),
             ..RunConfig::default()
         };
@@ -192,7 +232,8 @@ fn an_interrupted_and_resumed_learner_matches_an_uninterrupted_one() {
         assert_eq!(
             fingerprint(&whole.state().expect("state")),
             fingerprint(&resumed.state().expect("state")),
-            "{kind:?}: resumed weights, targets, optimiser, RNG differ from uninterrupted ones"
+            "{kind:?} {average:?}: resumed weights, targets, optimiser, RNG or average differ \
+             from uninterrupted ones"
         );
     }
 }

@@ -5,7 +5,9 @@
 
 use std::collections::HashMap;
 
-use alsac_common::config::{ActorLrAnneal, EncoderKind, LearnerConfig, LearnerEngine, Precision};
+use alsac_common::config::{
+    ActorAverage, ActorLrAnneal, EncoderKind, LearnerConfig, LearnerEngine, Precision,
+};
 use alsac_common::nets::candle::{Device, Tensor};
 use alsac_common::wire::OBS_DIM;
 use alsac_learner::algorithm::Algorithm;
@@ -334,4 +336,86 @@ fn the_actor_rate_anneals_alike_in_both_engines_and_stops_at_zero() {
         moved(&sf, &sc, "actor/") > 1e-5,
         "the anneal changed nothing against the constant rate"
     );
+}
+
+/// `learner.actor_average` with `tau = 0`: from update 3 on, both engines keep the plain mean
+/// of the actors after each update (checked against the mean of the fused engine's own actors),
+/// the same in both, and no average before it begins. With `tau > 0` the moving average
+/// follows `a <- tau x actor + (1 - tau) a` from a copy at `from_update`.
+#[test]
+fn the_averaged_actor_is_the_mean_of_the_actors_since_it_began_in_both_engines() {
+    let k = 4;
+    for tau in [0.0, 0.25] {
+        let (mut learner, nets) = configs(EncoderKind::Mlp, k, 5e-4);
+        learner.actor_average = Some(ActorAverage {
+            from_update: 3,
+            tau,
+        });
+        let mut plain = Sac::new(&learner, &nets, 3).expect("plain");
+        let mut fused = FusedSac::new(&learner, &nets, 3).expect("fused");
+        let mut expected: HashMap<String, Vec<f32>> = HashMap::new();
+        for i in 1..=9u64 {
+            let data = Data::new(24, k, 200 + i);
+            plain.update(&data.batch()).expect("plain update");
+            fused.update(&data.batch()).expect("fused update");
+            let state = fused.state().expect("state");
+            let online = flat(&state);
+            if i < 3 {
+                assert!(
+                    !state.groups.contains_key("actor_average"),
+                    "tau {tau}: an average before from_update"
+                );
+                continue;
+            }
+            let rate = if i == 3 {
+                1.0
+            } else if tau > 0.0 {
+                tau as f32
+            } else {
+                1.0 / (i - 2) as f32
+            };
+            for (name, v) in online.iter().filter(|(n, _)| n.starts_with("actor/")) {
+                let avg = expected
+                    .entry(name.replacen("actor/", "actor_average/", 1))
+                    .or_insert_with(|| v.clone());
+                for (a, x) in avg.iter_mut().zip(v) {
+                    *a += rate * (x - *a);
+                }
+            }
+        }
+        let (sf, sp) = (
+            flat(&fused.state().expect("state")),
+            flat(&plain.state().expect("state")),
+        );
+        let averaged: HashMap<String, Vec<f32>> = sf
+            .iter()
+            .filter(|(n, _)| n.starts_with("actor_average/"))
+            .map(|(n, v)| (n.clone(), v.clone()))
+            .collect();
+        assert_eq!(
+            averaged.len(),
+            expected.len(),
+            "tau {tau}: the average's tensors"
+        );
+        let (e, name) = worst(&averaged, &expected, 1e-6);
+        assert!(e < 1e-5, "tau {tau}: {name} is off the mean by {e}");
+        let (e, name) = worst(&sf, &sp, 1e-6);
+        assert!(
+            e < 1e-4,
+            "tau {tau}: {name} differs between the engines by {e} (relative)"
+        );
+        let online: Vec<f32> = sf
+            .iter()
+            .filter(|(n, _)| n.starts_with("actor/"))
+            .flat_map(|(n, v)| {
+                v.iter()
+                    .zip(&sf[&n.replacen("actor/", "actor_average/", 1)])
+            })
+            .map(|(a, b)| (a - b).abs())
+            .collect();
+        assert!(
+            online.iter().cloned().fold(0.0f32, f32::max) > 1e-6,
+            "tau {tau}: the average equals the online actor"
+        );
+    }
 }

@@ -14,12 +14,14 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 mod anneal;
+mod average;
 mod check;
 mod ppo;
 mod remote;
 mod task;
 mod validate;
 pub use anneal::{ActorLrAnneal, ActorLrSchedule};
+pub use average::ActorAverage;
 pub use ppo::{LagrangianConfig, PpoConfig};
 pub use remote::RemoteConfig;
 pub use task::{BaseAction, ObservationKind, RewardVariant, RewardWeights, Task, TaskConfig};
@@ -247,6 +249,10 @@ pub struct LearnerConfig {
     /// `[learner.actor_lr_anneal]`: the actor's rate lowered linearly over a stretch of
     /// updates (SAC and TD3). Absent: constant. Default absent.
     pub actor_lr_anneal: Option<ActorLrAnneal>,
+    /// `[learner.actor_average]`: a running average of the actor's weights, saved in the
+    /// checkpoints and evaluated and shipped as the run's policy (SAC and TD3). Absent: the
+    /// online actor is the policy. Default absent.
+    pub actor_average: Option<ActorAverage>,
     /// Critic learning rate. Default 5e-4.
     pub critic_lr: f64,
     /// Entropy temperature learning rate (SAC). Default 5e-4.
@@ -314,6 +320,7 @@ impl Default for LearnerConfig {
             algorithm: AlgorithmKind::Sac,
             actor_lr: 5e-4,
             actor_lr_anneal: None,
+            actor_average: None,
             critic_lr: 5e-4,
             alpha_lr: 5e-4,
             initial_alpha: 1.0,

@@ -180,6 +180,15 @@ impl RunConfig {
             }
             a.validate(&Fields::new(origin, "learner.actor_lr_anneal."))?;
         }
+        if let Some(a) = &l.actor_average {
+            if l.algorithm == super::AlgorithmKind::Ppo {
+                return Err(f.invalid(
+                    "learner.actor_average",
+                    "PPO keeps no averaged actor; the average is SAC's and TD3's",
+                ));
+            }
+            a.validate(&Fields::new(origin, "learner.actor_average."))?;
+        }
         f.positive("learner.critic_lr", l.critic_lr)?;
         f.positive("learner.alpha_lr", l.alpha_lr)?;
         f.positive("learner.initial_alpha", l.initial_alpha)?;

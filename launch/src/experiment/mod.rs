@@ -90,6 +90,7 @@ pub fn run(path: &Path) -> Result<PathBuf> {
                 seed: exp.eval_seed,
                 threads: exp.eval_threads,
                 plot: Some(dir.join("plots").join("eval-episode0.png")),
+                online_actor: false,
             })?;
             write_json(&dir.join(EVAL_FILE), &r)?;
         }
@@ -119,6 +120,7 @@ pub fn run(path: &Path) -> Result<PathBuf> {
                 seed: exp.eval_seed,
                 threads: exp.eval_threads,
                 plot: Some(file.with_extension("png")),
+                online_actor: false,
             })?;
             write_json(&file, &r)?;
             report::write(&exp, &root)?;

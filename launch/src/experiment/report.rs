@@ -107,6 +107,8 @@ pub struct RunSummary {
     pub after_convergence: Option<Rates>,
     /// The final policy, deterministic, on fresh scenes.
     pub eval: Option<Rates>,
+    /// The evaluated policy is the learner's averaged actor (`learner.actor_average`).
+    pub eval_averaged_actor: bool,
     /// True once the run reached its budget and stopped by itself.
     pub finished: bool,
 }
@@ -165,6 +167,7 @@ fn summarise(r: &RunRecord) -> RunSummary {
         convergence_episode: conv,
         after_convergence: after,
         eval: r.eval.as_ref().map(Rates::from),
+        eval_averaged_actor: r.eval.as_ref().is_some_and(|e| e.averaged_actor),
         finished,
     }
 }
@@ -395,12 +398,17 @@ fn markdown(
         let e = r.eval;
         let _ = writeln!(
             md,
-            "| {}-{}-{}-s{}{} | {} | {} | {:.0} | {} | {} | {} | {} |",
+            "| {}-{}-{}-s{}{}{} | {} | {} | {:.0} | {} | {} | {} | {} |",
             r.algo,
             r.env,
             r.reward,
             r.seed,
             if r.finished { "" } else { " (running)" },
+            if r.eval_averaged_actor {
+                " (averaged actor)"
+            } else {
+                ""
+            },
             r.env_steps,
             r.updates.map_or("-".into(), |u| u.to_string()),
             r.wall_s / 60.0,

@@ -54,7 +54,7 @@ pub use precision::{bf16_backend, bf16_products, precision_line};
 use std::cell::Cell;
 use std::collections::HashMap;
 
-use alsac_common::config::{ActorLrSchedule, LearnerConfig, NetsConfig};
+use alsac_common::config::{ActorAverage, ActorLrSchedule, LearnerConfig, NetsConfig};
 use alsac_common::nets::candle::Tensor;
 use alsac_common::nets::candle_nn::VarMap;
 use alsac_common::wire::{ACTION_DIM, OBS_DIM};
@@ -122,6 +122,9 @@ pub struct FusedSac {
     history: usize,
     /// `learner.cost_critic`.
     cost: Option<FusedCost>,
+    /// `learner.actor_average`, and the average over the actor's flat layout once it began.
+    average: Option<ActorAverage>,
+    avg_p: Option<Vec<f32>>,
 }
 
 /// The FLOPs of one update, by part (multiply-adds count 2; element-wise work not counted).
@@ -192,6 +195,8 @@ impl FusedSac {
             split,
             batch: learner.batch_size as usize,
             history: cfg.history_len as usize,
+            average: learner.actor_average,
+            avg_p: None,
             plain,
         })
     }
@@ -419,6 +424,16 @@ impl FusedSac {
         kernels::bf16::weights_changed();
         self.updates += 1;
         let u = self.updates;
+        // The averaged actor, with the reference's arithmetic (`crate::average`).
+        if let Some(rate) = self.average.and_then(|a| a.rate(u)) {
+            match &mut self.avg_p {
+                Some(avg) if rate < 1.0 => {
+                    kernels::polyak(avg, &self.actor_g.p, rate as f32, (1.0 - rate) as f32)
+                }
+                Some(avg) => avg.copy_from_slice(&self.actor_g.p),
+                None => self.avg_p = Some(self.actor_g.p.clone()),
+            }
+        }
         let finite = crate::algorithm::finite;
         Ok(UpdateStats {
             critic_loss: finite(critic_loss, "the critic loss", u)?,
@@ -496,6 +511,11 @@ impl Algorithm for FusedSac {
         groups.insert("critics".to_string(), critics);
         groups.insert("targets".to_string(), targets);
         groups.insert("optimizer".to_string(), opt);
+        if let Some(avg) = &self.avg_p {
+            let mut tensors = HashMap::new();
+            self.actor_g.layout.tensors(avg, "", &mut tensors)?;
+            groups.insert(crate::average::GROUP.to_string(), tensors);
+        }
         Ok(AlgorithmState {
             algorithm: self.name().into(),
             groups,
@@ -530,6 +550,11 @@ impl Algorithm for FusedSac {
             c.load(online, target, &strip(crate::cost_critic::COST_OPT_PREFIX))?;
         }
         self.log_alpha = self.plain.log_alpha_value()?;
+        self.avg_p = self
+            .plain
+            .average_vars()
+            .map(|m| self.actor_g.layout.pull(m))
+            .transpose()?;
         self.updates = state.updates;
         self.actor_stale.set(false);
         Ok(())
