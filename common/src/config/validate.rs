@@ -171,22 +171,26 @@ impl RunConfig {
         self.remote.validate(origin)?;
         let l = &self.learner;
         f.positive("learner.actor_lr", l.actor_lr)?;
-        if let Some(a) = &l.actor_lr_anneal {
+        // The actor's schedules are SAC's and TD3's: PPO has its own rate and no average.
+        let off_policy_only = |table: &str, why: &str| {
             if l.algorithm == super::AlgorithmKind::Ppo {
-                return Err(f.invalid(
-                    "learner.actor_lr_anneal",
-                    "PPO's rate is ppo.learning_rate; the anneal is SAC's and TD3's actor's",
-                ));
+                Err(f.invalid(table, why))
+            } else {
+                Ok(())
             }
+        };
+        if let Some(a) = &l.actor_lr_anneal {
+            off_policy_only(
+                "learner.actor_lr_anneal",
+                "PPO's rate is ppo.learning_rate; the anneal is SAC's and TD3's actor's",
+            )?;
             a.validate(&Fields::new(origin, "learner.actor_lr_anneal."))?;
         }
         if let Some(a) = &l.actor_average {
-            if l.algorithm == super::AlgorithmKind::Ppo {
-                return Err(f.invalid(
-                    "learner.actor_average",
-                    "PPO keeps no averaged actor; the average is SAC's and TD3's",
-                ));
-            }
+            off_policy_only(
+                "learner.actor_average",
+                "PPO keeps no averaged actor; the average is SAC's and TD3's",
+            )?;
             a.validate(&Fields::new(origin, "learner.actor_average."))?;
         }
         f.positive("learner.critic_lr", l.critic_lr)?;
