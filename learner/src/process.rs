@@ -75,7 +75,7 @@ pub type Prepared = (
 /// what the launcher checks before it starts anything.
 pub fn prepare(config: &RunConfig, checkpoint_dir: &Path) -> Result<Prepared, LearnerError> {
     let mut algorithm = build(&config.learner, &config.nets, config.run.seed)?;
-    let (newest, warnings) = checkpoint::newest(checkpoint_dir)?;
+    let (newest, mut warnings) = checkpoint::newest(checkpoint_dir)?;
     if let Some(c) = &newest {
         algorithm
             .restore(&c.state)
@@ -83,6 +83,15 @@ pub fn prepare(config: &RunConfig, checkpoint_dir: &Path) -> Result<Prepared, Le
                 path: c.path.clone(),
                 source,
             })?;
+        if config.learner.actor_average.is_none()
+            && c.state.groups.contains_key(crate::average::GROUP)
+        {
+            warnings.push(format!(
+                "{}: the checkpoint's averaged actor is dropped: the config has no \
+                 [learner.actor_average] (the online actor is the run's policy from now on)",
+                c.path.display()
+            ));
+        }
     }
     Ok((algorithm, newest, warnings))
 }

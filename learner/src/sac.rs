@@ -165,6 +165,11 @@ impl Sac {
         self.average.vars()
     }
 
+    /// The number of actors in the average (`learner.actor_average`).
+    pub fn average_count(&self) -> u64 {
+        self.average.count()
+    }
+
     /// The temperature's variable (`log_alpha`).
     pub fn alpha_vars(&self) -> &VarMap {
         &self.alpha_vars
@@ -379,7 +384,7 @@ impl Algorithm for Sac {
         for (name, maps) in &self.saved_maps() {
             check_vars(name, group(state, name)?, maps)?;
         }
-        self.average.check(state, &self.actor_vars)?;
+        let staged_average = self.average.stage(state, &self.actor_vars)?;
         let mut prefixes = vec!["actor.", "critic.", "alpha."];
         if self.cost.is_some() {
             prefixes.push(COST_OPT_PREFIX);
@@ -397,7 +402,7 @@ impl Algorithm for Sac {
         for (name, maps) in &self.saved_maps() {
             load_vars(group(state, name)?, maps)?;
         }
-        self.average.restore(state, &self.actor_vars)?;
+        self.average.commit(staged_average, &self.actor_vars)?;
         self.log_alpha.set(&Tensor::new(log_alpha, &self.device)?)?;
         self.updates = state.updates;
         self.rng = Rng::from_state(state.rng);

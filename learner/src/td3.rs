@@ -240,7 +240,7 @@ impl Algorithm for Td3 {
             ("actor.", &self.actor_target_vars),
         ];
         check_vars("targets", group(state, "targets")?, &target_maps)?;
-        self.average.check(state, &self.actor_vars)?;
+        let staged_average = self.average.stage(state, &self.actor_vars)?;
         let opt_group = group(state, "optimizer")?;
         let last_actor_loss = opt_group
             .get("last_actor_loss")
@@ -260,7 +260,7 @@ impl Algorithm for Td3 {
         load_vars(group(state, "actor")?, &[("", &self.actor_vars)])?;
         load_vars(group(state, "critics")?, &[("", &self.critic_vars)])?;
         load_vars(group(state, "targets")?, &target_maps)?;
-        self.average.restore(state, &self.actor_vars)?;
+        self.average.commit(staged_average, &self.actor_vars)?;
         self.last_actor_loss = last_actor_loss;
         self.updates = state.updates;
         self.rng = Rng::from_state(state.rng);

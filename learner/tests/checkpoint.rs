@@ -6,7 +6,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
 use alsac_common::config::{
-    ActorAverage, AlgorithmKind, EncoderKind, LearnerConfig, NetsConfig, RunConfig,
+    ActorAverage, AlgorithmKind, EncoderKind, LearnerConfig, LearnerEngine, NetsConfig, RunConfig,
 };
 use alsac_common::nets::candle::Tensor;
 use alsac_common::rng::Rng;
@@ -187,15 +187,20 @@ fn a_checkpoint_round_trip_is_bit_exact() {
 }
 
 /// With and without an averaged actor (`learner.actor_average`, begun at update 4: the
-/// interruption at 7 falls inside it).
+/// interruption at 7 falls inside it), on both SAC engines and TD3.
 #[test]
 fn an_interrupted_and_resumed_learner_matches_an_uninterrupted_one() {
-    let cases = [AlgorithmKind::Sac, AlgorithmKind::Td3]
-        .into_iter()
-        .flat_map(|k| [(k, None), (k, Some((4, 0.0))), (k, Some((4, 0.3)))]);
-    for (kind, average) in cases {
+    let cases = [
+        (AlgorithmKind::Sac, LearnerEngine::Fused),
+        (AlgorithmKind::Sac, LearnerEngine::Candle),
+        (AlgorithmKind::Td3, LearnerEngine::Candle),
+    ]
+    .into_iter()
+    .flat_map(|(k, e)| [(k, e, None), (k, e, Some((4, 0.0))), (k, e, Some((4, 0.3)))]);
+    for (kind, engine, average) in cases {
         let learner_cfg = |kind| LearnerConfig {
             actor_average: average.map(|(from_update, tau)| ActorAverage { from_update, tau }),
+            engine,
             ..learner(kind)
         };
         let dir = tempfile::tempdir().expect("tmp");
@@ -232,10 +237,61 @@ fn an_interrupted_and_resumed_learner_matches_an_uninterrupted_one() {
         assert_eq!(
             fingerprint(&whole.state().expect("state")),
             fingerprint(&resumed.state().expect("state")),
-            "{kind:?} {average:?}: resumed weights, targets, optimiser, RNG or average differ \
-             from uninterrupted ones"
+            "{kind:?} {engine:?} {average:?}: resumed weights, targets, optimiser, RNG or \
+             average differ from uninterrupted ones"
         );
     }
+}
+
+/// `[learner.actor_average]` added to a run on resume begins the average at the next update
+/// (as a run that began it there), and removed on resume drops it with a warning.
+#[test]
+fn an_average_added_on_resume_begins_there_and_one_removed_is_dropped_with_a_warning() {
+    let averaged = |from_update| LearnerConfig {
+        actor_average: Some(ActorAverage {
+            from_update,
+            tau: 0.0,
+        }),
+        ..learner(AlgorithmKind::Sac)
+    };
+    let resume = |dir: &Path, learner: LearnerConfig| {
+        let config = RunConfig {
+            learner,
+            nets: nets(vec![16, 16]),
+            ..RunConfig::default()
+        };
+        prepare(&config, dir).expect("prepare")
+    };
+    let mut whole = build(&averaged(8), &nets(vec![16, 16]), 5).expect("build");
+    train(whole.as_mut(), 0, 20);
+
+    let dir = tempfile::tempdir().expect("tmp");
+    let mut first = build(&learner(AlgorithmKind::Sac), &nets(vec![16, 16]), 5).expect("build");
+    train(first.as_mut(), 0, 7);
+    save(dir.path(), first.as_ref(), 3);
+    let (mut resumed, _, warnings) = resume(dir.path(), averaged(4));
+    assert!(warnings.is_empty(), "{warnings:?}");
+    train(resumed.as_mut(), 7, 20);
+    assert_eq!(
+        fingerprint(&whole.state().expect("state")),
+        fingerprint(&resumed.state().expect("state")),
+        "an average added at update 7 is the mean of the actors from update 8 on"
+    );
+
+    let dir = tempfile::tempdir().expect("tmp");
+    save(dir.path(), whole.as_ref(), 3);
+    let (plain, _, warnings) = resume(dir.path(), learner(AlgorithmKind::Sac));
+    assert!(
+        warnings
+            .iter()
+            .any(|w| w.contains("averaged actor is dropped")),
+        "{warnings:?}"
+    );
+    assert!(!plain
+        .state()
+        .expect("state")
+        .groups
+        .contains_key("actor_average"));
 }
 
 #[test]

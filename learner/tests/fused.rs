@@ -338,51 +338,61 @@ fn the_actor_rate_anneals_alike_in_both_engines_and_stops_at_zero() {
     );
 }
 
-/// `learner.actor_average` with `tau = 0`: from update 3 on, both engines keep the plain mean
-/// of the actors after each update (checked against the mean of the fused engine's own actors),
-/// the same in both, and no average before it begins. With `tau > 0` the moving average
-/// follows `a <- tau x actor + (1 - tau) a` from a copy at `from_update`.
+/// `learner.actor_average`: with `tau = 0` both engines keep the plain mean of the actors
+/// after each update from `from_update` on (checked against the mean of the fused engine's own
+/// actors, also from update 0, whose first averaged update is the first update), with `tau > 0`
+/// the moving average `a <- tau x actor + (1 - tau) a` from a copy; the same in both engines,
+/// and no average before it begins.
 #[test]
 fn the_averaged_actor_is_the_mean_of_the_actors_since_it_began_in_both_engines() {
     let k = 4;
-    for tau in [0.0, 0.25] {
+    for (from_update, tau) in [(3, 0.0), (0, 0.0), (3, 0.25)] {
         let (mut learner, nets) = configs(EncoderKind::Mlp, k, 5e-4);
-        learner.actor_average = Some(ActorAverage {
-            from_update: 3,
-            tau,
-        });
+        learner.actor_average = Some(ActorAverage { from_update, tau });
         let mut plain = Sac::new(&learner, &nets, 3).expect("plain");
         let mut fused = FusedSac::new(&learner, &nets, 3).expect("fused");
-        let mut expected: HashMap<String, Vec<f32>> = HashMap::new();
+        // The online actors since averaging began, by name.
+        let mut actors: Vec<HashMap<String, Vec<f32>>> = Vec::new();
         for i in 1..=9u64 {
             let data = Data::new(24, k, 200 + i);
             plain.update(&data.batch()).expect("plain update");
             fused.update(&data.batch()).expect("fused update");
             let state = fused.state().expect("state");
-            let online = flat(&state);
-            if i < 3 {
-                assert!(
-                    !state.groups.contains_key("actor_average"),
-                    "tau {tau}: an average before from_update"
+            assert_eq!(
+                state.groups.contains_key("actor_average"),
+                i >= from_update,
+                "{from_update} {tau}: an average exactly from from_update on (update {i})"
+            );
+            if i >= from_update {
+                actors.push(
+                    flat(&state)
+                        .into_iter()
+                        .filter(|(n, _)| n.starts_with("actor/"))
+                        .map(|(n, v)| (n.replacen("actor/", "actor_average/", 1), v))
+                        .collect(),
                 );
-                continue;
-            }
-            let rate = if i == 3 {
-                1.0
-            } else if tau > 0.0 {
-                tau as f32
-            } else {
-                1.0 / (i - 2) as f32
-            };
-            for (name, v) in online.iter().filter(|(n, _)| n.starts_with("actor/")) {
-                let avg = expected
-                    .entry(name.replacen("actor/", "actor_average/", 1))
-                    .or_insert_with(|| v.clone());
-                for (a, x) in avg.iter_mut().zip(v) {
-                    *a += rate * (x - *a);
-                }
             }
         }
+        let expected: HashMap<String, Vec<f32>> = actors[0]
+            .keys()
+            .map(|name| {
+                let first = actors[0][name].clone();
+                let avg = if tau > 0.0 {
+                    actors[1..].iter().fold(first, |a, x| {
+                        a.iter()
+                            .zip(&x[name])
+                            .map(|(a, x)| (1.0 - tau as f32) * a + tau as f32 * x)
+                            .collect()
+                    })
+                } else {
+                    let n = actors.len() as f32;
+                    (0..first.len())
+                        .map(|j| actors.iter().map(|x| x[name][j]).sum::<f32>() / n)
+                        .collect()
+                };
+                (name.clone(), avg)
+            })
+            .collect();
         let (sf, sp) = (
             flat(&fused.state().expect("state")),
             flat(&plain.state().expect("state")),
@@ -392,30 +402,21 @@ fn the_averaged_actor_is_the_mean_of_the_actors_since_it_began_in_both_engines()
             .filter(|(n, _)| n.starts_with("actor_average/"))
             .map(|(n, v)| (n.clone(), v.clone()))
             .collect();
-        assert_eq!(
-            averaged.len(),
-            expected.len(),
-            "tau {tau}: the average's tensors"
-        );
         let (e, name) = worst(&averaged, &expected, 1e-6);
-        assert!(e < 1e-5, "tau {tau}: {name} is off the mean by {e}");
+        assert!(
+            e < 1e-5,
+            "{from_update} {tau}: {name} is off the average by {e}"
+        );
         let (e, name) = worst(&sf, &sp, 1e-6);
         assert!(
             e < 1e-4,
-            "tau {tau}: {name} differs between the engines by {e} (relative)"
+            "{from_update} {tau}: {name} differs between the engines by {e} (relative)"
         );
-        let online: Vec<f32> = sf
-            .iter()
-            .filter(|(n, _)| n.starts_with("actor/"))
-            .flat_map(|(n, v)| {
-                v.iter()
-                    .zip(&sf[&n.replacen("actor/", "actor_average/", 1)])
-            })
-            .map(|(a, b)| (a - b).abs())
-            .collect();
+        let last = actors.last().expect("averaged actors");
+        let (e, _) = worst(&averaged, last, 1e-6);
         assert!(
-            online.iter().cloned().fold(0.0f32, f32::max) > 1e-6,
-            "tau {tau}: the average equals the online actor"
+            e > 1e-6,
+            "{from_update} {tau}: the average is the online actor"
         );
     }
 }

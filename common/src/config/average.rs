@@ -13,35 +13,37 @@ use serde::{Deserialize, Serialize};
 use super::check::Fields;
 use super::ConfigError;
 
-/// The average's schedule. From the update count `from_update` on, after every update the
-/// average takes `rate x (online - average)`: with `tau = 0` the rate is `1 / n` for the n-th
-/// averaged update (the plain mean of every actor since `from_update`, as in stochastic weight
-/// averaging), otherwise `tau` (an exponential moving average). The first averaged update
-/// copies the actor. Before `from_update` there is no average and the online actor is the
-/// run's policy.
+/// The average's schedule. After every update that brings the learner's count to
+/// `from_update` or more, the average takes `rate x (online - average)`: with `tau = 0` the rate
+/// is `1 / n` for the n-th actor averaged (the plain mean of every actor since averaging began,
+/// as in stochastic weight averaging), otherwise `tau` (an exponential moving average). The
+/// first actor averaged is copied. Before that there is no average and the online actor is the
+/// run's policy. The learner saves the average with the number of actors in it, so a resumed
+/// run continues the same mean; a run resumed from a checkpoint without an average (the table
+/// added on resume) begins it at its next update.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ActorAverage {
     /// The update count from which the actor is averaged.
     pub from_update: u64,
-    /// 0 for the plain mean since `from_update`, otherwise the moving average's rate in (0, 1].
+    /// 0 for the plain mean since averaging began, otherwise the moving average's rate in
+    /// (0, 1].
     pub tau: f64,
 }
 
 impl ActorAverage {
     /// The share of the online actor the average takes after the update that brought the count
-    /// to `updates`: `None` before `from_update`, 1 (a copy) at it.
-    pub fn rate(&self, updates: u64) -> Option<f64> {
+    /// to `updates`, when it already holds `averaged` actors: `None` before `from_update`, 1 (a
+    /// copy) for the first.
+    pub fn rate(&self, updates: u64, averaged: u64) -> Option<f64> {
         if updates < self.from_update {
             None
+        } else if averaged == 0 {
+            Some(1.0)
         } else if self.tau > 0.0 {
-            Some(if updates == self.from_update {
-                1.0
-            } else {
-                self.tau
-            })
+            Some(self.tau)
         } else {
-            Some(1.0 / (updates - self.from_update + 1) as f64)
+            Some(1.0 / (averaged + 1) as f64)
         }
     }
 
@@ -59,29 +61,33 @@ mod tests {
     use crate::config::RunConfig;
 
     #[test]
-    fn the_plain_mean_weighs_every_update_alike_and_the_moving_one_by_tau() {
+    fn the_plain_mean_weighs_every_actor_alike_and_the_moving_one_by_tau() {
         let mean = ActorAverage {
             from_update: 10,
             tau: 0.0,
         };
-        assert_eq!(mean.rate(9), None);
-        assert_eq!(mean.rate(10), Some(1.0));
-        assert_eq!(mean.rate(11), Some(0.5));
-        assert_eq!(mean.rate(13), Some(0.25));
+        assert_eq!(mean.rate(9, 0), None);
+        assert_eq!(mean.rate(10, 0), Some(1.0));
+        assert_eq!(mean.rate(11, 1), Some(0.5));
+        assert_eq!(mean.rate(13, 3), Some(0.25));
+        // Begun late (a resume that added the table): the count, not the update, decides.
+        assert_eq!(mean.rate(500, 0), Some(1.0));
+        assert_eq!(mean.rate(501, 1), Some(0.5));
         // Averaging 1, 2, 3, 4 with those rates gives their mean.
-        let mut avg = 0.0;
+        let (mut avg, mut n) = (0.0, 0);
         for (u, x) in (10..14).zip([1.0, 2.0, 3.0, 4.0]) {
-            let r = mean.rate(u).expect("averaging");
+            let r = mean.rate(u, n).expect("averaging");
             avg += r * (x - avg);
+            n += 1;
         }
         assert!((avg - 2.5f64).abs() < 1e-12, "{avg}");
         let ema = ActorAverage {
             from_update: 0,
             tau: 0.01,
         };
-        assert_eq!(ema.rate(0), Some(1.0));
-        assert_eq!(ema.rate(1), Some(0.01));
-        assert_eq!(ema.rate(1_000_000), Some(0.01));
+        assert_eq!(ema.rate(1, 0), Some(1.0));
+        assert_eq!(ema.rate(2, 1), Some(0.01));
+        assert_eq!(ema.rate(1_000_000, 999_999), Some(0.01));
     }
 
     #[test]

@@ -125,6 +125,8 @@ pub struct FusedSac {
     /// `learner.actor_average`, and the average over the actor's flat layout once it began.
     average: Option<ActorAverage>,
     avg_p: Option<Vec<f32>>,
+    /// Actors in the average.
+    avg_count: u64,
 }
 
 /// The FLOPs of one update, by part (multiply-adds count 2; element-wise work not counted).
@@ -197,6 +199,7 @@ impl FusedSac {
             history: cfg.history_len as usize,
             average: learner.actor_average,
             avg_p: None,
+            avg_count: 0,
             plain,
         })
     }
@@ -425,7 +428,7 @@ impl FusedSac {
         self.updates += 1;
         let u = self.updates;
         // The averaged actor, with the reference's arithmetic (`crate::average`).
-        if let Some(rate) = self.average.and_then(|a| a.rate(u)) {
+        if let Some(rate) = self.average.and_then(|a| a.rate(u, self.avg_count)) {
             match &mut self.avg_p {
                 Some(avg) if rate < 1.0 => {
                     kernels::polyak(avg, &self.actor_g.p, rate as f32, (1.0 - rate) as f32)
@@ -433,6 +436,7 @@ impl FusedSac {
                 Some(avg) => avg.copy_from_slice(&self.actor_g.p),
                 None => self.avg_p = Some(self.actor_g.p.clone()),
             }
+            self.avg_count += 1;
         }
         let finite = crate::algorithm::finite;
         Ok(UpdateStats {
@@ -510,12 +514,16 @@ impl Algorithm for FusedSac {
         groups.insert("actor".to_string(), actor);
         groups.insert("critics".to_string(), critics);
         groups.insert("targets".to_string(), targets);
-        groups.insert("optimizer".to_string(), opt);
         if let Some(avg) = &self.avg_p {
             let mut tensors = HashMap::new();
             self.actor_g.layout.tensors(avg, "", &mut tensors)?;
             groups.insert(crate::average::GROUP.to_string(), tensors);
+            opt.insert(
+                crate::average::COUNT.to_string(),
+                crate::average::count_tensor(self.avg_count)?,
+            );
         }
+        groups.insert("optimizer".to_string(), opt);
         Ok(AlgorithmState {
             algorithm: self.name().into(),
             groups,
@@ -555,6 +563,7 @@ impl Algorithm for FusedSac {
             .average_vars()
             .map(|m| self.actor_g.layout.pull(m))
             .transpose()?;
+        self.avg_count = self.plain.average_count();
         self.updates = state.updates;
         self.actor_stale.set(false);
         Ok(())

@@ -4,6 +4,7 @@
 use std::collections::HashMap;
 
 use alsac_common::config::{EncoderKind, LearnerConfig, NetsConfig, Precision};
+use alsac_common::nets::candle::DType;
 use alsac_common::rng::Rng;
 use alsac_common::wire::{ACTION_DIM, OBS_DIM};
 use alsac_learner::algorithm::{AlgorithmState, CostTerm, TrainBatch};
@@ -115,10 +116,12 @@ pub fn flat(state: &AlgorithmState) -> HashMap<String, Vec<f32>> {
             if name.ends_with("adam.step") {
                 continue;
             }
+            // Counts (the average's) compare as floats.
             let v = t
                 .flatten_all()
+                .and_then(|t| t.to_dtype(DType::F32))
                 .and_then(|t| t.to_vec1::<f32>())
-                .expect("f32 tensor");
+                .expect("a tensor of numbers");
             out.insert(format!("{group}/{name}"), v);
         }
     }
