@@ -482,14 +482,21 @@ pub fn eval(opts: &EvalOptions) -> Result<EvalReport> {
 }
 
 /// Copies the newest checkpoint's actor of run `run` (its averaged actor where it holds one,
-/// `learner.actor_average`) and the run's config into `dir` with a [`PolicyManifest`], so that
-/// `alsac eval --policy-dir dir` can load it without the run.
-pub fn write_policy_dir(run: &Path, dir: &Path, algo: &str, trained_by: &str) -> Result<()> {
+/// `learner.actor_average`, unless `online` asks for the online one) and the run's config into
+/// `dir` with a [`PolicyManifest`], so that `alsac eval --policy-dir dir` can load it without
+/// the run.
+pub fn write_policy_dir(
+    run: &Path,
+    dir: &Path,
+    algo: &str,
+    trained_by: &str,
+    online: bool,
+) -> Result<()> {
     let (newest, _) = alsac_learner::checkpoint::newest(&run.join("checkpoints"))?;
     let c = newest.with_context(|| format!("{}: no complete checkpoint", run.display()))?;
     let config = RunConfig::from_toml_file(&run.join("config.toml"))?;
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let (file, averaged) = checkpoint_actor(&c.manifest, false);
+    let (file, averaged) = checkpoint_actor(&c.manifest, online);
     std::fs::copy(c.path.join(file), dir.join("actor.safetensors"))
         .with_context(|| format!("copying the actor into {}", dir.display()))?;
     std::fs::write(dir.join("config.toml"), config.to_toml_string()?)?;

@@ -153,6 +153,10 @@ enum Command {
         /// How it was trained (the command), for the manifest.
         #[arg(long)]
         trained_by: String,
+        /// Ship the online actor even where the checkpoint holds an averaged one
+        /// (`learner.actor_average`; the average is shipped otherwise).
+        #[arg(long)]
+        online_actor: bool,
     },
     /// Continue a stopped or crashed run from its checkpoints and replay snapshot.
     Resume {
@@ -425,8 +429,9 @@ fn main() -> Result<()> {
             out,
             algo,
             trained_by,
+            online_actor,
         } => {
-            alsac_launch::eval::write_policy_dir(&run, &out, &algo, &trained_by)?;
+            alsac_launch::eval::write_policy_dir(&run, &out, &algo, &trained_by, online_actor)?;
             println!("wrote {}", out.display());
             Ok(())
         }

@@ -1,6 +1,6 @@
 //! `learner.actor_average` as a user meets it: `alsac eval` evaluates a checkpoint's averaged
 //! actor where it holds one (`--online-actor` the online one), and `alsac ship-policy` ships
-//! the average. The checkpoint here holds an untrained actor as its online one and the shipped
+//! the average (`--online-actor` the online one). The checkpoint here holds an untrained actor as its online one and the shipped
 //! SAC-Lagrangian policy as its average, so which one ran shows in whether the arm tracks.
 
 use std::collections::{BTreeMap, HashMap};
@@ -125,6 +125,36 @@ fn eval_and_ship_policy_take_the_averaged_actor_and_online_actor_the_online_one(
     assert_eq!(
         from_dir["success"], averaged["success"],
         "the shipped folder holds the averaged actor: {from_dir}"
+    );
+
+    let shipped_online = root.join("shipped-online");
+    let out = alsac(&[
+        "ship-policy",
+        "--run",
+        run.to_str().expect("utf-8 path"),
+        "--out",
+        shipped_online.to_str().expect("utf-8 path"),
+        "--algo",
+        "sac",
+        "--trained-by",
+        "the averaged-actor test",
+        "--online-actor",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let manifest = std::fs::read_to_string(shipped_online.join("policy.toml")).expect("manifest");
+    assert!(manifest.contains("averaged = false"), "{manifest}");
+    let from_dir = eval(
+        &["--policy-dir", shipped_online.to_str().expect("utf-8 path")],
+        &json,
+    );
+    assert_eq!(from_dir["averaged_actor"], false, "{from_dir}");
+    assert_eq!(
+        from_dir["success"], online["success"],
+        "the folder shipped with --online-actor holds the online actor: {from_dir}"
     );
     let _ = std::fs::remove_dir_all(&root);
 }
