@@ -73,6 +73,28 @@ fn eval(args: &[&str], json: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(json).expect("eval json")).expect("json")
 }
 
+/// `alsac ship-policy` of run `run` into `out`, with `extra` arguments; it must succeed.
+fn ship_policy(run: &Path, out: &Path, extra: &[&str]) {
+    let mut args = vec![
+        "ship-policy",
+        "--run",
+        run.to_str().expect("utf-8 path"),
+        "--out",
+        out.to_str().expect("utf-8 path"),
+        "--algo",
+        "sac",
+        "--trained-by",
+        "the averaged-actor test",
+    ];
+    args.extend_from_slice(extra);
+    let done = alsac(&args);
+    assert!(
+        done.status.success(),
+        "alsac {args:?}: {}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+}
+
 #[test]
 fn eval_and_ship_policy_take_the_averaged_actor_and_online_actor_the_online_one() {
     let root = std::env::temp_dir().join(format!("alsac-averaged-{}", std::process::id()));
@@ -99,22 +121,7 @@ fn eval_and_ship_policy_take_the_averaged_actor_and_online_actor_the_online_one(
 
     let shipped = root.join("shipped");
     let run = root.join("run");
-    let out = alsac(&[
-        "ship-policy",
-        "--run",
-        run.to_str().expect("utf-8 path"),
-        "--out",
-        shipped.to_str().expect("utf-8 path"),
-        "--algo",
-        "sac",
-        "--trained-by",
-        "the averaged-actor test",
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    ship_policy(&run, &shipped, &[]);
     let manifest = std::fs::read_to_string(shipped.join("policy.toml")).expect("manifest");
     assert!(manifest.contains("averaged = true"), "{manifest}");
     let from_dir = eval(
@@ -128,23 +135,7 @@ fn eval_and_ship_policy_take_the_averaged_actor_and_online_actor_the_online_one(
     );
 
     let shipped_online = root.join("shipped-online");
-    let out = alsac(&[
-        "ship-policy",
-        "--run",
-        run.to_str().expect("utf-8 path"),
-        "--out",
-        shipped_online.to_str().expect("utf-8 path"),
-        "--algo",
-        "sac",
-        "--trained-by",
-        "the averaged-actor test",
-        "--online-actor",
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    ship_policy(&run, &shipped_online, &["--online-actor"]);
     let manifest = std::fs::read_to_string(shipped_online.join("policy.toml")).expect("manifest");
     assert!(manifest.contains("averaged = false"), "{manifest}");
     let from_dir = eval(
