@@ -88,6 +88,14 @@ fn processes_of(run_dir: &Path) -> Vec<i32> {
         .collect()
 }
 
+/// The starts an actor's ledger (`<run>/ledger/actor-N.bin`, `actor::ledger`) has counted.
+fn started_in_ledger(run_dir: &Path, actor: &str) -> Option<u64> {
+    let words: [u64; 5] =
+        alsac_common::counter_file::read(&run_dir.join("ledger").join(format!("{actor}.bin")))
+            .ok()?;
+    Some(words[0])
+}
+
 #[test]
 fn fifty_random_kills_and_the_run_still_finishes_with_its_counts_adding_up() -> Result<()> {
     let root = scratch("soak");
@@ -114,6 +122,7 @@ fn fifty_random_kills_and_the_run_still_finishes_with_its_counts_adding_up() -> 
     let mut rng = Rng(0x5eed_50a6);
     let mut kills: BTreeMap<&str, u64> = BTreeMap::new();
     let mut last_killed: BTreeMap<&str, i32> = BTreeMap::new();
+    let mut ledger_starts: BTreeMap<&str, u64> = BTreeMap::new();
     let started = Instant::now();
     for k in 0..KILLS {
         let name = names[rng.below(names.len() as u64) as usize];
@@ -127,6 +136,19 @@ fn fifty_random_kills_and_the_run_still_finishes_with_its_counts_adding_up() -> 
                 })
             },
         )?;
+        if name.starts_with("actor-") {
+            // The new actor has counted its start in its ledger (it opens it after building
+            // its envs): a kill before that would be a start the ledger cannot see, and the
+            // starts check below would fail on a slow machine (it did in a CI run: 21 starts
+            // for 21 kills).
+            let before = ledger_starts.get(name).copied().unwrap_or(0);
+            let now = wait_for(
+                &format!("{name} counting its start in its ledger before kill {k}"),
+                Duration::from_secs(90),
+                || started_in_ledger(&run, name).filter(|n| *n > before),
+            )?;
+            ledger_starts.insert(name, now);
+        }
         std::thread::sleep(Duration::from_millis(50 + rng.below(700)));
         if launcher.exited()? {
             bail!(
