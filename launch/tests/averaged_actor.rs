@@ -95,6 +95,33 @@ fn ship_policy(run: &Path, out: &Path, extra: &[&str]) {
     );
 }
 
+/// Ships run `run` into `out` with `extra` arguments, and checks that the folder holds the
+/// actor `expected` (a checkpoint's eval) came from: its manifest, its `averaged_actor` and its
+/// success on the same scenes.
+fn ship_and_check(
+    run: &Path,
+    out: &Path,
+    extra: &[&str],
+    expected: &serde_json::Value,
+    json: &Path,
+) {
+    ship_policy(run, out, extra);
+    let averaged = expected["averaged_actor"]
+        .as_bool()
+        .expect("averaged_actor");
+    let manifest = std::fs::read_to_string(out.join("policy.toml")).expect("manifest");
+    assert!(
+        manifest.contains(&format!("averaged = {averaged}")),
+        "{manifest}"
+    );
+    let from_dir = eval(&["--policy-dir", out.to_str().expect("utf-8 path")], json);
+    assert_eq!(from_dir["averaged_actor"], averaged, "{from_dir}");
+    assert_eq!(
+        from_dir["success"], expected["success"],
+        "the folder shipped with {extra:?} holds the checkpoint's actor that {expected} evaluated"
+    );
+}
+
 #[test]
 fn eval_and_ship_policy_take_the_averaged_actor_and_online_actor_the_online_one() {
     let root = std::env::temp_dir().join(format!("alsac-averaged-{}", std::process::id()));
@@ -119,33 +146,14 @@ fn eval_and_ship_policy_take_the_averaged_actor_and_online_actor_the_online_one(
         "the online (untrained) actor tracks like the trained one: {untrained} vs {tracked}"
     );
 
-    let shipped = root.join("shipped");
     let run = root.join("run");
-    ship_policy(&run, &shipped, &[]);
-    let manifest = std::fs::read_to_string(shipped.join("policy.toml")).expect("manifest");
-    assert!(manifest.contains("averaged = true"), "{manifest}");
-    let from_dir = eval(
-        &["--policy-dir", shipped.to_str().expect("utf-8 path")],
+    ship_and_check(&run, &root.join("shipped"), &[], &averaged, &json);
+    ship_and_check(
+        &run,
+        &root.join("shipped-online"),
+        &["--online-actor"],
+        &online,
         &json,
-    );
-    assert_eq!(from_dir["averaged_actor"], true, "{from_dir}");
-    assert_eq!(
-        from_dir["success"], averaged["success"],
-        "the shipped folder holds the averaged actor: {from_dir}"
-    );
-
-    let shipped_online = root.join("shipped-online");
-    ship_policy(&run, &shipped_online, &["--online-actor"]);
-    let manifest = std::fs::read_to_string(shipped_online.join("policy.toml")).expect("manifest");
-    assert!(manifest.contains("averaged = false"), "{manifest}");
-    let from_dir = eval(
-        &["--policy-dir", shipped_online.to_str().expect("utf-8 path")],
-        &json,
-    );
-    assert_eq!(from_dir["averaged_actor"], false, "{from_dir}");
-    assert_eq!(
-        from_dir["success"], online["success"],
-        "the folder shipped with --online-actor holds the online actor: {from_dir}"
     );
     let _ = std::fs::remove_dir_all(&root);
 }
