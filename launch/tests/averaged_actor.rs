@@ -1,7 +1,8 @@
 //! `learner.actor_average` as a user meets it: `alsac eval` evaluates a checkpoint's averaged
 //! actor where it holds one (`--online-actor` the online one), and `alsac ship-policy` ships
-//! the average (`--online-actor` the online one). The checkpoint here holds an untrained actor as its online one and the shipped
-//! SAC-Lagrangian policy as its average, so which one ran shows in whether the arm tracks.
+//! the average (`--online-actor` the online one). The checkpoint here holds an untrained actor
+//! as its online one and the shipped SAC-Lagrangian policy as its average, so which one ran
+//! shows in whether the arm tracks.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};

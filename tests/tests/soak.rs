@@ -90,10 +90,8 @@ fn processes_of(run_dir: &Path) -> Vec<i32> {
 
 /// The starts an actor's ledger (`<run>/ledger/actor-N.bin`, `actor::ledger`) has counted.
 fn started_in_ledger(run_dir: &Path, actor: &str) -> Option<u64> {
-    let words: [u64; 5] =
-        alsac_common::counter_file::read(&run_dir.join("ledger").join(format!("{actor}.bin")))
-            .ok()?;
-    Some(words[0])
+    let path = run_dir.join("ledger").join(format!("{actor}.bin"));
+    alsac_actor::ledger::read(&path).ok().map(|c| c.starts)
 }
 
 #[test]
