@@ -273,6 +273,23 @@ fn the_shipped_sac_lagrangian_policy_tracks_and_keeps_clear() {
     shipped_policy_keeps_clear("sac-lagrangian-env1");
 }
 
+/// The shipped Env2 policy (SAC-Lagrangian, success within 5 cm) is evaluated in the env its
+/// manifest names and keeps clear there. On the same 6 Env2 scenes it has 58.2% / 81.2%;
+/// the Env1 policy `sac-lagrangian-env1` 42.2% / 82.5%, apf:2 51.3% / 78.7%, steering at the
+/// target 95.8% / 44.7% and random actions 0% / 89.7%.
+#[test]
+fn the_shipped_env2_policy_tracks_within_5_cm_and_keeps_clear() {
+    let report = shipped_policy_eval("sac-lagrangian-env2");
+    assert_eq!(report["env"], "env2", "{report}");
+    assert_eq!(report["averaged_actor"], true, "{report}");
+    let success = report["success"].as_f64().expect("success");
+    let safety = report["safety"].as_f64().expect("safety");
+    assert!(
+        success > 0.5 && safety > 0.72,
+        "the shipped Env2 policy no longer tracks and keeps clear: {report}"
+    );
+}
+
 /// [`shipped_policy_tracks`], and more than 72% safety on its 6 scenes.
 fn shipped_policy_keeps_clear(name: &str) {
     let report = shipped_policy_tracks(name);
@@ -284,6 +301,17 @@ fn shipped_policy_keeps_clear(name: &str) {
 }
 
 fn shipped_policy_tracks(name: &str) -> serde_json::Value {
+    let report = shipped_policy_eval(name);
+    let success = report["success"].as_f64().expect("success");
+    assert!(
+        success > 0.6,
+        "the shipped policy {name} no longer tracks: {report}"
+    );
+    report
+}
+
+/// `alsac eval --policy-dir assets/policies/<name>` on 6 scenes of seed 900001: its JSON.
+fn shipped_policy_eval(name: &str) -> serde_json::Value {
     let dir = std::env::temp_dir().join(format!("alsac-shipped-{name}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("temp dir");
     let json = dir.join("eval.json");
@@ -309,11 +337,6 @@ fn shipped_policy_tracks(name: &str) -> serde_json::Value {
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).expect("eval.json")).expect("json");
     assert_eq!(report["episodes"], 6, "{report}");
-    let success = report["success"].as_f64().expect("success");
-    assert!(
-        success > 0.6,
-        "the shipped policy {name} no longer tracks: {report}"
-    );
     let _ = std::fs::remove_dir_all(&dir);
     report
 }
