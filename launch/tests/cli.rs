@@ -248,14 +248,14 @@ fn resume_refuses_a_run_whose_every_checkpoint_is_damaged() {
 /// folder's format that breaks it fails here (random actions succeed on about 1% of steps).
 #[test]
 fn the_shipped_sac_policy_tracks_the_target_on_fresh_scenes() {
-    shipped_policy_tracks("sac-env1");
+    shipped_policy_tracks("sac-env1", 0.6);
 }
 
 /// The shipped tracking PPO policy (unconstrained: a diagonal Gaussian with a value network
 /// beside it) loads and tracks through the same `--policy-dir`.
 #[test]
 fn the_shipped_tracking_ppo_policy_tracks_the_target_on_fresh_scenes() {
-    shipped_policy_tracks("ppo-tracking-env1");
+    shipped_policy_tracks("ppo-tracking-env1", 0.6);
 }
 
 /// The shipped PPO policy (PPO-Lagrangian) tracks and keeps clear: on the same 6 scenes it
@@ -263,14 +263,14 @@ fn the_shipped_tracking_ppo_policy_tracks_the_target_on_fresh_scenes() {
 /// and still track (measured: 72.8% / 86.0%).
 #[test]
 fn the_shipped_ppo_policy_tracks_and_keeps_clear() {
-    shipped_policy_keeps_clear("ppo-env1");
+    shipped_policy_keeps_clear("ppo-env1", 0.6);
 }
 
 /// The shipped SAC-Lagrangian policy tracks and keeps clear on the same 6 scenes, where the
 /// unconstrained SAC policy (`sac-env1`) has 47.3% safety (measured: 75.7% / 85.5%).
 #[test]
 fn the_shipped_sac_lagrangian_policy_tracks_and_keeps_clear() {
-    shipped_policy_keeps_clear("sac-lagrangian-env1");
+    shipped_policy_keeps_clear("sac-lagrangian-env1", 0.6);
 }
 
 /// The shipped Env2 policy (SAC-Lagrangian, success within 5 cm) is evaluated in the env its
@@ -279,32 +279,28 @@ fn the_shipped_sac_lagrangian_policy_tracks_and_keeps_clear() {
 /// target 95.8% / 44.7% and random actions 0% / 89.7%.
 #[test]
 fn the_shipped_env2_policy_tracks_within_5_cm_and_keeps_clear() {
-    let report = shipped_policy_eval("sac-lagrangian-env2");
+    let report = shipped_policy_keeps_clear("sac-lagrangian-env2", 0.5);
     assert_eq!(report["env"], "env2", "{report}");
     assert_eq!(report["averaged_actor"], true, "{report}");
-    let success = report["success"].as_f64().expect("success");
-    let safety = report["safety"].as_f64().expect("safety");
-    assert!(
-        success > 0.5 && safety > 0.72,
-        "the shipped Env2 policy no longer tracks and keeps clear: {report}"
-    );
 }
 
 /// [`shipped_policy_tracks`], and more than 72% safety on its 6 scenes.
-fn shipped_policy_keeps_clear(name: &str) {
-    let report = shipped_policy_tracks(name);
+fn shipped_policy_keeps_clear(name: &str, min_success: f64) -> serde_json::Value {
+    let report = shipped_policy_tracks(name, min_success);
     let safety = report["safety"].as_f64().expect("safety");
     assert!(
         safety > 0.72,
         "the shipped policy {name} no longer keeps clear: {report}"
     );
+    report
 }
 
-fn shipped_policy_tracks(name: &str) -> serde_json::Value {
+/// [`shipped_policy_eval`], and more than `min_success` success on its 6 scenes.
+fn shipped_policy_tracks(name: &str, min_success: f64) -> serde_json::Value {
     let report = shipped_policy_eval(name);
     let success = report["success"].as_f64().expect("success");
     assert!(
-        success > 0.6,
+        success > min_success,
         "the shipped policy {name} no longer tracks: {report}"
     );
     report
