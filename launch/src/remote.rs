@@ -236,7 +236,7 @@ pub fn actors(opts: &ActorsOptions) -> Result<ActorsOutcome> {
         budget: RestartBudget::of(&config.run),
         restart_at: None,
         // No learner on an actor host: its actors use every core.
-        pin: false,
+        pin: None,
     };
     let mut bridge_cmd = vec![
         exe.as_os_str().to_owned(),

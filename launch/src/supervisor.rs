@@ -112,9 +112,9 @@ pub(crate) struct Supervised {
     pub(crate) budget: RestartBudget,
     /// When a child that died is due to start again (its back-off).
     pub(crate) restart_at: Option<Instant>,
-    /// Whether the learner gets cores of its own (see [`spawn_child`]); false where no
-    /// learner runs (an actor host).
-    pub(crate) pin: bool,
+    /// The learner's thread count where the learner gets cores of its own (see
+    /// [`cores_for`]); None where it shares them or no learner runs (an actor host).
+    pub(crate) pin: Option<u32>,
 }
 
 impl Supervised {
@@ -135,43 +135,61 @@ impl Supervised {
     }
 }
 
-/// Whether a run's learner gets cores of its own ([`spawn_child`]'s `pin`). SAC's and TD3's
+/// The learner's threads where a run's learner gets cores of its own ([`spawn_child`]'s
+/// `pin`), None where it shares them. SAC's and TD3's
 /// learner is the bottleneck and never waits, so it keeps its cores. PPO's learner waits for
 /// its actors' segments for part of every iteration and its actors for its weights: pinned,
 /// the learner's core idled while the actors queued on the other one (the full system on 2
 /// cores collected 4,497 env steps/s with 1.4 of the 2 cores busy). Unpinned, the actors at
 /// nice 19 still yield to the learner whenever it runs, and take both cores when it waits.
-pub(crate) fn pins_learner(config: &alsac_common::config::RunConfig) -> bool {
-    config.learner.algorithm != alsac_common::config::AlgorithmKind::Ppo
+pub(crate) fn pins_learner(config: &alsac_common::config::RunConfig) -> Option<u32> {
+    (config.learner.algorithm != alsac_common::config::AlgorithmKind::Ppo)
+        .then(|| config.learner.threads.max(1))
+}
+
+/// The cores a child started as `arg0` may run on, where the learner's `pin` threads get cores
+/// of their own on a machine of `cores`: the learner runs on `0..T` and everything else on
+/// `T..cores`. Nothing is pinned where that would leave no core for the rest: a learner that
+/// asks for every core gets them all, and the actors (at nice 19) take what it leaves. (Before
+/// this, such a learner was held to `cores - 1` cores, and `learner.threads = 2` on 2 cores ran
+/// two threads on one core.)
+pub(crate) fn cores_for(
+    arg0: &str,
+    pin: Option<u32>,
+    cores: usize,
+) -> Option<std::ops::Range<usize>> {
+    let t = pin? as usize;
+    if t == 0 || t >= cores {
+        return None;
+    }
+    match arg0 {
+        "alsac-learner" => Some(0..t),
+        "alsac-actor" | "alsac-replay" => Some(t..cores),
+        _ => None,
+    }
 }
 
 /// Starts `command` (argv[0] shown as `arg0`) with its output appended to `log`, compute
 /// threads limited to `threads`, and SIGTERM delivered to it when the launcher dies. With
-/// `pin` (a run with a learner), the learner and the rest get separate cores.
+/// `pin` (a run with a learner: its thread count), the learner and the rest get separate
+/// cores ([`cores_for`]).
 pub(crate) fn spawn_child(
     name: &str,
     arg0: &str,
     command: &[std::ffi::OsString],
     threads: u32,
     log: &Path,
-    pin: bool,
+    pin: Option<u32>,
 ) -> Result<Child> {
     // Actors yield the CPU to the learner: on 2 cores, N actors at the default priority would
     // take a learner's core share down to 2/(N+1). At nice 19 the scheduler weighs them 15/1024
     // of the learner, so the learner keeps its core and the actors share what is left (nice 10
     // left the learner 80% of a core: 79% efficiency in `alsac bench system`).
     let nice = if arg0 == "alsac-actor" { ACTOR_NICE } else { 0 };
-    // And the learner gets cores of its own: with C cores and T learner threads, the learner
-    // runs on cores 0..T and everything else on T..C (when C > T). Without this, 25 times a
-    // second an actor took the learner's core for a time slice (72% of a core, 73% efficiency).
+    // And the learner gets cores of its own: without this, 25 times a second an actor took
+    // the learner's core for a time slice (72% of a core, 73% efficiency).
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let learner_cores = (threads as usize).min(cores.saturating_sub(1));
-    let cpus: Option<std::ops::Range<usize>> = match arg0 {
-        _ if learner_cores == 0 || !pin => None,
-        "alsac-learner" => Some(0..learner_cores),
-        "alsac-actor" | "alsac-replay" => Some(learner_cores..cores),
-        _ => None,
-    };
+    let cpus = cores_for(arg0, pin, cores);
     let out = fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -387,8 +405,8 @@ mod tests {
     use super::*;
 
     /// The cores a child started as `arg0` may run on, as its `/proc/self/status` says.
-    fn allowed_cores(arg0: &str, pin: bool, dir: &Path) -> String {
-        let log = dir.join(format!("{arg0}-{pin}.log"));
+    fn allowed_cores(arg0: &str, pin: Option<u32>, dir: &Path) -> String {
+        let log = dir.join(format!("{arg0}-{pin:?}.log"));
         let cmd: Vec<std::ffi::OsString> = vec![
             "/bin/sh".into(),
             "-c".into(),
@@ -407,12 +425,23 @@ mod tests {
     #[test]
     fn a_ppo_learner_shares_the_cores_and_an_off_policy_one_gets_its_own() {
         let mut config = alsac_common::config::RunConfig::default();
-        assert!(
+        assert_eq!(
             pins_learner(&config),
+            Some(1),
             "SAC's learner keeps a core of its own"
         );
+        config.learner.threads = 2;
+        assert_eq!(
+            pins_learner(&config),
+            Some(2),
+            "and its threads decide how many"
+        );
         config.learner.algorithm = alsac_common::config::AlgorithmKind::Ppo;
-        assert!(!pins_learner(&config), "PPO's learner waits on its actors");
+        assert_eq!(
+            pins_learner(&config),
+            None,
+            "PPO's learner waits on its actors"
+        );
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         if cores < 2 {
             eprintln!("skipped: pinning needs 2 cores, this machine has {cores}");
@@ -420,20 +449,41 @@ mod tests {
         }
         let dir = std::env::temp_dir().join(format!("alsac-pin-{}", std::process::id()));
         fs::create_dir_all(&dir).expect("a temp dir");
-        let everything = allowed_cores("alsac-learner", false, &dir);
+        let everything = allowed_cores("alsac-learner", None, &dir);
         if !everything.starts_with("0-") {
             eprintln!("skipped: this process may run on cores {everything}, not 0 and more");
             let _ = fs::remove_dir_all(&dir);
             return;
         }
-        assert_eq!(allowed_cores("alsac-actor", false, &dir), everything);
-        assert_eq!(allowed_cores("alsac-learner", true, &dir), "0");
-        let rest = allowed_cores("alsac-actor", true, &dir);
+        assert_eq!(allowed_cores("alsac-actor", None, &dir), everything);
+        assert_eq!(allowed_cores("alsac-learner", Some(1), &dir), "0");
+        let rest = allowed_cores("alsac-actor", Some(1), &dir);
         assert!(
             rest != everything && !rest.starts_with('0'),
             "actors on {rest}"
         );
         let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn the_learner_gets_its_threads_cores_and_the_rest_the_others_unless_it_asks_for_all() {
+        // One learner thread on 2 cores: core 0 for it, core 1 for the rest.
+        assert_eq!(cores_for("alsac-learner", Some(1), 2), Some(0..1));
+        assert_eq!(cores_for("alsac-actor", Some(1), 2), Some(1..2));
+        assert_eq!(cores_for("alsac-replay", Some(1), 2), Some(1..2));
+        // Two on 4: the actors' cores start where the learner's end (they overlapped on core
+        // 1 when each child counted from its own thread count).
+        assert_eq!(cores_for("alsac-learner", Some(2), 4), Some(0..2));
+        assert_eq!(cores_for("alsac-actor", Some(2), 4), Some(2..4));
+        // A learner that asks for every core (or more) gets them all: nothing is pinned.
+        for arg0 in ["alsac-learner", "alsac-actor", "alsac-replay"] {
+            assert_eq!(cores_for(arg0, Some(2), 2), None, "{arg0}");
+            assert_eq!(cores_for(arg0, Some(8), 4), None, "{arg0}");
+            assert_eq!(cores_for(arg0, Some(1), 1), None, "{arg0}");
+            assert_eq!(cores_for(arg0, None, 4), None, "{arg0}");
+        }
+        // Other children (the bridge, a probe) are never pinned.
+        assert_eq!(cores_for("alsac-bridge", Some(1), 4), None);
     }
 
     #[test]

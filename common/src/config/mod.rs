@@ -288,7 +288,10 @@ pub struct LearnerConfig {
     pub checkpoint_every_secs: u64,
     /// Checkpoints kept. Default 3.
     pub keep_checkpoints: u32,
-    /// Compute threads of the learner. Default 1 (it shares 2 cores with the actors).
+    /// Compute threads of the learner. Default 1 (it shares 2 cores with the actors). SAC's,
+    /// TD3's and the recurrent variants' learner runs on cores `0..threads` and the rest of the
+    /// run on the others; with `threads` at or above the core count nothing is pinned (an
+    /// LSTM-SAC or AL-SAC run, whose actors wait on the learner, can give it both of 2 cores).
     pub threads: u32,
     /// `fused` or `candle`: how SAC's updates are computed (the same results to float
     /// rounding). Default `fused`.

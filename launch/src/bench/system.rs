@@ -152,7 +152,7 @@ pub(crate) fn phase(
     ]);
     // PPO runs no replay server: its actors' segments go to the learner.
     let on_policy = config.learner.algorithm == AlgorithmKind::Ppo;
-    let pin = with_learner && crate::supervisor::pins_learner(config);
+    let pin = crate::supervisor::pins_learner(config).filter(|_| with_learner);
     if !on_policy {
         kids.0.push((
             "replay".into(),
@@ -379,7 +379,8 @@ pub fn system(config: &RunConfig, seconds: f64, repeats: usize) -> Result<System
             &cmd,
             config.learner.threads.max(1),
             &dir.join("bench-learner.log"),
-            true,
+            // Alone, it is pinned nowhere (only `alsac-learner` children are).
+            None,
         )?;
         let status = child.wait()?;
         if !status.success() {
