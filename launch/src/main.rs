@@ -41,6 +41,10 @@ enum Command {
         /// Environments per actor.
         #[arg(long)]
         envs_per_actor: Option<u32>,
+        /// The learner's compute threads (sets `learner.threads`; as many as the cores leaves
+        /// none pinned, which suits LSTM-SAC and AL-SAC, whose actors wait on the learner).
+        #[arg(long)]
+        learner_threads: Option<u32>,
         /// Stop after this many episodes in total.
         #[arg(long)]
         episodes: Option<u64>,
@@ -320,6 +324,7 @@ fn main() -> Result<()> {
             algo,
             actors,
             envs_per_actor,
+            learner_threads,
             episodes,
             seed,
             reward,
@@ -335,6 +340,7 @@ fn main() -> Result<()> {
                 algo,
                 actors,
                 envs_per_actor,
+                learner_threads,
                 episodes,
                 seed,
                 reward,

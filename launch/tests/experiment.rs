@@ -44,6 +44,18 @@ fn a_bad_experiment_file_names_the_field() {
         ("name = \"x\"\nepisodes = 3\n", "episodes"),
         ("name = \"x\"\n[budgets]\nsac2 = 5\n", "budgets.sac2"),
         ("name = \"x\"\n[budgets]\nppo = 0\n", "budgets.ppo"),
+        (
+            "name = \"x\"\n[learner_threads]\nlstm = 2\n",
+            "learner_threads.lstm",
+        ),
+        (
+            "name = \"x\"\n[learner_threads]\nal-sac = 0\n",
+            "learner_threads.al-sac",
+        ),
+        (
+            "name = \"x\"\n[learner_threads]\nsac = 1000\n",
+            "learner_threads.sac",
+        ),
     ] {
         let path = dir.join("e.toml");
         fs::write(&path, text).expect("write");
@@ -168,6 +180,11 @@ fn the_table2_preset_is_every_algorithm_on_both_envs_with_its_budgets() {
     assert_eq!(exp.env_steps_for(Algo::AlSac), 20_000);
     assert_eq!(exp.env_steps_for(Algo::LstmSac), 50_000);
     assert_eq!(exp.env_steps_for(Algo::Ppo), 2_000_000);
+    // The recurrent learners get both cores (their actors wait on them); the rest keep one.
+    assert_eq!(exp.learner_threads_for(Algo::LstmSac), Some(2));
+    assert_eq!(exp.learner_threads_for(Algo::AlSac), Some(2));
+    assert_eq!(exp.learner_threads_for(Algo::Sac), None);
+    assert_eq!(exp.learner_threads_for(Algo::Ppo), None);
     let err = format!(
         "{:#}",
         ExperimentConfig::load(std::path::Path::new("table3")).expect_err("no such preset")

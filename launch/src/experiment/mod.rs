@@ -66,6 +66,7 @@ pub fn run(path: &Path) -> Result<PathBuf> {
                     env: Some(cell.env),
                     algo: Some(cell.algo),
                     episodes: Some(episodes),
+                    learner_threads: exp.learner_threads_for(cell.algo),
                     seed: Some(cell.seed),
                     reward: Some(cell.reward),
                     run_dir: Some(dir.clone()),

@@ -30,6 +30,9 @@ pub struct ExperimentConfig {
     /// Env steps per run of an algorithm, overriding `env_steps` for it (`[budgets]`, e.g.
     /// `al-sac = 20000`). Default none.
     pub budgets: BTreeMap<String, u64>,
+    /// The learner's threads for an algorithm, overriding the config's `learner.threads` for
+    /// it (`[learner_threads]`, e.g. `lstm-sac = 2`). Default none.
+    pub learner_threads: BTreeMap<String, u32>,
     /// `sac`, `lstm-sac`, `al-sac`, `td3`, `ppo`. Default `["sac"]`.
     pub algos: Vec<String>,
     /// `env1`, `env2`. Default `["env1"]`.
@@ -57,6 +60,7 @@ impl Default for ExperimentConfig {
             config: None,
             env_steps: 200_000,
             budgets: BTreeMap::new(),
+            learner_threads: BTreeMap::new(),
             algos: vec!["sac".into()],
             envs: vec!["env1".into()],
             rewards: vec!["additive".into()],
@@ -113,6 +117,31 @@ pub fn env_name(e: EnvName) -> String {
         .unwrap_or_default()
 }
 
+/// The most `[learner_threads]` an experiment may ask for.
+const MAX_LEARNER_THREADS: u32 = 256;
+
+/// Checks a table of per-algorithm values (`[budgets]`, `[learner_threads]`): every key an
+/// algorithm, every value passing `bad` (which says what is wrong, if anything).
+fn per_algo<T>(
+    path: &Path,
+    field: &str,
+    table: &BTreeMap<String, T>,
+    bad: impl Fn(&T) -> Option<&'static str>,
+) -> Result<()> {
+    for (algo, value) in table {
+        if Algo::from_str(algo, false).is_err() {
+            bail!(
+                "{}: field `{field}.{algo}`: unknown algorithm",
+                path.display()
+            );
+        }
+        if let Some(why) = bad(value) {
+            bail!("{}: field `{field}.{algo}`: {why}", path.display());
+        }
+    }
+    Ok(())
+}
+
 impl ExperimentConfig {
     /// Reads and checks an experiment file.
     pub fn from_file(path: &Path) -> Result<Self> {
@@ -153,20 +182,12 @@ impl ExperimentConfig {
         if c.env_steps == 0 {
             bail!("{}: field `env_steps`: must be positive", path.display());
         }
-        for (algo, steps) in &c.budgets {
-            if Algo::from_str(algo, false).is_err() {
-                bail!(
-                    "{}: field `budgets.{algo}`: unknown algorithm",
-                    path.display()
-                );
-            }
-            if *steps == 0 {
-                bail!(
-                    "{}: field `budgets.{algo}`: must be positive",
-                    path.display()
-                );
-            }
-        }
+        per_algo(path, "budgets", &c.budgets, |steps| {
+            (*steps == 0).then_some("must be positive")
+        })?;
+        per_algo(path, "learner_threads", &c.learner_threads, |t| {
+            (!(1..=MAX_LEARNER_THREADS).contains(t)).then_some("must be 1 to 256")
+        })?;
         if c.eval_episodes == 0 {
             bail!(
                 "{}: field `eval_episodes`: must be positive",
@@ -219,6 +240,11 @@ impl ExperimentConfig {
             .get(&algo_name(algo))
             .copied()
             .unwrap_or(self.env_steps)
+    }
+
+    /// `[learner_threads]`'s entry for `algo`, if any.
+    pub fn learner_threads_for(&self, algo: Algo) -> Option<u32> {
+        self.learner_threads.get(&algo_name(algo)).copied()
     }
 
     /// `<out_dir>/<name>`.

@@ -44,6 +44,8 @@ pub struct TrainOptions {
     pub actors: Option<u32>,
     /// `--envs-per-actor`.
     pub envs_per_actor: Option<u32>,
+    /// `--learner-threads`.
+    pub learner_threads: Option<u32>,
     /// `--episodes`.
     pub episodes: Option<u64>,
     /// `--seed`.
@@ -141,6 +143,9 @@ fn resolve(opts: &TrainOptions, train_default: bool) -> Result<RunConfig> {
     }
     if let Some(n) = opts.envs_per_actor {
         config.actor.envs_per_actor = n;
+    }
+    if let Some(n) = opts.learner_threads {
+        config.learner.threads = n;
     }
     if let Some(n) = opts.episodes {
         config.run.episodes = n;
@@ -287,6 +292,24 @@ mod tests {
         );
         let said = default_config_line(&TrainOptions::default()).expect("no --config");
         assert!(said.contains("ppo-lagrangian.toml"), "{said}");
+    }
+
+    #[test]
+    fn learner_threads_set_the_learners_threads_and_zero_is_refused() {
+        let c = resolve_train_config(&TrainOptions {
+            algo: Some(Algo::LstmSac),
+            learner_threads: Some(2),
+            ..Default::default()
+        })
+        .expect("resolves");
+        assert_eq!((c.learner.threads, c.nets.encoder), (2, EncoderKind::Lstm));
+        let err = resolve_train_config(&TrainOptions {
+            algo: Some(Algo::LstmSac),
+            learner_threads: Some(0),
+            ..Default::default()
+        })
+        .expect_err("no threads");
+        assert!(format!("{err:#}").contains("learner.threads"), "{err:#}");
     }
 
     #[test]
