@@ -421,7 +421,16 @@ fn main() -> Result<()> {
         }
         Command::Experiment { file, report_only } => {
             if report_only {
-                let exp = alsac_launch::experiment::ExperimentConfig::from_file(&file)?;
+                // A preset's name works here as it does for a run.
+                let (exp, _) = alsac_launch::experiment::ExperimentConfig::load(&file)?;
+                if !exp.root().is_dir() {
+                    anyhow::bail!(
+                        "{}: no run of this experiment yet, so no report; start it with \
+                         `alsac experiment {}`",
+                        exp.root().display(),
+                        file.display()
+                    );
+                }
                 alsac_launch::experiment::report::write(&exp, &exp.root())?;
                 println!("{}", exp.root().join("report.md").display());
             } else {

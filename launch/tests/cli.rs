@@ -45,10 +45,41 @@ fn train_checks_its_command_line_options_before_creating_anything() {
     assert!(!out.status.success(), "zero actors must be refused");
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("run.actors"), "{err}");
+    let out = alsac(&["train", "--learner-threads", "0", "--run-dir", &run_dir]);
+    assert!(
+        !out.status.success(),
+        "zero learner threads must be refused"
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("learner.threads"), "{err}");
     assert!(
         !dir.exists(),
         "a run directory was created for a refused config"
     );
+}
+
+#[test]
+fn a_report_of_an_experiment_that_never_ran_says_how_to_start_it() {
+    let dir = std::env::temp_dir().join(format!("alsac-cli-report-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    // The preset's name works as it does for a run.
+    let out = Command::new(env!("CARGO_BIN_EXE_alsac"))
+        .args(["experiment", "--report-only", "table2"])
+        .current_dir(&dir)
+        .env("RUST_BACKTRACE", "0")
+        .output()
+        .expect("alsac runs");
+    assert!(!out.status.success(), "there is no report to write");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("experiments/table2")
+            && err.contains("no run of this experiment yet")
+            && err.contains("alsac experiment table2"),
+        "{err}"
+    );
+    assert!(!dir.join("experiments").exists(), "nothing was created");
+    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
