@@ -12,6 +12,7 @@ use std::time::{Duration, Instant};
 use alsac_common::config::RunConfig;
 use alsac_common::nets::candle::{Device, Tensor};
 use alsac_common::nets::candle_nn::VarMap;
+use alsac_common::nets::infer::FastActor;
 use alsac_common::nets::{config_hash, import_safetensors, ActingPolicy, WeightsError};
 use alsac_common::rng::Rng;
 use alsac_common::transport::topology::Topology;
@@ -87,6 +88,9 @@ pub enum ActorError {
     /// The policy could not be built or run.
     #[error("policy: {0}")]
     Policy(#[from] alsac_common::nets::candle::Error),
+    /// SAC's hand-written forward pass could not be built or run.
+    #[error("policy: {0}")]
+    FastPolicy(#[from] alsac_common::nets::infer::InferError),
     /// The policy produced NaN or infinite actions.
     #[error("actor {actor}: the policy of version {version} produced a non-finite action")]
     NonFiniteAction {
@@ -163,6 +167,9 @@ impl Windows {
 struct Acting {
     varmap: VarMap,
     policy: ActingPolicy,
+    /// SAC's actor without candle (`nets::infer`), the one that acts; TD3 acts through
+    /// `policy`.
+    fast: Option<FastActor>,
     version: Option<u64>,
     windows: Windows,
     noise: Vec<f32>,
@@ -174,6 +181,11 @@ impl Acting {
             let u1 = rng.next_f64().max(1e-12);
             let u2 = rng.next_f64();
             *v = ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32;
+        }
+        if let Some(fast) = &mut self.fast {
+            let w = &self.windows;
+            fast.explore(&w.window, &w.mask, &self.noise, out)?;
+            return Ok(());
         }
         let dev = Device::Cpu;
         let w = &self.windows;
@@ -258,9 +270,14 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
         &config.nets,
         &varmap,
     )?;
+    let fast = match config.learner.algorithm {
+        alsac_common::config::AlgorithmKind::Sac => Some(FastActor::new(&config.nets, e, &varmap)?),
+        _ => None,
+    };
     let mut acting = Acting {
         varmap,
         policy,
+        fast,
         version: None,
         windows: Windows::new(e, k),
         noise: vec![0.0; e * ACTION_DIM],
@@ -298,8 +315,12 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
                     ));
                 }
                 import_safetensors(&acting.varmap, w.safetensors)
-                    .map(|()| version)
-                    .map_err(|e: WeightsError| format!("weights {version}: {e}"))
+                    .map_err(|e: WeightsError| format!("weights {version}: {e}"))?;
+                if let Some(fast) = &mut acting.fast {
+                    fast.load(&config.nets, &acting.varmap)
+                        .map_err(|e| format!("weights {version}: {e}"))?;
+                }
+                Ok(version)
             })?;
             match outcome {
                 Some(Ok(version)) => {

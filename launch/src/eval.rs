@@ -16,6 +16,7 @@ use alsac_actor::sim::model::RobotModel;
 use alsac_common::config::{embedded_origin, BaseAction, RunConfig, Task};
 use alsac_common::nets::candle::{Device, Tensor};
 use alsac_common::nets::candle_nn::VarMap;
+use alsac_common::nets::infer::FastActor;
 use alsac_common::nets::{import_safetensors, ActingPolicy};
 use alsac_common::wire::{ActorId, EnvId, EpisodeSummary, ACTION_DIM, OBS_DIM};
 use anyhow::{bail, Context, Result};
@@ -264,6 +265,8 @@ type Share = (Vec<(u64, EpisodeSummary)>, Option<Trace>);
 enum Agent {
     Neural {
         policy: Box<ActingPolicy>,
+        /// SAC's actor without candle (`nets::infer`), which acts where there is one.
+        fast: Option<Box<FastActor>>,
         k: usize,
         window: Vec<f32>,
         mask: Vec<f32>,
@@ -289,18 +292,32 @@ impl Agent {
             Agent::Baseline(c) => Ok(c.act(env)?),
             Agent::Neural {
                 policy,
+                fast,
                 k,
                 window,
                 mask,
             } => {
-                let dev = Device::Cpu;
-                let s = Tensor::from_slice(window, (1, *k, OBS_DIM), &dev)?;
-                let m = Tensor::from_slice(mask, (1, *k), &dev)?;
-                let a = policy.act(&s, &m)?.flatten_all()?.to_vec1::<f32>()?;
-                if a.len() != ACTION_DIM || a.iter().any(|v| !v.is_finite()) {
+                let a = if let Some(fast) = fast {
+                    let mut a = [0.0f32; ACTION_DIM];
+                    fast.act(window, mask, &mut a)?;
+                    a
+                } else {
+                    let dev = Device::Cpu;
+                    let s = Tensor::from_slice(window, (1, *k, OBS_DIM), &dev)?;
+                    let m = Tensor::from_slice(mask, (1, *k), &dev)?;
+                    let v = policy.act(&s, &m)?.flatten_all()?.to_vec1::<f32>()?;
+                    match v.as_slice() {
+                        [x, y, z] => [*x, *y, *z],
+                        _ => bail!(
+                            "the policy produced {} action values, not {ACTION_DIM}",
+                            v.len()
+                        ),
+                    }
+                };
+                if a.iter().any(|v| !v.is_finite()) {
                     bail!("the policy produced a non-finite action {a:?}");
                 }
-                Ok([a[0], a[1], a[2]])
+                Ok(a)
             }
         }
     }
@@ -360,8 +377,15 @@ pub fn eval(opts: &EvalOptions) -> Result<EvalReport> {
                 import_safetensors(&varmap, &t.weights)
                     .with_context(|| format!("{}", t.origin.display()))?;
                 let k = t.config.nets.history_len as usize;
+                let fast = match t.config.learner.algorithm {
+                    alsac_common::config::AlgorithmKind::Sac => {
+                        Some(Box::new(FastActor::new(&t.config.nets, 1, &varmap)?))
+                    }
+                    _ => None,
+                };
                 Agent::Neural {
                     policy: Box::new(policy),
+                    fast,
                     k,
                     window: vec![0.0; k * OBS_DIM],
                     mask: vec![0.0; k],

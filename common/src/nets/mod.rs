@@ -14,6 +14,7 @@
 
 mod acting;
 pub mod adam;
+pub mod infer;
 pub mod onpolicy;
 pub use acting::ActingPolicy;
 

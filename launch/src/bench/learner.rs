@@ -130,7 +130,10 @@ pub struct LearnerSuite {
     pub runs: Vec<LearnerBench>,
 }
 
-/// Median microseconds of one exploratory action of the actor's policy for `batch` windows.
+/// Median microseconds of one exploratory action of the actor's policy for `batch` windows:
+/// SAC's on the hand-written forward pass the actors run (`nets::infer`, each window slid by
+/// one new state per action, as in an actor, so that its memo is measured as it is used),
+/// TD3's and PPO's on candle.
 pub fn inference(config: &RunConfig, batch: usize, seconds: f64) -> Result<f64> {
     use alsac_common::nets::candle::{Device, Tensor};
     let varmap = alsac_common::nets::candle_nn::VarMap::new();
@@ -140,28 +143,42 @@ pub fn inference(config: &RunConfig, batch: usize, seconds: f64) -> Result<f64> 
         &config.nets,
         &varmap,
     )?;
+    let mut fast = match config.learner.algorithm {
+        AlgorithmKind::Sac => Some(alsac_common::nets::infer::FastActor::new(
+            &config.nets,
+            batch,
+            &varmap,
+        )?),
+        _ => None,
+    };
     let k = config.nets.history_len as usize;
     let mut rng = Rng::new(2);
-    let states: Vec<f32> = (0..batch * k * OBS_DIM)
+    let mut window: Vec<f32> = (0..batch * k * OBS_DIM)
         .map(|_| rng.next_f64() as f32 * 2.0 - 1.0)
         .collect();
-    let states = Tensor::from_slice(&states, (batch, k, OBS_DIM), &Device::Cpu)?;
-    let mask = Tensor::ones(
-        (batch, k),
-        alsac_common::nets::candle::DType::F32,
-        &Device::Cpu,
-    )?;
-    let noise = Tensor::zeros(
-        (batch, ACTION_DIM),
-        alsac_common::nets::candle::DType::F32,
-        &Device::Cpu,
-    )?;
+    let mask = vec![1.0f32; batch * k];
+    let noise = vec![0.0f32; batch * ACTION_DIM];
+    let mut out = vec![0.0f32; batch * ACTION_DIM];
     let mut times = Vec::new();
     let start = Instant::now();
     while start.elapsed().as_secs_f64() < seconds || times.len() < 20 {
+        for w in window.chunks_exact_mut(k * OBS_DIM) {
+            w.copy_within(OBS_DIM.., 0);
+            for v in &mut w[(k - 1) * OBS_DIM..] {
+                *v = rng.next_f64() as f32 * 2.0 - 1.0;
+            }
+        }
         let t = Instant::now();
-        let a = policy.explore(&states, &mask, &noise)?;
-        let _ = a.to_vec2::<f32>()?;
+        if let Some(fast) = &mut fast {
+            fast.explore(&window, &mask, &noise, &mut out)?;
+        } else {
+            let dev = Device::Cpu;
+            let states = Tensor::from_slice(&window, (batch, k, OBS_DIM), &dev)?;
+            let m = Tensor::from_slice(&mask, (batch, k), &dev)?;
+            let z = Tensor::from_slice(&noise, (batch, ACTION_DIM), &dev)?;
+            let a = policy.explore(&states, &m, &z)?;
+            let _ = a.to_vec2::<f32>()?;
+        }
         times.push(t.elapsed().as_secs_f64() * 1e6);
     }
     times.sort_by(f64::total_cmp);
