@@ -3,19 +3,19 @@
 //!
 //! Hand-written because candle builds a tensor per operation: at an actor's batch (its envs,
 //! 4 by default) one AL-SAC window took 0.9 ms, mostly outside the products (issue 15). Here
-//! the products run on the `gemm` crate (dispatched at run time to AVX2 or AVX-512) and the
-//! rest are plain loops over buffers sized once at construction: `explore` and `act` allocate
-//! nothing. The learner is not involved: its fused engine trains on whole batches with
-//! gradients, this only reads the weights the actors receive.
+//! the products of a few rows (an actor's envs) run on our AVX2 kernel ([`kernel`]), larger
+//! ones on the `gemm` crate, and the rest are plain loops over buffers sized once at
+//! construction: `explore` and `act` allocate nothing. The learner is not involved: its fused
+//! engine trains on whole batches with gradients, this only reads the weights the actors
+//! receive.
 //!
 //! Windows slide by one state a step and the recurrent encoders read each state alone (an
 //! embedding or the entity attention per state, then the LSTM over the window). So the LSTM's
 //! input projection of each state, `W_ih enc(s) + b_ih + b_hh`, is memoised per env and reused
 //! while the state stays in its window: found by the state's bits, so a hit returns what this
-//! state's encoding was under these weights (gemm may round a row's last bit differently in a
-//! batch of another size, as any batching does; the memo adds no other difference). New
-//! weights clear it.
-//! Only the recurrence and the heads run for every window.
+//! state's encoding was under these weights (a product may round a row's last bit differently
+//! in a batch of another size, as any batching does; the memo adds no other difference). New
+//! weights clear it. Only the recurrence and the heads run for every window.
 //!
 //! The math is `GaussianPolicy`'s (`tests/infer.rs` compares them on every encoder): Linear
 //! is `x W^T + b`; the LSTM's gates are i, f, g, o and a masked step carries the state; the
@@ -26,8 +26,11 @@ use std::collections::HashMap;
 use candle_core::Var;
 use candle_nn::VarMap;
 
+mod kernel;
+
 use crate::config::{EncoderKind, NetsConfig};
 use crate::wire::{ACTION_DIM, ENTITIES, ENTITY_DIM, OBS_DIM};
+use kernel::matmul_t;
 
 /// Why a [`FastActor`] could not be built, loaded or run.
 #[derive(Debug, thiserror::Error)]
@@ -68,40 +71,6 @@ pub enum InferError {
     /// candle failed reading a variable.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
-}
-
-/// `y[rows, out] (+)= x[rows, inp] w[out, inp]^T`: `acc` adds to `y`.
-fn matmul_t(x: &[f32], rows: usize, inp: usize, w: &[f32], out: usize, y: &mut [f32], acc: bool) {
-    if rows == 0 || out == 0 {
-        return;
-    }
-    assert!(x.len() >= rows * inp && w.len() >= out * inp && y.len() >= rows * out);
-    // SAFETY: the assert keeps every index the strides reach inside the slices (`x` row-major
-    // `[rows, inp]`, `w` row-major `[out, inp]` read as its transpose, `y` row-major
-    // `[rows, out]`), and `y` is borrowed mutably, so it aliases neither input.
-    unsafe {
-        gemm::gemm(
-            rows,
-            out,
-            inp,
-            y.as_mut_ptr(),
-            1,
-            out as isize,
-            acc,
-            x.as_ptr(),
-            1,
-            inp as isize,
-            w.as_ptr(),
-            inp as isize,
-            1,
-            1.0f32,
-            1.0f32,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        );
-    }
 }
 
 /// A Linear layer: `w` `[out, inp]`, `b` `[out]`.
