@@ -85,8 +85,9 @@ fn few_rows(x: &[f32], rows: usize, inp: usize, w: &[f32], out: usize, y: &mut [
     }
 }
 
-/// The AVX2 kernel: 4 rows of `x` against 2 weight rows at a time (8 accumulators, enough to
-/// hide FMA's latency), each weight row read once per 4 rows.
+/// The AVX2 kernel: blocks of up to 4 rows of `x` against 2 to 4 weight rows at a time (8 or
+/// 4 accumulators, enough to hide FMA's latency; one row is bound by loading the weights),
+/// each weight row read once per block.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 fn few_rows_avx2(
@@ -98,7 +99,50 @@ fn few_rows_avx2(
     y: &mut [f32],
     acc: bool,
 ) {
+    let mut r0 = 0;
+    while r0 < rows {
+        let b = Block {
+            x,
+            r0,
+            inp,
+            w,
+            out,
+            acc,
+        };
+        match rows - r0 {
+            1 => block::<1, 4>(b, y),
+            2 => block::<2, 4>(b, y),
+            3 => block::<3, 2>(b, y),
+            _ => block::<4, 2>(b, y),
+        }
+        r0 += 4;
+    }
+}
+
+/// Rows `r0..r0 + R` of a product.
+#[cfg(target_arch = "x86_64")]
+struct Block<'a> {
+    x: &'a [f32],
+    r0: usize,
+    inp: usize,
+    w: &'a [f32],
+    out: usize,
+    acc: bool,
+}
+
+/// `R` rows of `x` against `J` weight rows at a time.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn block<const R: usize, const J: usize>(b: Block, y: &mut [f32]) {
     use std::arch::x86_64::*;
+    let Block {
+        x,
+        r0,
+        inp,
+        w,
+        out,
+        acc,
+    } = b;
     let chunks = inp / 8;
     let tail = chunks * 8;
     let hsum = |v: __m256| -> f32 {
@@ -106,54 +150,39 @@ fn few_rows_avx2(
         let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
         _mm_cvtss_f32(_mm_add_ss(s, _mm_shuffle_ps(s, s, 1)))
     };
-    let mut r0 = 0;
-    while r0 < rows {
-        let nr = (rows - r0).min(4);
-        // Fewer than 4 rows left: the last one is repeated and its sums dropped.
-        let xr: [&[f32]; 4] = std::array::from_fn(|i| {
-            let r = r0 + i.min(nr - 1);
-            &x[r * inp..(r + 1) * inp]
+    let xr: [&[f32]; R] = std::array::from_fn(|i| &x[(r0 + i) * inp..(r0 + i + 1) * inp]);
+    let mut j = 0;
+    while j < out {
+        let nj = (out - j).min(J);
+        // Fewer than J outputs left: the last weight row is repeated and its sums dropped.
+        let wr: [&[f32]; J] = std::array::from_fn(|q| {
+            let jj = j + q.min(nj - 1);
+            &w[jj * inp..(jj + 1) * inp]
         });
-        let mut j = 0;
-        while j < out {
-            let nj = (out - j).min(2);
-            let wr: [&[f32]; 2] = std::array::from_fn(|q| {
-                let jj = j + q.min(nj - 1);
-                &w[jj * inp..(jj + 1) * inp]
-            });
-            let mut a = [[_mm256_setzero_ps(); 4]; 2];
-            for c in 0..chunks {
-                // SAFETY: `c * 8 + 8 <= inp`, the length of every row slice here.
-                let (w0, w1, xv) = unsafe {
-                    (
-                        _mm256_loadu_ps(wr[0].as_ptr().add(c * 8)),
-                        _mm256_loadu_ps(wr[1].as_ptr().add(c * 8)),
-                        [
-                            _mm256_loadu_ps(xr[0].as_ptr().add(c * 8)),
-                            _mm256_loadu_ps(xr[1].as_ptr().add(c * 8)),
-                            _mm256_loadu_ps(xr[2].as_ptr().add(c * 8)),
-                            _mm256_loadu_ps(xr[3].as_ptr().add(c * 8)),
-                        ],
-                    )
-                };
-                for i in 0..4 {
-                    a[0][i] = _mm256_fmadd_ps(xv[i], w0, a[0][i]);
-                    a[1][i] = _mm256_fmadd_ps(xv[i], w1, a[1][i]);
+        let mut a = [[_mm256_setzero_ps(); R]; J];
+        for c in 0..chunks {
+            // SAFETY: `c * 8 + 8 <= inp`, the length of every row slice here.
+            let wv: [__m256; J] =
+                std::array::from_fn(|q| unsafe { _mm256_loadu_ps(wr[q].as_ptr().add(c * 8)) });
+            let xv: [__m256; R] =
+                std::array::from_fn(|i| unsafe { _mm256_loadu_ps(xr[i].as_ptr().add(c * 8)) });
+            for q in 0..J {
+                for i in 0..R {
+                    a[q][i] = _mm256_fmadd_ps(xv[i], wv[q], a[q][i]);
                 }
             }
-            for (q, aq) in a.iter().enumerate().take(nj) {
-                for (i, v) in aq.iter().enumerate().take(nr) {
-                    let mut s = hsum(*v);
-                    for t in tail..inp {
-                        s += xr[i][t] * wr[q][t];
-                    }
-                    let o = &mut y[(r0 + i) * out + j + q];
-                    *o = if acc { *o + s } else { s };
-                }
-            }
-            j += 2;
         }
-        r0 += 4;
+        for (q, aq) in a.iter().enumerate().take(nj) {
+            for (i, v) in aq.iter().enumerate() {
+                let mut s = hsum(*v);
+                for t in tail..inp {
+                    s += xr[i][t] * wr[q][t];
+                }
+                let o = &mut y[(r0 + i) * out + j + q];
+                *o = if acc { *o + s } else { s };
+            }
+        }
+        j += J;
     }
 }
 
@@ -181,6 +210,7 @@ mod tests {
         // multiple of 8; 17 and 40 rows go to gemm.
         for (rows, inp, out) in [
             (1, 30, 7),
+            (2, 17, 6),
             (3, 13, 5),
             (4, 256, 1024),
             (5, 6, 9),
