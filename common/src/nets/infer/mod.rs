@@ -3,7 +3,7 @@
 //!
 //! Hand-written because candle builds a tensor per operation: at an actor's batch (its envs,
 //! 4 by default) one AL-SAC window took 0.9 ms, mostly outside the products (issue 15). Here
-//! the products of a few rows (an actor's envs) run on our AVX2 kernel ([`kernel`]), larger
+//! the products of a few rows (an actor's envs) run on our AVX2 kernel (`infer::kernel`), larger
 //! ones on the `gemm` crate, and the rest are plain loops over buffers sized once at
 //! construction: `explore` and `act` allocate nothing. The learner is not involved: its fused
 //! engine trains on whole batches with gradients, this only reads the weights the actors
