@@ -4,7 +4,7 @@
 
 use alsac_common::config::{EncoderKind, NetsConfig};
 use alsac_common::nets::infer::{FastActor, InferError};
-use alsac_common::nets::{init_seeded, DeterministicPolicy, GaussianPolicy};
+use alsac_common::nets::{init_seeded, DeterministicPolicy, GaussianPolicy, WeightsError};
 use alsac_common::rng::Rng;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
@@ -259,7 +259,7 @@ fn bad_input_is_refused_naming_what_is_wrong() {
     let wide = config(EncoderKind::Lstm, 3, 16, vec![16]);
     let err = FastActor::new(&cfg, 2, &policy(&wide, 1).0).expect_err("other width");
     assert!(
-        matches!(&err, InferError::Shape { tensor, .. } if tensor == "encoder.embed.weight"),
+        matches!(&err, InferError::Weights(WeightsError::Shape { tensor, .. }) if tensor == "encoder.embed.weight"),
         "{err}"
     );
     // TD3's actor has no Gaussian heads.
@@ -271,7 +271,7 @@ fn bad_input_is_refused_naming_what_is_wrong() {
     .expect("td3");
     let err = FastActor::new(&cfg, 2, &td3).expect_err("td3 weights");
     assert!(
-        matches!(&err, InferError::Missing { tensor } if tensor == "mean.weight"),
+        matches!(&err, InferError::Weights(WeightsError::Missing { tensor }) if tensor == "mean.weight"),
         "{err}"
     );
     // Zero envs.

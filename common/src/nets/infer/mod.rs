@@ -28,6 +28,7 @@ use candle_nn::VarMap;
 
 mod kernel;
 
+use super::WeightsError;
 use crate::config::{EncoderKind, NetsConfig};
 use crate::wire::{ACTION_DIM, ENTITIES, ENTITY_DIM, OBS_DIM};
 use kernel::matmul_t;
@@ -35,22 +36,10 @@ use kernel::matmul_t;
 /// Why a [`FastActor`] could not be built, loaded or run.
 #[derive(Debug, thiserror::Error)]
 pub enum InferError {
-    /// The policy's variables lack a parameter the config's network has.
-    #[error("the policy's variables have no tensor {tensor:?}")]
-    Missing {
-        /// The parameter.
-        tensor: String,
-    },
-    /// A parameter's shape is not the config's.
-    #[error("tensor {tensor:?} has shape {found:?} but the configured network has {expected:?}")]
-    Shape {
-        /// The parameter.
-        tensor: String,
-        /// The config's shape.
-        expected: Vec<usize>,
-        /// The variable's shape.
-        found: Vec<usize>,
-    },
+    /// The policy's variables lack a parameter the config's network has
+    /// ([`WeightsError::Missing`]) or hold it in another shape ([`WeightsError::Shape`]).
+    #[error(transparent)]
+    Weights(#[from] WeightsError),
     /// A call's buffers do not fit the envs and window the actor was built for.
     #[error("{what} has {found} floats, {expected} expected ({envs} envs, window {k})")]
     Input {
@@ -113,16 +102,17 @@ impl Dense {
 
 /// The variable `name` of shape `dims`, flattened.
 fn read(vars: &HashMap<String, Var>, name: &str, dims: &[usize]) -> Result<Vec<f32>, InferError> {
-    let var = vars.get(name).ok_or_else(|| InferError::Missing {
+    let var = vars.get(name).ok_or_else(|| WeightsError::Missing {
         tensor: name.to_string(),
     })?;
     let t = var.as_tensor();
     if t.dims() != dims {
-        return Err(InferError::Shape {
+        return Err(WeightsError::Shape {
             tensor: name.to_string(),
             expected: dims.to_vec(),
             found: t.dims().to_vec(),
-        });
+        }
+        .into());
     }
     Ok(t.flatten_all()?
         .to_dtype(candle_core::DType::F32)?
