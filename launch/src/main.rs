@@ -434,8 +434,17 @@ fn main() -> Result<()> {
                 alsac_launch::experiment::report::write(&exp, &exp.root())?;
                 println!("{}", exp.root().join("report.md").display());
             } else {
-                let root = alsac_launch::experiment::run(&file)?;
-                println!("{}", root.join("report.md").display());
+                match alsac_launch::experiment::run(&file)? {
+                    alsac_launch::experiment::Outcome::Finished(root) => {
+                        println!("{}", root.join("report.md").display());
+                    }
+                    alsac_launch::experiment::Outcome::Stopped { root, run } => eprintln!(
+                        "alsac experiment: stopped in run {run} (report so far: {}); continue \
+                         with `alsac experiment {}`",
+                        root.join("report.md").display(),
+                        file.display()
+                    ),
+                }
             }
             Ok(())
         }

@@ -5,14 +5,15 @@
 //!
 //! Resumable: a run whose `summary.json` says it finished is kept, an interrupted one is
 //! continued with `alsac resume`, evaluations and baselines already written are not redone.
-//! A Ctrl-C stops the current run cleanly (the launcher's stop) and the experiment with it.
+//! A Ctrl-C stops the current run cleanly (the launcher's stop) and the experiment with it:
+//! [`Outcome::Stopped`], which `alsac experiment` reports with exit status 0, as `alsac train` does.
 
 use std::fs;
 use std::path::{Path, PathBuf};
 
 use alsac_actor::sim::baselines::Baseline;
 use alsac_common::config::RunConfig;
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use serde::Serialize;
 
 use crate::eval::{EvalOptions, PolicySource};
@@ -24,9 +25,24 @@ pub mod report;
 use plan::EVAL_FILE;
 pub use plan::{algo_name, baseline_file, env_name, Cell, ExperimentConfig, PRESETS};
 
-/// Runs (or continues) the experiment of `path`, then writes its report. Returns the
-/// report's folder.
-pub fn run(path: &Path) -> Result<PathBuf> {
+/// How [`run`] ended.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Outcome {
+    /// Every run, evaluation and baseline is done; the report is in this folder.
+    Finished(PathBuf),
+    /// A stop (Ctrl-C, SIGTERM) ended the named run cleanly at its checkpoint; the report of
+    /// what is done so far is in `root`, and running the experiment again continues it.
+    Stopped {
+        /// The report's folder.
+        root: PathBuf,
+        /// The run that was stopped.
+        run: String,
+    },
+}
+
+/// Runs (or continues) the experiment of `path`, then writes its report. A clean stop is an
+/// outcome, not an error (as for `alsac train`): the runs are resumable.
+pub fn run(path: &Path) -> Result<Outcome> {
     let (exp, text) = ExperimentConfig::load(path)?;
     let root = exp.root();
     fs::create_dir_all(root.join("runs"))
@@ -75,11 +91,10 @@ pub fn run(path: &Path) -> Result<PathBuf> {
             };
             if outcome.interrupted {
                 report::write(&exp, &root)?;
-                bail!(
-                    "stopped in run {}; continue with `alsac experiment {}`",
-                    cell.name(),
-                    path.display()
-                );
+                return Ok(Outcome::Stopped {
+                    root,
+                    run: cell.name(),
+                });
             }
         }
         if !dir.join(EVAL_FILE).is_file() {
@@ -128,7 +143,7 @@ pub fn run(path: &Path) -> Result<PathBuf> {
         }
     }
     report::write(&exp, &root)?;
-    Ok(root)
+    Ok(Outcome::Finished(root))
 }
 
 fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
