@@ -1,12 +1,15 @@
 //! `alsac experiment` end to end on the smoke config: a one-cell grid trains, is evaluated and
 //! reported beside its baselines; a second call redoes nothing; the run's policy ships as a
-//! policy folder that `alsac eval --policy-dir` loads.
+//! policy folder that `alsac eval --policy-dir` loads; a Ctrl-C stops the experiment with exit
+//! status 0 and the next call continues the stopped run from its checkpoint.
 
-use std::path::PathBuf;
-use std::process::Command;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
 
 use alsac_tests::alsac;
-use anyhow::{ensure, Context, Result};
+use alsac_tests::run::{checkpoints, read, sigint, wait_for};
+use anyhow::{bail, ensure, Context, Result};
 use serde_json::Value;
 
 fn scratch(name: &str) -> PathBuf {
@@ -114,4 +117,106 @@ fn an_experiment_trains_evaluates_and_reports_and_a_second_call_redoes_nothing()
     assert!((0.0..=1.0).contains(&e["safety"].as_f64().context("safety")?));
     let _ = std::fs::remove_dir_all(&root);
     Ok(())
+}
+
+fn experiment_file(root: &Path, env_steps: u64) -> Result<PathBuf> {
+    let file = root.join("e.toml");
+    std::fs::write(
+        &file,
+        format!(
+            "name = \"stop\"\nout_dir = \"{}\"\nconfig = \"{}\"\nenv_steps = {env_steps}\nalgos = [\"sac\"]\nseeds = [4]\neval_episodes = 2\nbaselines = []\n",
+            root.display(),
+            alsac_tests::run::smoke_config().display()
+        ),
+    )?;
+    Ok(file)
+}
+
+#[test]
+fn a_stopped_experiment_exits_cleanly_and_the_next_call_resumes_its_run() -> Result<()> {
+    let root = scratch("stop");
+    // A budget the run cannot reach before the stop.
+    let file = experiment_file(&root, 1_000_000)?;
+    let err = root.join("stderr.txt");
+    let mut child = Command::new(alsac()?)
+        .arg("experiment")
+        .arg(&file)
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&err)?)
+        .spawn()
+        .context("spawning alsac experiment")?;
+    let run = root.join("stop/runs/sac-env1-additive-s4");
+    let first = wait_for(
+        "the run's first checkpoint",
+        Duration::from_secs(180),
+        || checkpoints(&run).first().copied(),
+    );
+    if first.is_err() {
+        let _ = child.kill();
+    }
+    first?;
+    sigint(i32::try_from(child.id())?);
+    let start = Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait()? {
+            break s;
+        }
+        if start.elapsed() > Duration::from_secs(120) {
+            let _ = child.kill();
+            bail!("alsac experiment did not stop within 120 s of SIGINT");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let stderr = read(&err);
+    assert_eq!(status.code(), Some(0), "{stderr}");
+    assert!(
+        stderr.contains("stopped in run sac-env1-additive-s4") && !stderr.contains("Error"),
+        "{stderr}"
+    );
+    let report: Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("stop/report.json"))?)?;
+    assert_eq!(report["runs"][0]["finished"], false, "{report}");
+    assert!(
+        !run.join("eval.json").exists(),
+        "a stopped run is not evaluated"
+    );
+    let stopped_at = checkpoints(&run)[0];
+    let episodes_before =
+        alsac_launch::episodes::read_episodes(&run.join("metrics/episodes.csv"))?.len() as u64;
+
+    // A smaller budget, for the run and the experiment alike, so the continuation ends soon.
+    let episodes = episodes_before + 60;
+    let mut config = alsac_common::config::RunConfig::from_toml_file(&run.join("config.toml"))?;
+    config.run.episodes = episodes;
+    std::fs::write(run.join("config.toml"), config.to_toml_string()?)?;
+    let file = experiment_file(&root, episodes * 20)?;
+    run_alsac(&file)?;
+    let log = read(&run.join("logs/learner.log"));
+    let resumed = log
+        .lines()
+        .find(|l| l.contains("resumed from"))
+        .context("the learner did not resume")?;
+    assert!(
+        resumed.contains(&format!("ckpt-{stopped_at:012}")),
+        "{resumed}"
+    );
+    let report: Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("stop/report.json"))?)?;
+    let r = &report["runs"][0];
+    assert_eq!(r["finished"], true, "{report}");
+    assert!(
+        r["updates"].as_u64().context("updates")? > stopped_at,
+        "{report}"
+    );
+    assert!(
+        r["env_steps"].as_u64().context("steps")? >= episodes * 20,
+        "{report}"
+    );
+    assert!(r["eval"]["success"].as_f64().is_some(), "{report}");
+    let _ = std::fs::remove_dir_all(&root);
+    Ok(())
+}
+
+fn run_alsac(file: &Path) -> Result<String> {
+    run(&["experiment", file.to_str().context("path")?])
 }
