@@ -5,11 +5,11 @@
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use alsac_tests::alsac;
 use alsac_tests::run::{checkpoints, read, sigint, wait_for};
-use anyhow::{bail, ensure, Context, Result};
+use anyhow::{ensure, Context, Result};
 use serde_json::Value;
 
 fn scratch(name: &str) -> PathBuf {
@@ -145,28 +145,26 @@ fn a_stopped_experiment_exits_cleanly_and_the_next_call_resumes_its_run() -> Res
         .stderr(std::fs::File::create(&err)?)
         .spawn()
         .context("spawning alsac experiment")?;
-    let run = root.join("stop/runs/sac-env1-additive-s4");
+    let run_dir = root.join("stop/runs/sac-env1-additive-s4");
     let first = wait_for(
         "the run's first checkpoint",
         Duration::from_secs(180),
-        || checkpoints(&run).first().copied(),
+        || checkpoints(&run_dir).first().copied(),
     );
     if first.is_err() {
         let _ = child.kill();
     }
     first?;
     sigint(i32::try_from(child.id())?);
-    let start = Instant::now();
-    let status = loop {
-        if let Some(s) = child.try_wait()? {
-            break s;
-        }
-        if start.elapsed() > Duration::from_secs(120) {
-            let _ = child.kill();
-            bail!("alsac experiment did not stop within 120 s of SIGINT");
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    };
+    let status = wait_for(
+        "alsac experiment to stop after SIGINT",
+        Duration::from_secs(120),
+        || child.try_wait().ok().flatten(),
+    );
+    if status.is_err() {
+        let _ = child.kill();
+    }
+    let status = status?;
     let stderr = read(&err);
     assert_eq!(status.code(), Some(0), "{stderr}");
     assert!(
@@ -177,21 +175,22 @@ fn a_stopped_experiment_exits_cleanly_and_the_next_call_resumes_its_run() -> Res
         serde_json::from_str(&std::fs::read_to_string(root.join("stop/report.json"))?)?;
     assert_eq!(report["runs"][0]["finished"], false, "{report}");
     assert!(
-        !run.join("eval.json").exists(),
+        !run_dir.join("eval.json").exists(),
         "a stopped run is not evaluated"
     );
-    let stopped_at = checkpoints(&run)[0];
+    let stopped_at = checkpoints(&run_dir)[0];
     let episodes_before =
-        alsac_launch::episodes::read_episodes(&run.join("metrics/episodes.csv"))?.len() as u64;
+        alsac_launch::episodes::read_episodes(&run_dir.join("metrics/episodes.csv"))?.len() as u64;
 
     // A smaller budget, for the run and the experiment alike, so the continuation ends soon.
     let episodes = episodes_before + 60;
-    let mut config = alsac_common::config::RunConfig::from_toml_file(&run.join("config.toml"))?;
+    let mut config = alsac_common::config::RunConfig::from_toml_file(&run_dir.join("config.toml"))?;
     config.run.episodes = episodes;
-    std::fs::write(run.join("config.toml"), config.to_toml_string()?)?;
-    let file = experiment_file(&root, episodes * 20)?;
-    run_alsac(&file)?;
-    let log = read(&run.join("logs/learner.log"));
+    std::fs::write(run_dir.join("config.toml"), config.to_toml_string()?)?;
+    let env_steps = episodes * u64::from(config.env.episode_steps);
+    let file = experiment_file(&root, env_steps)?;
+    run(&["experiment", file.to_str().context("path")?])?;
+    let log = read(&run_dir.join("logs/learner.log"));
     let resumed = log
         .lines()
         .find(|l| l.contains("resumed from"))
@@ -209,14 +208,10 @@ fn a_stopped_experiment_exits_cleanly_and_the_next_call_resumes_its_run() -> Res
         "{report}"
     );
     assert!(
-        r["env_steps"].as_u64().context("steps")? >= episodes * 20,
+        r["env_steps"].as_u64().context("steps")? >= env_steps,
         "{report}"
     );
     assert!(r["eval"]["success"].as_f64().is_some(), "{report}");
     let _ = std::fs::remove_dir_all(&root);
     Ok(())
-}
-
-fn run_alsac(file: &Path) -> Result<String> {
-    run(&["experiment", file.to_str().context("path")?])
 }
