@@ -53,7 +53,7 @@ pub fn f32_of(h: u16) -> f32 {
     f32::from_bits((h as u32) << 16)
 }
 
-const TILE: usize = 512; // bf16 values in one 1 KiB tile
+pub(super) const TILE: usize = 512; // bf16 values in one 1 KiB tile
 
 /// Converts 32 floats to bf16 (a fixed size the compiler vectorises).
 #[inline(always)]

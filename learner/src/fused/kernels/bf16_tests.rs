@@ -151,3 +151,34 @@ fn bf16_products_are_within_bf16_rounding_of_the_fp32_ones() {
         );
     }
 }
+
+#[test]
+fn avx512_packing_lays_out_the_scalar_packers_tiles() {
+    use super::super::bf16_pack as fast;
+    if !fast::available() {
+        eprintln!("SKIPPED: this CPU has no AVX512-BF16");
+        return;
+    }
+    // Full tiles only, edges only, both, and several k blocks.
+    for (case, &(m, k)) in [(64, 64), (96, 128), (37, 70), (130, 33), (16, 32), (5, 300)]
+        .iter()
+        .enumerate()
+    {
+        let (mp, kp) = (padded(m), padded(k));
+        let a = values(m * k, 40 + case as u64);
+        for ta in [false, true] {
+            let mut want = vec![1u16; mp * kp];
+            let mut got = vec![2u16; mp * kp];
+            pack_a(m, k, &a, ta, mp, kp, &mut want);
+            fast::pack_a(m, k, &a, ta, mp, kp, &mut got);
+            assert!(want == got, "A [{m}, {k}] ta {ta}");
+            // The same values as B [k, n = m].
+            let (n, np) = (m, mp);
+            let mut want = vec![1u16; np * kp];
+            let mut got = vec![2u16; np * kp];
+            pack_b(k, n, &a, ta, kp, np, &mut want);
+            fast::pack_b(k, n, &a, ta, kp, np, &mut got);
+            assert!(want == got, "B [{k}, {n}] tb {ta}");
+        }
+    }
+}

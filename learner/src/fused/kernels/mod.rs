@@ -54,6 +54,9 @@ mod attention;
 pub mod bf16;
 mod bf16_cpu;
 mod bf16_dot;
+// Not dispatched until its tests have run on a CPU with AVX512-BF16 (its module doc).
+#[cfg_attr(not(test), allow(dead_code))]
+mod bf16_pack;
 mod linear;
 mod lstm;
 mod math;
