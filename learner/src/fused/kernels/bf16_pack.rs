@@ -165,25 +165,7 @@ pub(super) fn pack_a(
     kp: usize,
     out: &mut [u16],
 ) {
-    let at = |i: usize, p: usize| if ta { a[p * m + i] } else { a[i * k + p] };
-    pack_fast(mp / 16, kp / 32, out, |rb, kb, t| {
-        let (i0, p0) = (16 * rb, 32 * kb);
-        if i0 + 16 <= m && p0 + 32 <= k {
-            let (shape, at, stride) = if ta {
-                (Shape::PairsT, p0 * m + i0, m)
-            } else {
-                (Shape::Rows, i0 * k + p0, k)
-            };
-            return Some((shape, &a[at..], stride));
-        }
-        for r in 0..16 {
-            for q in 0..32 {
-                let (i, p) = (i0 + r, p0 + q);
-                t[r * 32 + q] = if i < m && p < k { bf16(at(i, p)) } else { 0 };
-            }
-        }
-        None
-    });
+    pack(a, m, k, !ta, false, mp, kp, out);
 }
 
 /// Packs op(b) as [`super::bf16`]'s `pack_b` lays it out; the caller checked [`available`].
@@ -196,53 +178,76 @@ pub(super) fn pack_b(
     np: usize,
     out: &mut [u16],
 ) {
-    let bt = |p: usize, j: usize| if tb { b[j * k + p] } else { b[p * n + j] };
-    pack_fast(np / 16, kp / 32, out, |cb, kb, t| {
-        let (j0, p0) = (16 * cb, 32 * kb);
-        if j0 + 16 <= n && p0 + 32 <= k {
-            let (shape, at, stride) = if tb {
-                (Shape::RowsT, j0 * k + p0, k)
-            } else {
-                (Shape::Pairs, p0 * n + j0, n)
-            };
-            return Some((shape, &b[at..], stride));
-        }
-        for r in 0..16 {
-            for q in 0..32 {
-                let (p, j) = (p0 + 2 * r + q % 2, j0 + q / 2);
-                t[r * 32 + q] = if p < k && j < n { bf16(bt(p, j)) } else { 0 };
-            }
-        }
-        None
-    });
+    pack(b, n, k, tb, true, np, kp, out);
 }
 
-/// Fills tile (x, kb) at `(x * kbs + kb) * 512` for every x < `xs`, kb < `kbs`: `edge` packs a
-/// tile by hand and says `None`, or names the full tile's shape and source, which
-/// [`tile`] packs. Its caller checked [`available`].
-type Source<'a> = Option<(Shape, &'a [f32], usize)>;
-fn pack_fast<'a>(
-    xs: usize,
-    kbs: usize,
+/// Packs an operand of `len` rows of A (or columns of B, `is_b`) by `k` into tiles: tile (x, kb)
+/// at `(x * kp / 32 + kb) * 512` for x < `lenp / 16`. `x_major`: stored `[len, k]` (A as it
+/// is, B transposed), else `[k, len]`. Full tiles go to [`tile`], edge tiles are filled here,
+/// zeros included.
+#[allow(clippy::too_many_arguments)]
+fn pack(
+    src: &[f32],
+    len: usize,
+    k: usize,
+    x_major: bool,
+    is_b: bool,
+    lenp: usize,
+    kp: usize,
     out: &mut [u16],
-    mut edge: impl FnMut(usize, usize, &mut [u16]) -> Source<'a>,
 ) {
-    for x in 0..xs {
+    let value = |x: usize, p: usize| {
+        if x_major {
+            src[x * k + p]
+        } else {
+            src[p * len + x]
+        }
+    };
+    let kbs = kp / 32;
+    for xb in 0..lenp / 16 {
         for kb in 0..kbs {
-            let t: &mut [u16; TILE] = (&mut out[(x * kbs + kb) * TILE..][..TILE])
+            let t: &mut [u16; TILE] = (&mut out[(xb * kbs + kb) * TILE..][..TILE])
                 .try_into()
                 .expect("one tile");
-            if let Some((shape, src, stride)) = edge(x, kb, &mut t[..]) {
-                let reach = match shape {
-                    Shape::Rows | Shape::RowsT => 15 * stride + 32,
-                    Shape::Pairs | Shape::PairsT => 31 * stride + 16,
+            let (x0, p0) = (16 * xb, 32 * kb);
+            if x0 + 16 <= len && p0 + 32 <= k {
+                let (shape, at, stride) = match (x_major, is_b) {
+                    (true, false) => (Shape::Rows, x0 * k + p0, k),
+                    (true, true) => (Shape::RowsT, x0 * k + p0, k),
+                    (false, false) => (Shape::PairsT, p0 * len + x0, len),
+                    (false, true) => (Shape::Pairs, p0 * len + x0, len),
                 };
-                assert!(src.len() >= reach, "a full tile lies inside its operand");
+                let reach = if x_major {
+                    15 * stride + 32
+                } else {
+                    31 * stride + 16
+                };
+                assert!(
+                    src.len() >= at + reach,
+                    "a full tile lies inside its operand"
+                );
                 #[cfg(target_arch = "x86_64")]
                 // SAFETY: the caller checked `available()`; the assert bounds every read.
                 unsafe {
-                    tile(shape, src.as_ptr(), stride, t)
+                    tile(shape, src[at..].as_ptr(), stride, t)
                 };
+                continue;
+            }
+            for r in 0..16 {
+                for q in 0..32 {
+                    // Tile row r, position q: A's row x0 + r at p0 + q; B's pair r of column
+                    // x0 + q / 2.
+                    let (x, p) = if is_b {
+                        (x0 + q / 2, p0 + 2 * r + q % 2)
+                    } else {
+                        (x0 + r, p0 + q)
+                    };
+                    t[r * 32 + q] = if x < len && p < k {
+                        bf16(value(x, p))
+                    } else {
+                        0
+                    };
+                }
             }
         }
     }
