@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use anyhow::{bail, Result};
+use anyhow::{bail, ensure, Context, Result};
 use serde_json::Value;
 
 /// A fresh folder under the system temp dir for one test's run directory.
@@ -117,4 +117,42 @@ pub fn ppo_segment_counts(learner_log: &str) -> Option<[u64; 5]> {
             .ok()?;
     }
     Some(out)
+}
+
+/// Kills the run's learner once a checkpoint at or past `min_update` exists and waits until it
+/// resumes (the first line of its log containing `marker` ends with the update it resumed at)
+/// and writes a checkpoint past that. Fails if it resumed before the checkpoint it had.
+/// Returns the update it resumed at.
+pub fn kill_learner_and_resume(run_dir: &Path, min_update: u64, marker: &str) -> Result<u64> {
+    let before = wait_for(
+        &format!("a checkpoint at or past update {min_update}"),
+        Duration::from_secs(120),
+        || {
+            checkpoints(run_dir)
+                .first()
+                .copied()
+                .filter(|u| *u >= min_update)
+        },
+    )?;
+    sigkill(pid_of(run_dir, "learner").context("learner pid")?);
+    let resumed_at = wait_for("the learner to resume", Duration::from_secs(60), || {
+        let log = read(&run_dir.join("logs/learner.log"));
+        let line = log.lines().find(|l| l.contains(marker))?.to_string();
+        line.rsplit(' ').next()?.parse::<u64>().ok()
+    })?;
+    ensure!(
+        resumed_at >= before,
+        "resumed at {resumed_at}, a checkpoint at {before} existed"
+    );
+    wait_for(
+        "a checkpoint after the restart",
+        Duration::from_secs(120),
+        || {
+            checkpoints(run_dir)
+                .first()
+                .copied()
+                .filter(|u| *u > resumed_at)
+        },
+    )?;
+    Ok(resumed_at)
 }

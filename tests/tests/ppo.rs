@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
-use alsac_tests::run::{checkpoints, pid_of, read, scratch, sigint, sigkill, u, wait_for};
+use alsac_tests::run::{checkpoints, kill_learner_and_resume, pid_of, read, scratch, sigint, u};
 use alsac_tests::{alsac, Proc};
 use anyhow::{bail, Context, Result};
 
@@ -41,36 +41,11 @@ fn a_ppo_run_uses_every_segment_once_resumes_its_learner_and_evaluates() -> Resu
     let mut p = Proc::spawn(cmd)?;
 
     // The learner, killed after a checkpoint, resumes from that checkpoint's iteration.
-    let before = wait_for("a PPO checkpoint", Duration::from_secs(120), || {
-        checkpoints(&run).first().copied().filter(|u| *u >= 2)
-    })?;
+    let resumed_at = kill_learner_and_resume(&run, 2, "PPO resumed from")?;
     assert!(
         pid_of(&run, "replay").is_none(),
         "PPO runs no replay server"
     );
-    sigkill(pid_of(&run, "learner").context("learner pid")?);
-    let resumed_at = wait_for("the learner to resume", Duration::from_secs(60), || {
-        let log = read(&run.join("logs/learner.log"));
-        let line = log
-            .lines()
-            .find(|l| l.contains("PPO resumed from"))?
-            .to_string();
-        line.rsplit(' ').next()?.parse::<u64>().ok()
-    })?;
-    assert!(
-        resumed_at >= before,
-        "resumed at {resumed_at}, a checkpoint at {before} existed"
-    );
-    wait_for(
-        "a checkpoint after the restart",
-        Duration::from_secs(120),
-        || {
-            checkpoints(&run)
-                .first()
-                .copied()
-                .filter(|u| *u > resumed_at)
-        },
-    )?;
 
     // Ctrl-C: a clean stop; the learner reports what became of every segment.
     sigint(p.pid() as i32);

@@ -6,7 +6,10 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
-use alsac_tests::run::{alive, checkpoints, pid_of, read, scratch, sigint, sigkill, u, wait_for};
+use alsac_tests::run::{
+    alive, checkpoints, kill_learner_and_resume, pid_of, read, scratch, sigint, sigkill, u,
+    wait_for,
+};
 use alsac_tests::{alsac, Proc};
 use anyhow::{bail, Context, Result};
 use serde_json::Value;
@@ -383,35 +386,7 @@ fn killed_children_are_restarted_and_continue_from_their_state() -> Result<()> {
     );
 
     // The learner: killed after a checkpoint, it resumes from it, never from zero.
-    let before = wait_for(
-        "a checkpoint past 100 updates",
-        Duration::from_secs(120),
-        || checkpoints(&run).first().copied().filter(|u| *u >= 100),
-    )?;
-    let learner = pid_of(&run, "learner").context("learner pid")?;
-    sigkill(learner);
-    let resumed_at = wait_for("the learner to resume", Duration::from_secs(60), || {
-        let log = read(&run.join("logs/learner.log"));
-        let line = log
-            .lines()
-            .find(|l| l.contains("resumed from"))?
-            .to_string();
-        line.rsplit(' ').next()?.parse::<u64>().ok()
-    })?;
-    assert!(
-        resumed_at >= before,
-        "resumed at {resumed_at}, a checkpoint at {before} existed"
-    );
-    wait_for(
-        "a checkpoint after the restart",
-        Duration::from_secs(120),
-        || {
-            checkpoints(&run)
-                .first()
-                .copied()
-                .filter(|u| *u > resumed_at)
-        },
-    )?;
+    kill_learner_and_resume(&run, 100, "resumed from")?;
 
     // An actor.
     let actor = pid_of(&run, "actor-0").context("actor pid")?;
