@@ -29,6 +29,10 @@ pub struct ActorArgs {
     /// `<run>/ledger/actor-N.bin`).
     #[arg(long)]
     pub ledger: Option<PathBuf>,
+    /// Take no step before the learner's first weights arrive (the launcher passes it; an
+    /// actor run without a learner must not).
+    #[arg(long)]
+    pub await_weights: bool,
 }
 
 /// Starts the actor and runs it until SIGTERM / SIGINT (or `--max-env-steps`).
@@ -43,6 +47,7 @@ pub fn run(args: &ActorArgs) -> Result<ActorReport, ProcessError<ActorError>> {
         urdf,
         max_env_steps: args.max_env_steps,
         ledger: args.ledger.clone(),
+        await_weights: args.await_weights,
     };
     if ppo {
         crate::onpolicy::run(settings, shutdown)

@@ -27,6 +27,9 @@ use crate::sim::SimError;
 /// How often (in vectorised steps) the loop looks for new weights.
 pub const WEIGHTS_CHECK_STEPS: u64 = 10;
 
+/// How often an actor that awaits its first weights looks for them.
+const AWAIT_WEIGHTS_POLL: Duration = Duration::from_millis(10);
+
 /// Whether the next step's actions are uniform random: before any weights arrived, and in
 /// the warm-up of a fresh run. The random warm-up fills a fresh run's replay; a resumed
 /// learner's first weights carry its update count (`first_version` > 0), and a trained policy
@@ -55,6 +58,12 @@ pub struct ActorSettings {
     pub max_env_steps: Option<u64>,
     /// The transitions ledger that outlives the process (`ledger`), if any.
     pub ledger: Option<PathBuf>,
+    /// Take no step before the learner's first weights arrive. The launcher's actors do: a
+    /// resumed learner publishes its trained policy only once it has loaded its checkpoint,
+    /// and the random steps an actor would take until then would go into the replay and the
+    /// run's episodes as if they were a fresh run's warm-up. Without a learner (`alsac bench
+    /// system`'s collection phase) an actor must not wait.
+    pub await_weights: bool,
 }
 
 /// What an actor did.
@@ -333,6 +342,11 @@ pub fn run(settings: ActorSettings, shutdown: Shutdown) -> Result<ActorReport, A
                 }
                 None => {}
             }
+        }
+        if settings.await_weights && acting.version.is_none() {
+            // `vec_steps` stays put, so the next pass looks for weights again.
+            std::thread::sleep(AWAIT_WEIGHTS_POLL);
+            continue;
         }
         let random = acts_randomly(
             first_version,

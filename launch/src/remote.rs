@@ -270,6 +270,7 @@ pub fn actors(opts: &ActorsOptions) -> Result<ActorsOutcome> {
             urdf.as_os_str().to_owned(),
             os("--ledger"),
             dir.ledger().join(format!("actor-{a}.bin")).into_os_string(),
+            os("--await-weights"),
         ]);
         children.push(supervised(
             format!("actor-{a}"),

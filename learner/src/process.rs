@@ -31,6 +31,10 @@ use crate::metrics::Metrics;
 /// Added to |TD error| so that no item's priority is ever 0.
 pub const PRIORITY_EPSILON: f32 = 1e-3;
 
+/// How often the learner connects weights subscribers that joined late (and hands them the
+/// stored newest weights), waits for the replay included.
+const CONNECT_EVERY: Duration = Duration::from_millis(100);
+
 /// What the learner needs to run.
 #[derive(Debug, Clone)]
 pub struct LearnerSettings {
@@ -208,6 +212,7 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
     let mut updates_here = 0u64;
     let mut sampled_here = 0u64;
     let mut waiting_since: Option<Instant> = None;
+    let mut connected_at = Instant::now();
     let k = config.nets.history_len;
     let b = learner.batch_size;
     let mut prio_buf = Vec::with_capacity(b as usize);
@@ -246,6 +251,14 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
         action_dim: ACTION_DIM,
     });
     while !shutdown.is_triggered() && settings.max_updates.is_none_or(|m| algorithm.updates() < m) {
+        // Actors that joined since the last look get the newest weights (the service keeps one
+        // sample of history) now, not at the next publication, which is 100 updates away (a
+        // minute and more for AL-SAC) or, while the replay warms up, not at all: the
+        // launcher's actors take no step before their first weights.
+        if connected_at.elapsed() >= CONNECT_EVERY {
+            weights.update_connections()?;
+            connected_at = Instant::now();
+        }
         // Drained on every pass, waits included: the actors' episodes block when a subscriber's
         // buffer is full, and during the warm-up the replay answers nothing for a while.
         // Episodes of policy version 0 (the random warm-up, and the untrained policy until the
@@ -359,10 +372,6 @@ pub fn run(settings: LearnerSettings, shutdown: Shutdown) -> Result<LearnerRepor
                 sampled_total,
                 lagrange.as_ref().map(|l| (last_cost_rate, l.multiplier())),
             )?;
-            // Actors that joined since the last publication get the newest weights now (the
-            // service keeps one sample of history), not only at the next publication, which
-            // is 100 updates away: a minute and more for AL-SAC.
-            weights.update_connections()?;
             stats_out.update_connections()?;
             stats_out.publish(
                 LearnerStats {

@@ -83,6 +83,11 @@ pub fn checkpoints(run_dir: &Path) -> Vec<u64> {
     v
 }
 
+/// The update count of the newest complete checkpoint, if there is one.
+pub fn newest_checkpoint(run_dir: &Path) -> Option<u64> {
+    checkpoints(run_dir).first().copied()
+}
+
 /// The unsigned integer at `path` in `v` (panics, naming the path, when it is not one).
 pub fn u(v: &Value, path: &[&str]) -> u64 {
     let mut x = v;
@@ -127,12 +132,7 @@ pub fn kill_learner_and_resume(run_dir: &Path, min_update: u64, marker: &str) ->
     let before = wait_for(
         &format!("a checkpoint at or past update {min_update}"),
         Duration::from_secs(120),
-        || {
-            checkpoints(run_dir)
-                .first()
-                .copied()
-                .filter(|u| *u >= min_update)
-        },
+        || newest_checkpoint(run_dir).filter(|u| *u >= min_update),
     )?;
     sigkill(pid_of(run_dir, "learner").context("learner pid")?);
     let resumed_at = wait_for("the learner to resume", Duration::from_secs(60), || {
@@ -147,12 +147,7 @@ pub fn kill_learner_and_resume(run_dir: &Path, min_update: u64, marker: &str) ->
     wait_for(
         "a checkpoint after the restart",
         Duration::from_secs(120),
-        || {
-            checkpoints(run_dir)
-                .first()
-                .copied()
-                .filter(|u| *u > resumed_at)
-        },
+        || newest_checkpoint(run_dir).filter(|u| *u > resumed_at),
     )?;
     Ok(resumed_at)
 }

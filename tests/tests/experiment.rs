@@ -8,7 +8,7 @@ use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use alsac_tests::alsac;
-use alsac_tests::run::{checkpoints, read, sigint, wait_for};
+use alsac_tests::run::{checkpoints, newest_checkpoint, read, sigint, wait_for};
 use anyhow::{ensure, Context, Result};
 use serde_json::Value;
 
@@ -149,7 +149,7 @@ fn a_stopped_experiment_exits_cleanly_and_the_next_call_resumes_its_run() -> Res
     let first = wait_for(
         "the run's first checkpoint",
         Duration::from_secs(180),
-        || checkpoints(&run_dir).first().copied(),
+        || newest_checkpoint(&run_dir).filter(|u| *u > 0),
     );
     if first.is_err() {
         let _ = child.kill();
@@ -199,6 +199,19 @@ fn a_stopped_experiment_exits_cleanly_and_the_next_call_resumes_its_run() -> Res
         resumed.contains(&format!("ckpt-{stopped_at:012}")),
         "{resumed}"
     );
+    // The actors waited for the resumed learner's weights: no episode of the continuation
+    // was played by the random warm-up policy (version 0) or an older one.
+    let rows = alsac_launch::episodes::read_episodes(&run_dir.join("metrics/episodes.csv"))?;
+    let continued = &rows[usize::try_from(episodes_before)?..];
+    assert!(!continued.is_empty());
+    for r in continued {
+        assert!(
+            r.policy_version >= stopped_at,
+            "episode {} of the continuation was played by policy {}, the run resumed at {stopped_at}",
+            r.episode,
+            r.policy_version
+        );
+    }
     let report: Value =
         serde_json::from_str(&std::fs::read_to_string(root.join("stop/report.json"))?)?;
     let r = &report["runs"][0];

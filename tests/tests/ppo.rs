@@ -7,7 +7,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
-use alsac_tests::run::{checkpoints, kill_learner_and_resume, pid_of, read, scratch, sigint, u};
+use alsac_tests::run::{
+    kill_learner_and_resume, newest_checkpoint, pid_of, read, scratch, sigint, u,
+};
 use alsac_tests::{alsac, Proc};
 use anyhow::{bail, Context, Result};
 
@@ -59,7 +61,7 @@ fn a_ppo_run_uses_every_segment_once_resumes_its_learner_and_evaluates() -> Resu
     assert!(out["replay"].is_null(), "{out}");
     let updates = u(&out, &["learner", "updates"]);
     assert!(updates > resumed_at, "{out}");
-    assert_eq!(checkpoints(&run).first().copied(), Some(updates));
+    assert_eq!(newest_checkpoint(&run), Some(updates));
     let [received, used, stale, rejected, waiting] =
         segment_counts(&run).context("the learner's segment counts")?;
     assert_eq!(rejected, 0);

@@ -7,8 +7,8 @@ use std::process::Command;
 use std::time::Duration;
 
 use alsac_tests::run::{
-    alive, checkpoints, kill_learner_and_resume, pid_of, read, scratch, sigint, sigkill, u,
-    wait_for,
+    alive, checkpoints, kill_learner_and_resume, newest_checkpoint, pid_of, read, scratch, sigint,
+    sigkill, u, wait_for,
 };
 use alsac_tests::{alsac, Proc};
 use anyhow::{bail, Context, Result};
@@ -322,7 +322,7 @@ fn a_rate_limited_run_stops_cleanly_with_its_actors_blocked() -> Result<()> {
     wait_for(
         "a checkpoint past 100 updates",
         Duration::from_secs(120),
-        || checkpoints(&run).first().copied().filter(|u| *u >= 100),
+        || newest_checkpoint(&run).filter(|u| *u >= 100),
     )?;
     std::thread::sleep(Duration::from_secs(1));
     sigint(p.pid() as i32);
@@ -420,11 +420,11 @@ fn killed_children_are_restarted_and_continue_from_their_state() -> Result<()> {
         },
     )?;
     // The run goes on: the learner checkpoints past where it was.
-    let now = checkpoints(&run).first().copied().unwrap_or(0);
+    let now = newest_checkpoint(&run).unwrap_or(0);
     wait_for(
         "learning to go on after the replay restart",
         Duration::from_secs(120),
-        || checkpoints(&run).first().copied().filter(|u| *u > now),
+        || newest_checkpoint(&run).filter(|u| *u > now),
     )?;
 
     // Ctrl-C: a clean stop that says it was interrupted.

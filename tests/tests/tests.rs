@@ -1,5 +1,6 @@
 //! End-to-end scenarios against the real binaries, one module per area.
 
+mod await_weights;
 mod experiment;
 mod hosts;
 mod hosts_harness;

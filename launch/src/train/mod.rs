@@ -304,6 +304,7 @@ fn supervise(
             urdf.as_os_str().to_owned(),
             os("--ledger"),
             ledger_path(dir, a).into_os_string(),
+            os("--await-weights"),
         ]);
         children.push(Supervised {
             name: format!("actor-{a}"),
