@@ -79,11 +79,19 @@ pub fn text_bar(done: u64, total: u64, width: usize) -> String {
     format!("[{}{}]", "#".repeat(filled), ".".repeat(width - filled))
 }
 
-/// The episode rate, weighted towards the last `window`.
+/// The episode rate, weighted towards the last `window`: an exponentially weighted mean of
+/// the rates between observations, each weighted by its share of the time, and divided by
+/// the weight observed so far (as Adam corrects its moments) so that the first minutes are the
+/// plain mean of what was seen, not pulled towards the first sample. Episodes end in bursts
+/// (every environment of an actor at once), so that first sample is often no episode at all:
+/// uncorrected, it held a resumed run's ETA at 3-5 times the truth for minutes.
 #[derive(Debug, Clone)]
 pub struct Eta {
     window_secs: f64,
-    rate: Option<f64>,
+    /// The weighted sum of the rates seen (its weights sum to `weight`).
+    sum: f64,
+    /// 1 - e^(-observed time / window).
+    weight: f64,
     last: Option<(f64, u64)>,
 }
 
@@ -92,7 +100,8 @@ impl Eta {
     pub fn new(window: Duration) -> Self {
         Self {
             window_secs: window.as_secs_f64().max(1e-3),
-            rate: None,
+            sum: 0.0,
+            weight: 0.0,
             last: None,
         }
     }
@@ -106,22 +115,20 @@ impl Eta {
             }
             let now = done.saturating_sub(d0) as f64 / dt;
             let a = 1.0 - (-dt / self.window_secs).exp();
-            self.rate = Some(match self.rate {
-                Some(r) => r + a * (now - r),
-                None => now,
-            });
+            self.sum += a * (now - self.sum);
+            self.weight += a * (1.0 - self.weight);
         }
         self.last = Some((secs, done));
     }
 
     /// Episodes per second of the recent window (None before two observations).
     pub fn rate(&self) -> Option<f64> {
-        self.rate
+        (self.weight > 0.0).then(|| self.sum / self.weight)
     }
 
     /// The time `left` episodes take at the recent rate (None without a rate).
     pub fn remaining(&self, left: u64) -> Option<Duration> {
-        let r = self.rate.filter(|r| *r > 0.0)?;
+        let r = self.rate().filter(|r| *r > 0.0)?;
         Some(Duration::from_secs_f64((left as f64 / r).min(1e9)))
     }
 }
@@ -196,6 +203,26 @@ mod tests {
         // Not at once either (it is a window, not the last sample); a mean since the start would
         // still say 0.23/s an hour after the drop.
         assert!(followed >= 3.0 * window, "{followed}");
+    }
+
+    /// A resumed run: the first look sees no episode, then every actor's environments end
+    /// together, 8 episodes every 40 s (0.2/s), looked at every second.
+    #[test]
+    fn bursts_after_a_quiet_start_give_the_mean_rate_within_minutes() {
+        let mut eta = Eta::new(Duration::from_secs(300));
+        let mut done = 1_628u64;
+        eta.observe(0.0, done);
+        for t in 1..=120u32 {
+            if t % 40 == 0 {
+                done += 8;
+            }
+            eta.observe(f64::from(t), done);
+        }
+        let rate = eta.rate().expect("a rate");
+        // Without the correction the estimate was 0.07/s, an ETA three times too long.
+        assert!((rate - 0.2).abs() < 0.02, "{rate}");
+        let left = eta.remaining(100).expect("a time").as_secs_f64();
+        assert!((450.0..560.0).contains(&left), "{left}");
     }
 
     #[test]
