@@ -26,10 +26,30 @@ fn baseline_names_parse_and_bad_ones_are_refused() {
         other => panic!("{other:?}"),
     }
     match Baseline::parse("oracle:3") {
-        Some(Baseline::Oracle(o)) => assert_eq!(o.collision_weight, 3.0),
+        Some(Baseline::Oracle(o)) => {
+            assert_eq!(o.collision_weight, 3.0);
+            assert_eq!(o.horizon_steps, OracleOptions::default().horizon_steps);
+        }
         other => panic!("{other:?}"),
     }
-    for bad in ["", "apf:", "apf:-1", "apf:nan", "oracle:x", "ppo"] {
+    match Baseline::parse("oracle:1.05:10") {
+        Some(b @ Baseline::Oracle(o)) => {
+            assert_eq!((o.collision_weight, o.horizon_steps), (1.05, 10));
+            assert_eq!(b.name(), "oracle(collision_weight=1.05, horizon_steps=10)");
+        }
+        other => panic!("{other:?}"),
+    }
+    let bad_oracles = [
+        "oracle:x",
+        "oracle:1:0",
+        "oracle:1:101",
+        "oracle:1:-2",
+        "oracle:1:",
+    ];
+    for bad in ["", "apf:", "apf:-1", "apf:nan", "ppo"]
+        .into_iter()
+        .chain(bad_oracles)
+    {
         assert_eq!(Baseline::parse(bad), None, "{bad:?}");
     }
 }

@@ -304,6 +304,16 @@ fn the_shipped_sac_lagrangian_policy_tracks_and_keeps_clear() {
     shipped_policy_keeps_clear("sac-lagrangian-env1", 0.6);
 }
 
+/// The shipped LSTM-SAC policy (recurrent encoder over the last K states, a 15% cost limit)
+/// is loaded with its encoder from the manifest's config, tracks and keeps clear on the same
+/// 6 scenes (measured: 80.0% / 85.5%).
+#[test]
+fn the_shipped_lstm_sac_policy_tracks_and_keeps_clear() {
+    let report = shipped_policy_keeps_clear("lstm-sac-env1", 0.6);
+    assert_eq!(report["policy"], "sac-lstm", "{report}");
+    assert_eq!(report["averaged_actor"], false, "{report}");
+}
+
 /// The shipped Env2 policy (SAC-Lagrangian, success within 5 cm) is evaluated in the env its
 /// manifest names and keeps clear there. On the same 6 Env2 scenes it has 58.2% / 81.2%;
 /// the Env1 policy `sac-lagrangian-env1` 42.2% / 82.5%, apf:2 51.3% / 78.7%, steering at the

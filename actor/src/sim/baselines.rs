@@ -35,11 +35,18 @@ impl Baseline {
             Baseline::Random => "random".into(),
             Baseline::Scripted => "scripted".into(),
             Baseline::Apf(a) => format!("apf(gain={})", a.repulsion_gain),
-            Baseline::Oracle(o) => format!("oracle(collision_weight={})", o.collision_weight),
+            Baseline::Oracle(o) if o.horizon_steps == OracleOptions::default().horizon_steps => {
+                format!("oracle(collision_weight={})", o.collision_weight)
+            }
+            Baseline::Oracle(o) => format!(
+                "oracle(collision_weight={}, horizon_steps={})",
+                o.collision_weight, o.horizon_steps
+            ),
         }
     }
 
-    /// Parses `random`, `scripted`, `apf`, `apf:GAIN`, `oracle` or `oracle:COLLISION_WEIGHT`.
+    /// Parses `random`, `scripted`, `apf`, `apf:GAIN`, `oracle`, `oracle:COLLISION_WEIGHT` or
+    /// `oracle:COLLISION_WEIGHT:HORIZON_STEPS` (1 to [`MAX_ORACLE_HORIZON`] steps).
     pub fn parse(text: &str) -> Option<Self> {
         match text {
             "random" => Some(Baseline::Random),
@@ -47,14 +54,18 @@ impl Baseline {
             "apf" => Some(Baseline::Apf(Apf::default())),
             "oracle" => Some(Baseline::Oracle(OracleOptions::default())),
             _ => {
-                if let Some(w) = text.strip_prefix("oracle:") {
+                if let Some(rest) = text.strip_prefix("oracle:") {
+                    let (w, horizon) = match rest.split_once(':') {
+                        Some((w, h)) => (w, h.parse::<u32>().ok()?),
+                        None => (rest, OracleOptions::default().horizon_steps),
+                    };
                     let w = w.parse::<f32>().ok()?;
-                    return (w.is_finite() && w >= 0.0).then_some(Baseline::Oracle(
-                        OracleOptions {
-                            collision_weight: w,
-                            ..OracleOptions::default()
-                        },
-                    ));
+                    let valid =
+                        w.is_finite() && w >= 0.0 && (1..=MAX_ORACLE_HORIZON).contains(&horizon);
+                    return valid.then_some(Baseline::Oracle(OracleOptions {
+                        collision_weight: w,
+                        horizon_steps: horizon,
+                    }));
                 }
                 let gain = text.strip_prefix("apf:")?.parse::<f32>().ok()?;
                 (gain.is_finite() && gain >= 0.0).then_some(Baseline::Apf(Apf {
@@ -88,6 +99,9 @@ impl Default for Apf {
         }
     }
 }
+
+/// The longest look-ahead `oracle:W:H` accepts: one episode (100 steps).
+pub const MAX_ORACLE_HORIZON: u32 = 100;
 
 /// The oracle's search.
 #[derive(Debug, Clone, Copy, PartialEq)]
