@@ -311,7 +311,11 @@ fn parse_reward(text: &str) -> Result<alsac_common::config::RewardVariant, Strin
 
 fn parse_baseline(text: &str) -> Result<alsac_actor::sim::baselines::Baseline> {
     alsac_actor::sim::baselines::Baseline::parse(text).with_context(|| {
-        format!("--policy {text:?}: expected random, scripted, apf, apf:GAIN (GAIN >= 0), oracle, oracle:WEIGHT (WEIGHT >= 0) or oracle:WEIGHT:HORIZON (1 to 100 steps)")
+        format!(
+            "--policy {text:?}: expected random, scripted, apf, apf:GAIN (GAIN >= 0), oracle, \
+             oracle:WEIGHT (WEIGHT >= 0) or oracle:WEIGHT:HORIZON (1 to {} steps)",
+            alsac_actor::sim::baselines::MAX_ORACLE_HORIZON
+        )
     })
 }
 

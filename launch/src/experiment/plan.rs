@@ -48,7 +48,8 @@ pub struct ExperimentConfig {
     /// Threads of each evaluation. Default 2.
     pub eval_threads: usize,
     /// Baselines evaluated on every env of the grid (`random`, `scripted`, `apf:GAIN`,
-    /// `oracle`, `oracle:WEIGHT`). Default random, scripted, apf at gains 1 to 4, oracle.
+    /// `oracle`, `oracle:WEIGHT`, `oracle:WEIGHT:HORIZON`). Default random, scripted, apf at
+    /// gains 1 to 4, oracle.
     pub baselines: Vec<String>,
 }
 
